@@ -1,0 +1,1 @@
+"""ROS 2 nodes of forcectl_ros: thin shells over the core."""
