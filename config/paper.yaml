@@ -16,6 +16,9 @@
       derivative_on: error          # the paper differentiates the error
     control:
       rate: 1000.0                  # [Hz] the paper's 1 ms step
+    command:
+      max_velocity: 0.25            # [m/s] above Kp * f_d = 0.21 m/s, so the paper's step is linear
+      max_acceleration: 50.0        # [m/s^2] a 0.21 m/s jump takes 4 ms, small beside tau = 50 ms
     task:
       max_force_error: 3.0          # e_max [N] (Section 4.4)
       tangential_velocity: 0.01     # v_y [m/s]
