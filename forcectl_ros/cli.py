@@ -1,0 +1,756 @@
+"""
+The ``forcectl`` command line: analyze, design, tune, simulate, report, demo, faults, bench.
+
+Every sub-command that computes reads the one parameter schema
+(:mod:`forcectl_ros.params`): ``--params FILE`` (default ``config/paper.yaml``)
+and then the repeated ``--set KEY=VALUE`` on top of it.  ``--json`` prints one
+JSON document on stdout and nothing else; without it a compact table is printed.
+
+Exit status: 0 success, 1 no solution (infeasible design) or a failed check or an
+internal error, 2 bad input (one line ``forcectl: error: <key>: <rule>`` on stderr).
+"""
+
+import argparse
+import dataclasses
+import importlib
+import math
+import os
+import sys
+
+from . import __version__
+from .errors import ForceCtlError, InfeasibleDesignError, ParameterError
+
+__all__ = [
+    'EXIT_OK',
+    'EXIT_FAILURE',
+    'EXIT_USAGE',
+    'main',
+    'build_parser',
+    'load_parameters',
+    'format_table',
+    'analysis_summary',
+    'design_summary',
+    'tuning_summary',
+    'simulation_summary',
+    'write_csv',
+    'TABLE1',
+]
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+
+TABLE1 = {
+    'P': {'kp': 0.002229, 'kd': 0.0, 'ki': 0.0, 'settling_time': 0.88, 'overshoot': 14.8},
+    'PD': {'kp': 0.004211, 'kd': 0.001111, 'ki': 0.0, 'settling_time': 0.71, 'overshoot': 14.4},
+    'PID': {'kp': 0.0053947, 'kd': 0.0005154, 'ki': 0.01411, 'settling_time': 0.88,
+            'overshoot': 15.4},
+}
+"""The paper's Table 1: gains and the step metrics of the measured force."""
+
+_PLUGINS = {
+    'faults': ('forcectl_ros.faults',
+               'fault-injection scenarios against the supervised controller'),
+    'bench': ('forcectl_ros.bench', 'performance benchmarks of the core'),
+}
+
+_STEP_DURATION = 10.0  # [s] long enough for the slowest Table 1 loop to settle within 2 %
+
+_EPILOG = """\
+exit status: 0 success; 1 no solution (infeasible design: no gains meet
+design.min_gain_margin / design.min_phase_margin_deg), a failed check or an
+internal error; 2 bad input (unknown key, bad value, missing file, bad flag),
+reported as one line "forcectl: error: <key>: <rule>" on stderr.
+"""
+
+
+class _UsageError(Exception):
+    """A command-line usage error found by argparse (reported as one line, exit 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """Argument parser whose errors are one line and exit status 2 (raised, not printed)."""
+
+    def error(self, message):
+        raise _UsageError(' '.join(message.split()))
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters and output helpers
+# --------------------------------------------------------------------------------------------
+
+def load_parameters(params_file=None, assignments=()):
+    """
+    Read the parameters file, apply ``--set`` assignments and validate.
+
+    Parameters
+    ----------
+    params_file : str, optional
+        ROS 2 parameters file; ``None`` for ``config/paper.yaml``.
+    assignments : sequence of str
+        ``KEY=VALUE`` items; they take precedence over the file.
+
+    Returns
+    -------
+    forcectl_ros.params.ParameterSet
+        Every schema key with a valid typed value.
+
+    Raises
+    ------
+    ParamsFileError, ParameterError, ParameterTypeError, UnknownParameterError
+        For a missing file or the first bad key.
+    """
+    from .params import default_params_path, load_params_file, parse_assignments, resolve
+
+    values = load_params_file(params_file or default_params_path())
+    values.update(parse_assignments(assignments))
+    return resolve(values)
+
+
+def _json_text(document):
+    from .jsonio import to_json
+
+    return to_json(document)
+
+
+def _fmt(value):
+    if isinstance(value, bool) or value is None:
+        return str(value).lower() if isinstance(value, bool) else '-'
+    if isinstance(value, (int, float)):
+        value = float(value)
+        if math.isnan(value):
+            return 'nan'
+        if math.isinf(value):
+            return 'inf' if value > 0 else '-inf'
+        return f'{value:.4g}'
+    return str(value)
+
+
+def format_table(rows, title=None):
+    """
+    Format ``(name, value, unit)`` rows as a compact aligned text table.
+
+    Parameters
+    ----------
+    rows : iterable of tuple
+        ``(name, value, unit)``; floats are shown with 4 significant digits, ``inf`` as
+        ``inf``; a row ``(name, None, '')`` is a section heading.
+    title : str, optional
+        First line.
+
+    Returns
+    -------
+    str
+        The table, lines separated by newlines.
+    """
+    rows = list(rows)
+    width = max([len(row[0]) for row in rows] + [8])
+    lines = [title] if title else []
+    for name, value, unit in rows:
+        if value is None and not unit:
+            lines.append(name)
+            continue
+        text = _fmt(value)
+        lines.append(f'  {name:<{width}}  {text:>11} {unit}'.rstrip())
+    return '\n'.join(lines)
+
+
+def _emit(args, document, rows, title):
+    if args.json:
+        sys.stdout.write(_json_text(document) + '\n')
+    else:
+        sys.stdout.write(format_table(rows, title) + '\n')
+
+
+def _positive(option, value):
+    if not value > 0:
+        raise ParameterError(option, f'must be > 0 (got {value!r})')
+    return value
+
+
+def _number(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'must be a number (got {text!r})') from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f'must be a finite number (got {text!r})')
+    return value
+
+
+def _asdict(obj):
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    return dict(obj)
+
+
+def _margin_fields(margins):
+    return {
+        'gain_margin': margins.gain_margin,
+        'gain_margin_db': margins.gain_margin_db,
+        'phase_crossover_frequency': margins.phase_crossover_frequency,
+        'phase_margin_deg': margins.phase_margin_deg,
+        'gain_crossover_frequency': margins.gain_crossover_frequency,
+        'stiffness_max': margins.stiffness_max,
+    }
+
+
+def _margin_rows(doc):
+    return [
+        ('gain margin', doc['gain_margin'], ''),
+        ('gain margin', doc['gain_margin_db'], 'dB'),
+        ('phase crossover', doc['phase_crossover_frequency'], 'rad/s'),
+        ('phase margin', doc['phase_margin_deg'], 'deg'),
+        ('gain crossover', doc['gain_crossover_frequency'], 'rad/s'),
+        ('stiffness max', doc['stiffness_max'], 'N/m'),
+    ]
+
+
+# --------------------------------------------------------------------------------------------
+# Documents (shared with the report)
+# --------------------------------------------------------------------------------------------
+
+def analysis_summary(params):
+    """
+    Analyse the configured loop: margins, step, ramp and sine disturbance, task speed.
+
+    Parameters
+    ----------
+    params : Mapping
+        A resolved parameter set.
+
+    Returns
+    -------
+    dict
+        The ``forcectl analyze --json`` document.
+    """
+    from .disturbance import (
+        ramp_peak_error,
+        ramp_steady_state_error,
+        sine_force_error_amplitude,
+        sine_force_error_amplitude_paper,
+    )
+    from .margins import discrete_margins, stability_margins
+    from .model import gains_from_params, plant_from_params
+    from .speed import ramp_v_max, sine_omega_max, sine_v_max
+    from .stepmetrics import closed_loop_step, step_metrics
+
+    plant = plant_from_params(params)
+    gains = gains_from_params(params)
+    margins = stability_margins(plant, gains)
+    discrete = discrete_margins(plant, gains, params['control.rate'],
+                                derivative_on=params['pid.derivative_on'])
+    setpoint = params['force_setpoint']
+    t, y = closed_loop_step(plant, gains, setpoint, _STEP_DURATION, signal='measured')
+    step = step_metrics(t, y, final=setpoint)
+    t_true, y_true = closed_loop_step(plant, gains, setpoint, _STEP_DURATION, signal='true')
+    step_true = step_metrics(t_true, y_true, final=setpoint)
+
+    e_max = params['task.max_force_error']
+    speed = params['task.tangential_velocity']
+    slope = params['surface.slope']
+    rate = slope * speed
+    amplitude = params['surface.amplitude']
+    wavelength = params['surface.wavelength']
+    omega = 2.0 * math.pi * speed / wavelength
+    omega_max = sine_omega_max(plant, gains, amplitude, e_max)
+    document = {
+        **_margin_fields(margins),
+        'kp_only_gain_margin': margins.kp_only_gain_margin,
+        'discrete': {
+            'rate': params['control.rate'],
+            'gain_margin': discrete.gain_margin,
+            'gain_margin_db': discrete.gain_margin_db,
+            'phase_margin_deg': discrete.phase_margin_deg,
+            'phase_crossover_frequency': discrete.phase_crossover_frequency,
+            'gain_crossover_frequency': discrete.gain_crossover_frequency,
+        },
+        'step': {
+            'setpoint': setpoint,
+            'overshoot_percent': step.overshoot_percent,
+            'settling_time': step.settling_time,
+            'peak': step.peak,
+            'true_force_overshoot_percent': step_true.overshoot_percent,
+            'true_force_settling_time': step_true.settling_time,
+        },
+        'ramp': {
+            'slope': slope,
+            'tangential_velocity': speed,
+            'rate': rate,
+            'steady_state_error': ramp_steady_state_error(gains, rate),
+            'peak_error': ramp_peak_error(plant, gains, rate),
+            'max_force_error': e_max,
+            'v_max': ramp_v_max(gains, slope, e_max),
+        },
+        'sine': {
+            'amplitude': amplitude,
+            'wavelength': wavelength,
+            'omega': omega,
+            'force_error_amplitude': sine_force_error_amplitude(plant, gains, omega, amplitude),
+            'force_error_amplitude_paper': sine_force_error_amplitude_paper(
+                plant, gains, omega, amplitude),
+            'max_force_error': e_max,
+            'omega_max': omega_max,
+            'v_max': sine_v_max(plant, gains, amplitude, e_max, wavelength),
+        },
+        'gains': {'kp': gains.kp, 'kd': gains.kd, 'ki': gains.ki},
+        'plant': _asdict(plant),
+    }
+    return document
+
+
+def _analysis_rows(doc):
+    gains = doc['gains']
+    rows = [
+        ('gains', None, ''),
+        ('kp', gains['kp'], '(m/s)/N'),
+        ('kd', gains['kd'], 'm/N'),
+        ('ki', gains['ki'], '(m/s^2)/N'),
+        ('stability (continuous, exact delay)', None, ''),
+        *_margin_rows(doc),
+        ('kp-only gain margin', doc['kp_only_gain_margin'], ''),
+        (f"discrete at {_fmt(doc['discrete']['rate'])} Hz", None, ''),
+        ('gain margin', doc['discrete']['gain_margin'], ''),
+        ('phase margin', doc['discrete']['phase_margin_deg'], 'deg'),
+        (f"step to {_fmt(doc['step']['setpoint'])} N (measured force)", None, ''),
+        ('overshoot', doc['step']['overshoot_percent'], '%'),
+        ('settling time (2 %)', doc['step']['settling_time'], 's'),
+        (f"ramp surface M = {_fmt(doc['ramp']['rate'])} m/s", None, ''),
+        ('steady-state error', doc['ramp']['steady_state_error'], 'N'),
+        ('peak error', doc['ramp']['peak_error'], 'N'),
+        (f"v_max (e_max {_fmt(doc['ramp']['max_force_error'])} N)", doc['ramp']['v_max'], 'm/s'),
+        (f"sine surface omega = {_fmt(doc['sine']['omega'])} rad/s", None, ''),
+        ('force error amplitude', doc['sine']['force_error_amplitude'], 'N'),
+        ('  Eq. (6) approximation', doc['sine']['force_error_amplitude_paper'], 'N'),
+        ('omega_max', doc['sine']['omega_max'], 'rad/s'),
+        ('v_max', doc['sine']['v_max'], 'm/s'),
+    ]
+    return rows
+
+
+def design_summary(params):
+    """
+    Design gains for the configured surface and tolerance, with the simulated check.
+
+    Returns
+    -------
+    dict
+        The ``forcectl design --json`` document.
+
+    Raises
+    ------
+    InfeasibleDesignError
+        When no gains meet the constraints.
+    """
+    from .design import design
+
+    result = design(params)
+    gains = result.gains
+    document = {
+        'structure': params['design.structure'],
+        'gains': {'kp': gains.kp, 'kd': gains.kd, 'ki': gains.ki},
+        **_margin_fields(result.margins),
+        'kp_only_gain_margin': result.margins.kp_only_gain_margin,
+        'discrete': {
+            'gain_margin': result.discrete.gain_margin,
+            'phase_margin_deg': result.discrete.phase_margin_deg,
+        },
+        'v_max': result.v_max,
+        'binding_constraint': result.binding_constraint,
+        'check': _asdict(result.check),
+    }
+    for name in ('profile', 'max_force_error', 'predicted_error', 'objective'):
+        if hasattr(result, name):
+            document[name] = getattr(result, name)
+    return document
+
+
+def _design_rows(doc):
+    gains = doc['gains']
+    rows = [
+        (f"{doc['structure']} gains", None, ''),
+        ('kp', gains['kp'], '(m/s)/N'),
+        ('kd', gains['kd'], 'm/N'),
+        ('ki', gains['ki'], '(m/s^2)/N'),
+        ('stability', None, ''),
+        *_margin_rows(doc),
+        ('discrete gain margin', doc['discrete']['gain_margin'], ''),
+        ('task', None, ''),
+        ('v_max', doc['v_max'], 'm/s'),
+        ('binding constraint', doc['binding_constraint'], ''),
+        ('simulated check', None, ''),
+    ]
+    for key, value in doc['check'].items():
+        if isinstance(value, (int, float, str, bool)):
+            rows.append((key.replace('_', ' '), value, ''))
+    return rows
+
+
+def tuning_summary(params, structure, settling_time, overshoot):
+    """
+    Tune gains of ``structure`` for a settling time and overshoot of the measured force.
+
+    Returns
+    -------
+    dict
+        The ``forcectl tune --json`` document.
+    """
+    from .model import plant_from_params
+    from .tuning import tune
+
+    result = tune(plant_from_params(params), structure, settling_time, overshoot)
+    gains = result.gains
+    step = result.step
+    document = {
+        'structure': structure,
+        'target': {'settling_time': settling_time, 'overshoot_percent': overshoot},
+        'gains': {'kp': gains.kp, 'kd': gains.kd, 'ki': gains.ki},
+        'step': {'overshoot_percent': step.overshoot_percent,
+                 'settling_time': step.settling_time},
+    }
+    for name in ('gain_margin', 'gain_margin_db', 'phase_margin_deg', 'converged', 'cost'):
+        if hasattr(result, name):
+            document[name] = getattr(result, name)
+    margins = getattr(result, 'margins', None)
+    if margins is not None:
+        document.update(_margin_fields(margins))
+    return document
+
+
+def _tuning_rows(doc):
+    gains = doc['gains']
+    return [
+        (f"{doc['structure']} gains", None, ''),
+        ('kp', gains['kp'], '(m/s)/N'),
+        ('kd', gains['kd'], 'm/N'),
+        ('ki', gains['ki'], '(m/s^2)/N'),
+        ('step of the measured force', None, ''),
+        ('overshoot', doc['step']['overshoot_percent'], '%'),
+        ('  target', doc['target']['overshoot_percent'], '%'),
+        ('settling time (2 %)', doc['step']['settling_time'], 's'),
+        ('  target', doc['target']['settling_time'], 's'),
+    ]
+
+
+def simulation_summary(params, result):
+    """
+    Summarise a :class:`~forcectl_ros.simulation.SimulationResult` as a JSON-ready dict.
+
+    Returns
+    -------
+    dict
+        The ``forcectl simulate --json`` document.
+    """
+    summary = _asdict(result.summary)
+    t = result.t
+    return {
+        'scenario': getattr(result, 'scenario', None),
+        'duration': float(t[-1] - t[0]) if len(t) > 1 else 0.0,
+        'step_size': float(t[1] - t[0]) if len(t) > 1 else 0.0,
+        'samples': int(len(t)),
+        'gains': {'kp': params['pid.kp'], 'kd': params['pid.kd'], 'ki': params['pid.ki']},
+        **summary,
+    }
+
+
+_CSV_COLUMNS = ('t', 'setpoint', 'true_force', 'measured_force', 'filtered_force', 'command',
+                'x', 'y', 'surface_x')
+
+
+def write_csv(path, result):
+    """
+    Write the arrays of a simulation result as CSV with a header row (full precision).
+
+    Parameters
+    ----------
+    path : str
+        Output file.
+    result : SimulationResult
+        Arrays ``t, setpoint, true_force, measured_force, filtered_force, command, x, y,
+        surface_x``.
+    """
+    import numpy as np
+
+    columns = [name for name in _CSV_COLUMNS if getattr(result, name, None) is not None]
+    data = np.column_stack([np.asarray(getattr(result, name), dtype=float) for name in columns])
+    np.savetxt(path, data, delimiter=',', header=','.join(columns), comments='', fmt='%.17g')
+
+
+# --------------------------------------------------------------------------------------------
+# Sub-commands
+# --------------------------------------------------------------------------------------------
+
+def _cmd_analyze(args):
+    params = load_parameters(args.params, args.set)
+    doc = analysis_summary(params)
+    _emit(args, doc, _analysis_rows(doc), f'forcectl analyze ({args.params or "paper.yaml"})')
+    return EXIT_OK
+
+
+def _cmd_design(args):
+    params = load_parameters(args.params, args.set)
+    doc = design_summary(params)
+    _emit(args, doc, _design_rows(doc), 'forcectl design')
+    return EXIT_OK
+
+
+def _cmd_tune(args):
+    params = load_parameters(args.params, args.set)
+    structure = args.structure or params['design.structure']
+    if structure not in TABLE1 and structure != 'PI':
+        raise ParameterError('--structure', f'must be one of P, PI, PD, PID (got {structure!r})')
+    reference = TABLE1.get(structure, TABLE1['PID'])
+    settling = _positive('--settling-time', args.settling_time
+                         if args.settling_time is not None else reference['settling_time'])
+    overshoot = args.overshoot if args.overshoot is not None else reference['overshoot']
+    if not 0.0 <= overshoot < 100.0:
+        raise ParameterError('--overshoot', f'must be >= 0 and < 100 (got {overshoot!r})')
+    doc = tuning_summary(params, structure, settling, overshoot)
+    _emit(args, doc, _tuning_rows(doc), 'forcectl tune')
+    return EXIT_OK
+
+
+def _cmd_simulate(args):
+    from .simulation import simulate
+
+    params = load_parameters(args.params, args.set)
+    if args.duration is not None:
+        _positive('--duration', args.duration)
+    result = simulate(params, scenario=args.scenario, duration=args.duration,
+                      supervised=args.supervised)
+    if args.csv:
+        write_csv(args.csv, result)
+    if args.plot:
+        from .plots import save_figure, simulation_figure
+
+        save_figure(simulation_figure(result, title=f'{args.scenario} scenario'), args.plot)
+    doc = simulation_summary(params, result)
+    doc['scenario'] = args.scenario
+    rows = [(key.replace('_', ' '), value, '') for key, value in doc.items()
+            if isinstance(value, (int, float, str, bool))]
+    _emit(args, doc, rows, f'forcectl simulate --scenario {args.scenario}')
+    return EXIT_OK
+
+
+def _cmd_report(args):
+    from .report import build_report
+
+    params = load_parameters(args.params, args.set)
+    index = build_report(params, args.out, params_file=args.params)
+    if args.json:
+        sys.stdout.write(_json_text({'index': index, 'out': os.path.abspath(args.out)}) + '\n')
+    else:
+        sys.stdout.write(f'report written to {index}\n')
+    return EXIT_OK
+
+
+def _cmd_demo(args):
+    from .demo import run_demo
+
+    return run_demo(args)
+
+
+# --------------------------------------------------------------------------------------------
+# Parser
+# --------------------------------------------------------------------------------------------
+
+def _common(parser, json_flag=True):
+    parser.add_argument('--params', metavar='FILE', default=None,
+                        help='ROS 2 parameters file (default: config/paper.yaml)')
+    parser.add_argument('--set', metavar='KEY=VALUE', action='append', default=[],
+                        help='override one parameter (repeatable; wins over --params)')
+    if json_flag:
+        parser.add_argument('--json', action='store_true',
+                            help='print one JSON document on stdout')
+    _debug(parser)
+
+
+def _debug(parser):
+    parser.add_argument('--debug', action='store_true', default=argparse.SUPPRESS,
+                        help='show a traceback on internal errors')
+
+
+def _command_of(argv):
+    for item in argv:
+        if not item.startswith('-'):
+            return item
+    return None
+
+
+def build_parser(argv=()):
+    """
+    Build the ``forcectl`` argument parser.
+
+    Parameters
+    ----------
+    argv : sequence of str
+        The arguments about to be parsed: the ``faults`` and ``bench`` modules are
+        imported (and their options added) only when that command is asked for.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The parser; each sub-command sets ``func``.
+    """
+    parser = _Parser(prog='forcectl', epilog=_EPILOG,
+                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                     description='Analysis, design and simulation of direct force control '
+                                 '(force in, velocity out) on uneven surfaces.')
+    parser.add_argument('--version', action='version', version=f'forcectl {__version__}')
+    parser.add_argument('--debug', action='store_true', default=False,
+                        help='show a traceback on internal errors')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND', parser_class=_Parser)
+    sub.required = True
+
+    p = sub.add_parser('analyze', help='margins, step, ramp and sine errors, task speed',
+                       description='Analyse the configured loop (exact delay).', epilog=_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    _common(p)
+    p.set_defaults(func=_cmd_analyze)
+
+    p = sub.add_parser('design', help='gains that maximise v_max under the margin constraints',
+                       description='Design gains of design.structure that maximise v_max for '
+                                   'the configured surface and task.max_force_error, subject '
+                                   'to design.min_gain_margin and design.min_phase_margin_deg. '
+                                   'An infeasible request exits with status 1.',
+                       epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _common(p)
+    p.set_defaults(func=_cmd_design)
+
+    p = sub.add_parser('tune', help='gains from settling-time and overshoot specs',
+                       description='Tune gains so the measured force of a set-point step '
+                                   'meets a settling time (2 %%) and an overshoot.',
+                       epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _common(p)
+    p.add_argument('--structure', choices=('P', 'PI', 'PD', 'PID'), default=None,
+                   help='controller structure (default: design.structure)')
+    p.add_argument('--settling-time', type=_number, default=None, metavar='S',
+                   help='target 2 %% settling time [s] (default: Table 1 of the structure)')
+    p.add_argument('--overshoot', type=_number, default=None, metavar='PERCENT',
+                   help='target overshoot [%%] (default: Table 1 of the structure)')
+    p.set_defaults(func=_cmd_tune)
+
+    p = sub.add_parser('simulate', help='discrete closed-loop simulation (1 ms Euler)',
+                       description='Simulate a scenario of the nonlinear discrete loop.',
+                       epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _common(p)
+    p.add_argument('--scenario', choices=('step', 'ramp', 'sine'), default='step',
+                   help='step of force_setpoint, ramp or sine surface (default: step)')
+    p.add_argument('--duration', type=_number, default=None, metavar='S',
+                   help="simulated time [s] (default: the scenario's own)")
+    p.add_argument('--supervised', action='store_true',
+                   help='run the safety supervisor around the law (as the ROS node does)')
+    p.add_argument('--csv', metavar='FILE', default=None, help='write the arrays as CSV')
+    p.add_argument('--plot', metavar='FILE.png', default=None, help='save force vs time')
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser('report', help='figures and index.html with the numbers',
+                       description="Write the paper's figures and an index.html.",
+                       epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _common(p)
+    p.add_argument('--out', metavar='DIR', default='build/report',
+                   help='output directory (default: build/report)')
+    p.set_defaults(func=_cmd_report)
+
+    p = sub.add_parser('demo', help="the three ROS 2 nodes running the paper's scenario",
+                       description='Start sim_plant, force_controller and design_service as '
+                                   "processes on a private ROS domain, run the paper's "
+                                   'scenario, print measured vs predicted, write the plot '
+                                   'and the report.',
+                       epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--params', metavar='FILE', default=None,
+                   help='ROS 2 parameters file (default: config/paper.yaml)')
+    p.add_argument('--out', metavar='DIR', default='build/demo',
+                   help='output directory (default: build/demo)')
+    p.add_argument('--quick', action='store_true',
+                   help='shorter phases and no report (for tests)')
+    p.add_argument('--no-report', action='store_true', help='skip the HTML report')
+    _debug(p)
+    p.set_defaults(func=_cmd_demo)
+
+    command = _command_of(argv)
+    for name, (module_name, help_text) in _PLUGINS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text.capitalize() + '.',
+                           epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+        _debug(p)
+        if name == command:
+            module = _import_plugin(name, module_name)
+            module.add_arguments(p)
+            p.set_defaults(func=module.run)
+    return parser
+
+
+def _import_plugin(name, module_name):
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as error:
+        if error.name != module_name:
+            raise
+        raise ForceCtlError(f'{name}: not available in this installation '
+                            f'({module_name} is missing)') from None
+
+
+# --------------------------------------------------------------------------------------------
+# Entry point
+# --------------------------------------------------------------------------------------------
+
+def _error(message):
+    sys.stderr.write(f'forcectl: error: {" ".join(str(message).split())}\n')
+
+
+def main(argv=None):
+    """
+    Run ``forcectl`` with ``argv`` (default ``sys.argv[1:]``) and return the exit status.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Command-line arguments without the program name.
+
+    Returns
+    -------
+    int
+        0 success, 1 infeasible or failed or internal error, 2 bad input.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = '--debug' in argv
+    try:
+        parser = build_parser(argv)
+        args = parser.parse_args(argv)
+        debug = getattr(args, 'debug', False)
+        return int(args.func(args) or EXIT_OK)
+    except _UsageError as error:
+        _error(error)
+        return EXIT_USAGE
+    except InfeasibleDesignError as error:
+        _error(f'infeasible design: {error}')
+        return EXIT_FAILURE
+    except ForceCtlError as error:
+        if debug:
+            raise
+        _error(error)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        _error('interrupted')
+        return 130
+    except BrokenPipeError:
+        return EXIT_FAILURE
+    except OSError as error:  # an output or input path that cannot be used
+        if debug:
+            raise
+        where = f'{error.filename}: ' if error.filename else ''
+        _error(f'{where}{error.strerror or error}')
+        return EXIT_USAGE
+    except SystemExit as exit_request:  # --help and --version
+        code = exit_request.code
+        return code if isinstance(code, int) else (EXIT_OK if code is None else EXIT_FAILURE)
+    except Exception as error:  # noqa: BLE001 - the one place that turns bugs into one line
+        if debug:
+            raise
+        _error(f'internal error: {type(error).__name__}: {error} (run with --debug for the '
+               'traceback)')
+        return EXIT_FAILURE
+
+
+if __name__ == '__main__':
+    sys.exit(main())
