@@ -1,0 +1,185 @@
+"""
+Message plumbing shared by the nodes: QoS profiles, stamps, axes, reused messages.
+
+The per-sample helpers allocate nothing: a :class:`TwistWriter` fills one
+message object again and again, and :func:`axis_reader` returns a bound
+attribute getter for the configured axis.
+"""
+
+import operator
+
+from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+
+__all__ = [
+    'AXES',
+    'SENSOR_QOS',
+    'COMMAND_QOS',
+    'SENSOR_PUBLISHER_QOS',
+    'STATE_QOS',
+    'stamp_to_seconds',
+    'set_stamp',
+    'axis_reader',
+    'TwistWriter',
+    'twist_reader',
+    'WrenchWriter',
+]
+
+AXES = ('x', 'y', 'z')
+
+SENSOR_QOS = qos_profile_sensor_data
+"""Subscriptions to ``wrench``: best effort, keep last 5; matches reliable and best-effort
+publishers alike."""
+
+SENSOR_PUBLISHER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                  reliability=ReliabilityPolicy.RELIABLE,
+                                  durability=DurabilityPolicy.VOLATILE)
+"""The sim plant's ``wrench`` publisher: reliable so that reliable subscribers (rqt, bags)
+match too; a best-effort subscriber gets best-effort delivery."""
+
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+"""``cmd_vel``: reliable, small depth (a stale command must not pile up)."""
+
+STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+"""``~/state`` and ``~/truth``: reliable with room for bursts, for plotting and tests."""
+
+
+def stamp_to_seconds(stamp):
+    """Return a ``builtin_interfaces/Time`` as seconds (float)."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def set_stamp(stamp, nanoseconds):
+    """Write an integer time in nanoseconds into a ``builtin_interfaces/Time`` in place."""
+    sec, nanosec = divmod(int(nanoseconds), 1_000_000_000)
+    stamp.sec = sec
+    stamp.nanosec = nanosec
+
+
+def axis_reader(axis):
+    """
+    Return a getter of one component of a ``geometry_msgs/Vector3``.
+
+    Parameters
+    ----------
+    axis : str
+        ``'x'``, ``'y'`` or ``'z'``.
+    """
+    if axis not in AXES:
+        raise ValueError(f'axis must be one of x, y, z (got {axis!r})')
+    return operator.attrgetter(axis)
+
+
+class TwistWriter:
+    """
+    One reused ``Twist``/``TwistStamped`` filled with a normal and a tangential velocity.
+
+    Parameters
+    ----------
+    stamped : bool
+        ``TwistStamped`` (MoveIt Servo, most drivers) instead of ``Twist``.
+    normal_axis, tangential_axis : str
+        Axes of the normal and the tangential velocity.
+    sign : float
+        ``force_sign``: +1 publishes the normal velocity as is (positive = into the
+        surface), -1 flips it.
+    frame_id : str
+        ``header.frame_id`` of stamped commands.
+    """
+
+    def __init__(self, *, stamped, normal_axis, tangential_axis, sign, frame_id=''):
+        if normal_axis == tangential_axis:
+            raise ValueError('normal and tangential axes must differ')
+        self.stamped = bool(stamped)
+        self.msg = TwistStamped() if self.stamped else Twist()
+        self._linear = self.msg.twist.linear if self.stamped else self.msg.linear
+        if self.stamped:
+            self.msg.header.frame_id = frame_id
+        self._normal = normal_axis
+        self._tangential = tangential_axis
+        self._sign = float(sign)
+
+    @property
+    def msg_type(self):
+        """The message class (``Twist`` or ``TwistStamped``)."""
+        return type(self.msg)
+
+    def fill(self, normal, tangential, stamp_ns=None):
+        """
+        Write the velocities [m/s] (and the stamp of a stamped command) and return the message.
+
+        Parameters
+        ----------
+        normal : float
+            Normal velocity, positive = into the surface (before ``force_sign``).
+        tangential : float
+            Velocity along ``tangential_axis``.
+        stamp_ns : int, optional
+            Header stamp in nanoseconds (stamped commands only).
+        """
+        setattr(self._linear, self._normal, self._sign * normal)
+        setattr(self._linear, self._tangential, float(tangential))
+        if self.stamped and stamp_ns is not None:
+            set_stamp(self.msg.header.stamp, stamp_ns)
+        return self.msg
+
+
+def twist_reader(stamped, normal_axis, tangential_axis, sign):
+    """
+    Return ``read(msg) -> (normal, tangential)`` for incoming velocity commands.
+
+    The normal velocity is multiplied by ``sign`` (``force_sign``), the inverse of
+    :meth:`TwistWriter.fill`.
+    """
+    get_normal = axis_reader(normal_axis)
+    get_tangential = axis_reader(tangential_axis)
+    sign = float(sign)
+    if stamped:
+        def read(msg):
+            linear = msg.twist.linear
+            return sign * get_normal(linear), get_tangential(linear)
+    else:
+        def read(msg):
+            linear = msg.linear
+            return sign * get_normal(linear), get_tangential(linear)
+    return read
+
+
+class WrenchWriter:
+    """
+    One reused ``WrenchStamped`` carrying the pressing force on the normal axis.
+
+    Parameters
+    ----------
+    normal_axis : str
+        Axis of the force.
+    sign : float
+        ``force_sign``: the published component is ``sign * pressing_force``.
+    frame_id : str
+        ``header.frame_id``.
+    """
+
+    def __init__(self, *, normal_axis, sign, frame_id=''):
+        self.msg = WrenchStamped()
+        self.msg.header.frame_id = frame_id
+        self._force = self.msg.wrench.force
+        axis_reader(normal_axis)  # validates the axis name
+        self._normal = normal_axis
+        self._sign = float(sign)
+
+    def fill(self, force, stamp_ns):
+        """Write the pressing force [N] and the stamp [ns]; return the message."""
+        setattr(self._force, self._normal, self._sign * force)
+        set_stamp(self.msg.header.stamp, stamp_ns)
+        return self.msg
+
