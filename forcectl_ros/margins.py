@@ -1,0 +1,476 @@
+"""
+Stability margins of the force loop with the exact transport delay.
+
+The delay's phase ``-w T`` wraps fast, so ``L(j w)`` crosses the negative real
+axis many times.  Every crossing is found as a sign change of ``Im L`` on a dense
+grid (logarithmic at low frequency, linear with a step of ``0.2/T`` rad/s at high
+frequency, so no wrap is missed) and refined with :func:`scipy.optimize.brentq`.
+
+Stability is decided with the Nyquist criterion by counting those crossings
+(the open loop has no pole in the right half plane; the poles at ``s = 0`` are
+indented around).  With an integral term the loop is of type 2: ``L ~ K Ki/s^2``
+starts on the negative real axis at ``w -> 0`` (phase -180 deg).  That limit is
+not a crossing with a finite gain: when the phase just above ``w = 0`` is above
+-180 deg (``Kp/Ki > tau + tau_LP + T``, the usual case) the indentation does not
+encircle ``-1`` and adds nothing; when it is below -180 deg it adds two clockwise
+encirclements at every gain (unstable for any small gain), which is counted as a
+crossing at ``|L| = inf``.  The gain margin is the smallest ``1/|L|`` over the
+finite crossings above 1 where the nominal loop is stable (``inf`` if none).
+"""
+
+import cmath
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from .errors import ParameterError
+from .model import PidGains, loop_response
+
+__all__ = [
+    'Margins',
+    'stability_margins',
+    'discrete_margins',
+    'discrete_loop_response',
+    'frequency_grid',
+    'is_stable',
+]
+
+
+@dataclass(frozen=True)
+class Margins:
+    """
+    Gain and phase margins of one loop.
+
+    Attributes
+    ----------
+    gain_margin : float
+        Factor on the whole loop gain (controller or stiffness) at which the closed
+        loop becomes unstable [-]; ``inf`` if never.  Below 1 if the loop is unstable
+        (the python-control convention: the smallest ``1/|L|`` over the crossings), 0
+        if no gain reduction stabilises it.
+    gain_margin_db : float
+        ``20 log10(gain_margin)`` [dB].
+    phase_crossover_frequency : float
+        Frequency of the crossing that sets the gain margin [rad/s]; ``nan`` if none.
+    phase_margin_deg : float
+        ``180 + angle L`` at the gain crossover with the smallest margin [deg]; ``inf``
+        if ``|L|`` never crosses 1.
+    gain_crossover_frequency : float
+        Where ``|L| = 1`` [rad/s]; ``nan`` if none.
+    stiffness_max : float
+        ``K * gain_margin``: the largest stiffness keeping stability [N/m].
+    kp_only_gain_margin : float
+        Largest factor on ``Kp`` alone (``Kd``, ``Ki`` fixed) keeping stability [-];
+        ``inf`` if none.
+    stable : bool
+        The nominal closed loop is stable.
+    """
+
+    gain_margin: float
+    gain_margin_db: float
+    phase_crossover_frequency: float
+    phase_margin_deg: float
+    gain_crossover_frequency: float
+    stiffness_max: float
+    kp_only_gain_margin: float
+    stable: bool
+
+
+def frequency_grid(plant, gains=None, *, points_per_decade=120):
+    """
+    Return the scan grid: log-spaced from 1e-5 to 1e5 rad/s plus a linear part.
+
+    The linear part has a step of ``0.2/T`` up to ``400/T`` rad/s so that the delay
+    phase moves less than 0.2 rad between points (``T`` = ``plant.delay``).
+
+    Returns
+    -------
+    ndarray
+        Sorted unique angular frequencies [rad/s].
+    """
+    del gains  # the grid depends on the plant only
+    grid = np.logspace(-5.0, 5.0, 10 * points_per_decade + 1)
+    if plant.delay > 0.0:
+        step = 0.2 / plant.delay
+        linear = np.arange(step, 400.0 / plant.delay, step)
+        grid = np.union1d(grid, linear)
+    return grid
+
+
+def _scalar_loop(plant, gains):
+    """Return a fast scalar ``w -> L(j w)`` (pure Python complex arithmetic)."""
+    k, kp, kd, ki = plant.stiffness, gains.kp, gains.kd, gains.ki
+    tau, tau_lp, delay = plant.robot_time_constant, plant.filter_time_constant, plant.delay
+
+    def loop(w):
+        s = 1j * w
+        return (k * (kp + kd * s + ki / s) / (s * (tau * s + 1.0) * (tau_lp * s + 1.0))
+                * cmath.exp(-s * delay))
+    return loop
+
+
+def _sign_changes(values):
+    """Return the indices ``i`` where ``values`` changes sign between ``i`` and ``i + 1``."""
+    sign = np.sign(values)
+    return np.nonzero(sign[:-1] * sign[1:] < 0.0)[0]
+
+
+def _crossings(func, grid, values):
+    """Refine the sign changes of ``values = func(grid)`` with brentq; return the roots."""
+    roots = []
+    for i in _sign_changes(values):
+        roots.append(brentq(func, grid[i], grid[i + 1], xtol=1e-12, rtol=1e-12))
+    return roots
+
+
+def _negative_real_crossings(loop, grid, values, *, endpoint=False):
+    """
+    Return ``(omega, |L|, direction, weight)`` of each crossing of the negative real axis.
+
+    ``direction`` is +1 when ``Im L`` goes from negative to positive with rising ``w``
+    (a clockwise pass to the left of the origin), -1 otherwise.  ``weight`` is 2 for a
+    crossing at ``w > 0`` (its mirror at ``-w`` counts too) and 1 for a crossing at the
+    grid's last point when ``endpoint`` is set (``z = -1`` of a sampled loop, passed once).
+    """
+    imag = values.imag / np.abs(values)  # sin(phase): scale-free
+
+    def func(w):
+        value = loop(w)
+        return value.imag / abs(value)
+
+    found = []
+    for i in _sign_changes(imag):
+        if values[i].real >= 0.0 and values[i + 1].real >= 0.0:
+            continue
+        w = brentq(func, grid[i], grid[i + 1], xtol=1e-13, rtol=1e-13)
+        value = loop(w)
+        if value.real < 0.0:
+            found.append((w, abs(value), 1 if imag[i + 1] > imag[i] else -1, 2))
+    if endpoint and values[-1].real < 0.0:
+        # L(z = -1) is real; the curve passes it once going from Im(L(w-)) to -Im(L(w-)).
+        below = imag[-2]
+        if below != 0.0:
+            found.append((grid[-1], abs(values[-1].real), 1 if below < 0.0 else -1, 1))
+    return found
+
+
+def _encirclements(crossings, low_frequency_crossing, gain):
+    """Clockwise encirclements of ``-1`` by ``gain * L`` (full Nyquist contour)."""
+    count = 2 * low_frequency_crossing
+    for _, magnitude, direction, weight in crossings:
+        if gain * magnitude > 1.0:
+            count += weight * direction
+    return count
+
+
+def _gain_margin(crossings, low_frequency_crossing):
+    """Return ``(gain_margin, frequency, stable)`` from the negative-real crossings."""
+    stable = _encirclements(crossings, low_frequency_crossing, 1.0) == 0
+    factors = [(1.0 / magnitude, w) for w, magnitude, _, _ in crossings]
+    if stable:
+        above = [item for item in factors if item[0] > 1.0]
+        if not above:
+            return math.inf, math.nan, True
+        factor, w = min(above)
+        return factor, w, True
+    if not factors:
+        return 0.0, math.nan, False
+    factor, w = min(factors)
+    return factor, w, False
+
+
+def _low_frequency_crossing(loop, gains, w_low):
+    """1 if a type-2 loop starts below -180 deg (Im L > 0 just above w = 0), else 0."""
+    if not gains.ki > 0.0:
+        return 0
+    return 1 if loop(w_low).imag > 0.0 else 0
+
+
+def _phase_margin(loop, grid, values):
+    """Return ``(phase_margin_deg, gain_crossover_frequency)``."""
+    log_mag = np.log(np.abs(values))
+
+    def func(w):
+        return math.log(abs(loop(w)))
+
+    best = (math.inf, math.nan)
+    for w in _crossings(func, grid, log_mag):
+        angle = math.degrees(cmath.phase(loop(w)))
+        margin = (angle + 180.0) % 360.0
+        if margin > 180.0:
+            margin -= 360.0
+        if abs(margin) < abs(best[0]):
+            best = (margin, w)
+    return best
+
+
+def _kp_only_margin(gains, make_loop, grid, stable, *, endpoint=False):
+    """
+    Largest factor ``c`` on ``Kp`` alone keeping stability (``inf`` if none).
+
+    The boundary ``1 + L_rest + c L_p = 0`` needs ``-(1 + L_rest)/L_p`` real and
+    positive; the candidates are found like the gain margin's crossings.
+    """
+    if gains.kp == 0.0:
+        return math.inf
+    loop_p, vec_p = make_loop(PidGains(gains.kp))
+    if gains.kd or gains.ki:
+        loop_rest, vec_rest = make_loop(PidGains(0.0, gains.kd, gains.ki))
+        values_rest = vec_rest(grid)
+    else:
+        def loop_rest(w):
+            return 0.0
+        values_rest = 0.0
+    ratio = (1.0 + values_rest) / vec_p(grid)
+
+    def func(w):
+        value = (1.0 + loop_rest(w)) / loop_p(w)
+        return value.imag / abs(value)
+
+    candidates = []
+    imag = ratio.imag / np.abs(ratio)
+    for i in _sign_changes(imag):
+        if ratio[i].real >= 0.0 and ratio[i + 1].real >= 0.0:
+            continue
+        w = brentq(func, grid[i], grid[i + 1], xtol=1e-13, rtol=1e-13)
+        factor = -((1.0 + loop_rest(w)) / loop_p(w)).real
+        if factor > 0.0:
+            candidates.append(factor)
+    if endpoint and -ratio[-1].real > 0.0:
+        candidates.append(-ratio[-1].real)
+    if stable:
+        above = [c for c in candidates if c > 1.0]
+        return min(above) if above else math.inf
+    return min(candidates) if candidates else 0.0
+
+
+def _db(gain):
+    if gain == math.inf:
+        return math.inf
+    if gain <= 0.0:
+        return -math.inf
+    return 20.0 * math.log10(gain)
+
+
+def _analyse(plant, gains, make_loop, grid, *, endpoint=False):
+    loop, vector = make_loop(gains)
+    values = vector(grid)
+    low = _low_frequency_crossing(loop, gains, grid[0])
+    crossings = _negative_real_crossings(loop, grid, values, endpoint=endpoint)
+    gain_margin, w_pc, stable = _gain_margin(crossings, low)
+    phase_margin, w_gc = _phase_margin(loop, grid, values)
+    kp_only = _kp_only_margin(gains, make_loop, grid, stable, endpoint=endpoint)
+    return Margins(
+        gain_margin=gain_margin,
+        gain_margin_db=_db(gain_margin),
+        phase_crossover_frequency=w_pc,
+        phase_margin_deg=phase_margin,
+        gain_crossover_frequency=w_gc,
+        stiffness_max=plant.stiffness * gain_margin,
+        kp_only_gain_margin=kp_only,
+        stable=stable,
+    )
+
+
+def stability_margins(plant, gains):
+    """
+    Return the continuous-time margins of ``L(j w)`` with the exact delay.
+
+    Parameters
+    ----------
+    plant : Plant
+    gains : PidGains
+
+    Returns
+    -------
+    Margins
+        ``gain_margin`` also bounds the stiffness (``stiffness_max = K * gain_margin``)
+        because ``K`` multiplies the whole loop.
+
+    Examples
+    --------
+    >>> from forcectl_ros.model import Plant, PidGains
+    >>> m = stability_margins(Plant(0.05, 0.008, 3000.0, 0.05), PidGains(0.004211, 0.001111))
+    >>> round(m.gain_margin, 3), round(m.gain_margin_db, 2)
+    (3.581, 11.08)
+    """
+    def make_loop(g):
+        return _scalar_loop(plant, g), (lambda w: loop_response(plant, g, w))
+
+    return _analyse(plant, gains, make_loop, frequency_grid(plant))
+
+
+def is_stable(plant, gains):
+    """Return True if the continuous closed loop (exact delay) is stable."""
+    return stability_margins(plant, gains).stable
+
+
+# --- sampled loop ----------------------------------------------------------------------------
+
+def _check_rate(rate_hz):
+    try:
+        rate = float(rate_hz)
+    except (TypeError, ValueError):
+        raise ParameterError('control.rate', f'must be a number (got {rate_hz!r})') from None
+    if not (math.isfinite(rate) and rate > 0.0):
+        raise ParameterError('control.rate', f'must be > 0 (got {rate_hz!r})')
+    return rate
+
+
+def _robot_zoh(plant, period):
+    """
+    Return ``(num, pole, lag)``: the sampled ``K G`` seen through the delay, in ``z``.
+
+    The robot ``K/(s (tau s + 1))`` is driven by a zero-order hold; its sampled transfer
+    function is ``num(z)/((z - 1)(z - pole))``.  The sensor reads the contact force
+    ``T = (d + f) Ts`` late (``d`` whole samples, fraction ``f``), so the sampled output
+    is the state at ``theta = (1 - f) Ts`` after the previous sample (the modified
+    z-transform); ``lag`` is the remaining whole-sample delay.
+    """
+    from scipy.linalg import expm
+
+    tau = plant.robot_time_constant
+    a = np.array([[0.0, 1.0], [0.0, -1.0 / tau]])
+    b = np.array([[0.0], [1.0 / tau]])
+    c = np.array([[plant.stiffness, 0.0]])
+
+    def step(theta):
+        block = np.zeros((3, 3))
+        block[:2, :2] = a * theta
+        block[:2, 2:] = b * theta
+        phi = expm(block)
+        return phi[:2, :2], phi[:2, 2:]
+
+    ad, bd = step(period)
+    samples = plant.delay / period
+    whole = math.floor(samples + 1e-9)
+    fraction = samples - whole
+    if fraction < 1e-9:
+        c_out, d_out, lag = c, np.zeros((1, 1)), whole
+    else:
+        phi_theta, gamma_theta = step((1.0 - fraction) * period)
+        c_out, d_out, lag = c @ phi_theta, c @ gamma_theta, whole + 1
+    # num(z) = C adj(zI - Ad) Bd + D det(zI - Ad), with det = z^2 - tr z + det(Ad)
+    trace, det = np.trace(ad), np.linalg.det(ad)
+    adj_const = np.array([[ad[1, 1], -ad[0, 1]], [-ad[1, 0], ad[0, 0]]])
+    # adj(zI - Ad) = z I - adj_const
+    num = (np.array([0.0, (c_out @ bd).item(), -(c_out @ adj_const @ bd).item()])
+           + d_out.item() * np.array([1.0, -trace, det]))
+    return num, math.exp(-period / tau), lag
+
+
+def _sampled_controller(plant, gains, period):
+    """
+    Return ``(num, den, integrators)`` in ``z`` of the control law: filter then PID.
+
+    Filter ``y_k = y_(k-1) + alpha (f_k - y_(k-1))`` with ``alpha = 1 - e^(-Ts/tau_LP)``,
+    derivative ``Kd (e_k - e_(k-1))/Ts`` (backward difference), integral
+    ``i_k = i_(k-1) + Ki Ts e_k`` (Euler, current sample included).  The transfer
+    function is ``num(z)/(den(z) (z - 1)^integrators)``.
+    """
+    alpha = 1.0 - math.exp(-period / plant.filter_time_constant)
+    f_num, f_den = np.array([alpha, 0.0]), np.array([1.0, -(1.0 - alpha)])
+    kd_ts = gains.kd / period
+    if gains.ki > 0.0:
+        # (Kp z (z - 1) + Kd/Ts (z - 1)^2 + Ki Ts z^2) / (z (z - 1))
+        c_num = (gains.kp * np.array([1.0, -1.0, 0.0]) + kd_ts * np.array([1.0, -2.0, 1.0])
+                 + gains.ki * period * np.array([1.0, 0.0, 0.0]))
+        integrators = 1
+    else:
+        # (Kp z + Kd/Ts (z - 1)) / z
+        c_num = gains.kp * np.array([1.0, 0.0]) + kd_ts * np.array([1.0, -1.0])
+        integrators = 0
+    return np.polymul(f_num, c_num), np.polymul(f_den, [1.0, 0.0]), integrators
+
+
+def _make_discrete_loop(plant, period):
+    r_num, pole, lag = _robot_zoh(plant, period)
+
+    def make_loop(gains):
+        c_num, c_den, integrators = _sampled_controller(plant, gains, period)
+        num = np.polymul(r_num, c_num)
+        den = np.polymul([1.0, -pole], c_den)
+        power = 1 + integrators  # factors (z - 1): the robot's integrator and the PID's
+        num_list, den_list = [complex(v) for v in num], [complex(v) for v in den]
+
+        def scalar(w):
+            half = 0.5 * w * period
+            z = cmath.exp(2j * half)
+            z_minus_1 = 2j * math.sin(half) * cmath.exp(1j * half)  # accurate near z = 1
+            n = 0j
+            for coefficient in num_list:
+                n = n * z + coefficient
+            d = 0j
+            for coefficient in den_list:
+                d = d * z + coefficient
+            return n / (d * z_minus_1 ** power) * z ** (-lag)
+
+        def vector(w):
+            half = 0.5 * np.asarray(w, dtype=float) * period
+            z = np.exp(2j * half)
+            z_minus_1 = 2j * np.sin(half) * np.exp(1j * half)
+            return (np.polyval(num, z) / (np.polyval(den, z) * z_minus_1 ** power)
+                    * z ** (-lag))
+
+        return scalar, vector
+    return make_loop
+
+
+def discrete_loop_response(plant, gains, rate_hz, omega):
+    """
+    Return the sampled loop gain ``L(e^(j w Ts))`` of the control law at ``rate_hz``.
+
+    The exact sampled system: the robot driven by a zero-order hold, the force
+    sampled ``T`` late (whole plus fractional samples), the control law's filter,
+    backward-difference derivative and Euler integral (see :func:`discrete_margins`).
+
+    Parameters
+    ----------
+    omega : float or array_like
+        Angular frequency [rad/s], in ``(0, pi rate_hz]``.
+    """
+    period = 1.0 / _check_rate(rate_hz)
+    return _make_discrete_loop(plant, period)(gains)[1](omega)
+
+
+def discrete_margins(plant, gains, rate_hz=1000.0, derivative_on='error'):
+    """
+    Return the margins of the loop with the controller sampled at ``rate_hz``.
+
+    The loop is the exact sampled system evaluated on ``z = e^(j w Ts)``,
+    ``w`` in ``(0, pi/Ts]``: the robot ``K/(s (tau s + 1))`` behind a zero-order hold
+    (exact discretisation), the contact force sampled ``T`` late (modified
+    z-transform for a fractional number of samples), then the control law as it runs:
+    first-order filter ``y_k = y_(k-1) + (1 - e^(-Ts/tau_LP)) (f_k - y_(k-1))``,
+    ``Kp e_k + Kd (e_k - e_(k-1))/Ts + Ki Ts sum(e)``.  Sampling costs phase
+    (about half a sample for the hold and half for the backward difference, partly
+    given back by the filter using the newest sample): the paper's PD goes from
+    GM 3.58 to 3.38 at 1 kHz.
+
+    Parameters
+    ----------
+    plant : Plant
+    gains : PidGains
+    rate_hz : float
+        Controller sample rate [Hz], > 0.
+    derivative_on : {'error', 'measurement'}
+        Where the derivative acts.  The loop gain is the same for both (the set-point
+        is constant), so the margins are too; the argument is checked and accepted for
+        symmetry with the control law.
+
+    Returns
+    -------
+    Margins
+        Frequencies in rad/s (continuous-time equivalent ``w``).
+    """
+    if derivative_on not in ('error', 'measurement'):
+        raise ParameterError('pid.derivative_on',
+                             f'must be one of error, measurement (got {derivative_on!r})')
+    period = 1.0 / _check_rate(rate_hz)
+    nyquist = math.pi / period
+    grid = frequency_grid(plant)
+    grid = grid[grid < nyquist]
+    grid = np.union1d(grid, np.linspace(grid[-1], nyquist, 400))
+    return _analyse(plant, gains, _make_discrete_loop(plant, period), grid, endpoint=True)
