@@ -1,0 +1,451 @@
+"""
+Figures of the paper's analysis and design method (matplotlib, Agg, no pyplot).
+
+Each function takes result objects or arrays from the core (and calls the core
+for the curves it draws) and returns a :class:`matplotlib.figure.Figure`;
+:func:`save_figure` writes it.  No control quantity is computed here beyond
+calling :mod:`forcectl_ros.disturbance`, :mod:`forcectl_ros.model` and the other
+core modules: this module only draws.
+"""
+
+import math
+import os
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+__all__ = [
+    'new_figure',
+    'save_figure',
+    'ramp_design_figure',
+    'sine_design_figure',
+    'bode_figure',
+    'root_locus_figure',
+    'step_responses_figure',
+    'simulation_figure',
+    'force_trace_figure',
+]
+
+_COLORS = ('tab:blue', 'tab:orange', 'tab:green', 'tab:red', 'tab:purple', 'tab:brown',
+           'tab:pink', 'tab:olive', 'tab:cyan', 'tab:gray')
+
+
+def new_figure(rows=1, cols=1, *, size=(7.0, 4.5), sharex=False, height_ratios=None):
+    """
+    Return ``(figure, axes)`` on an Agg canvas (no pyplot, no global state).
+
+    Parameters
+    ----------
+    rows, cols : int
+        Subplot grid.
+    size : tuple of float
+        Figure size [inch].
+    sharex : bool
+        Share the x axis between the subplots.
+    height_ratios : sequence of float, optional
+        Relative heights of the rows.
+    """
+    figure = Figure(figsize=size, layout='constrained')
+    FigureCanvasAgg(figure)
+    kwargs = {'gridspec_kw': {'height_ratios': height_ratios}} if height_ratios else {}
+    axes = figure.subplots(rows, cols, sharex=sharex, squeeze=False, **kwargs)
+    return figure, axes
+
+
+def save_figure(figure, path, *, dpi=110):
+    """
+    Save ``figure`` as PNG at ``path`` and return the path.
+
+    Parent folders are created.
+    """
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    figure.savefig(path, dpi=dpi)
+    return path
+
+
+def _label_multiple(factor, symbol):
+    if factor == 1:
+        return symbol
+    text = f'{factor:g}'
+    return f'{text}{symbol}'
+
+
+def ramp_design_figure(gains, rates, *, e_max=None, kp_bounds=(), kp_selected=None,
+                       kp_range=None, rate_labels=None, title=None, y_max=None):
+    """
+    Draw ramp steady-state error ``e_ss`` against ``Kp`` for several ramp rates ``M``.
+
+    The paper's Figs. 5, 6, 7, 13 and 20: ``e_ss = M/Kp`` curves (computed by
+    :func:`forcectl_ros.disturbance.ramp_steady_state_error`), the gain-margin bound(s)
+    on ``Kp`` and, with ``e_max``, the acceptable region ``e_ss <= e_max``,
+    ``Kp <= bound``.
+
+    Parameters
+    ----------
+    gains : PidGains
+        The controller whose ``Kp`` is swept (``Kd``, ``Ki`` kept).
+    rates : sequence of float
+        Ramp rates ``M`` [m/s].
+    e_max : float, optional
+        Tolerated error [N]: a horizontal line and the shaded region.
+    kp_bounds : sequence of (str, float)
+        Labelled vertical lines, e.g. ``('K_GM,max Kp', 0.0152)`` [(m/s)/N]; the first
+        closes the shaded region.
+    kp_selected : float, optional
+        A chosen ``Kp`` (Fig. 20's 0.005) drawn as a dotted line.
+    kp_range : tuple of float, optional
+        ``(kp_min, kp_max)`` [(m/s)/N]; default up to 1.15 times the largest bound.
+    rate_labels : sequence of str, optional
+        Legend labels of the curves (default ``M = ...``).
+    title : str, optional
+    y_max : float, optional
+        Upper limit of the error axis [N].
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from .disturbance import ramp_steady_state_error
+
+    bounds = [(label, float(kp)) for label, kp in kp_bounds if math.isfinite(kp)]
+    if kp_range is None:
+        top = max([kp for _, kp in bounds] + [gains.kp * 4.0, kp_selected or 0.0]) * 1.15
+        kp_range = (top / 60.0, top)
+    kp_grid = np.linspace(kp_range[0], kp_range[1], 300)
+    figure, axes = new_figure()
+    ax = axes[0, 0]
+    errors_all = []
+    for index, rate in enumerate(rates):
+        errors = np.array([ramp_steady_state_error(gains.with_kp(kp), rate) for kp in kp_grid])
+        errors_all.append(errors)
+        label = rate_labels[index] if rate_labels else f'M = {rate:.3g} m/s'
+        ax.plot(kp_grid, errors, color=_COLORS[index % len(_COLORS)], label=label)
+    if y_max is None:
+        finite = np.concatenate([e[np.isfinite(e)] for e in errors_all]) if errors_all else []
+        y_max = 2.5 * e_max if e_max else (np.percentile(finite, 80) if len(finite) else 1.0)
+    for index, (label, kp) in enumerate(bounds):
+        ax.axvline(kp, color='black', linestyle='-' if index == 0 else '-.', linewidth=1.4,
+                   label=f'{label} = {kp:.4g}')
+    if kp_selected is not None:
+        ax.axvline(kp_selected, color='tab:gray', linestyle=':', linewidth=1.4,
+                   label=f'selected Kp = {kp_selected:.4g}')
+    if e_max is not None:
+        ax.axhline(e_max, color='tab:red', linestyle='--', linewidth=1.2,
+                   label=f'e_max = {e_max:g} N')
+        right = bounds[0][1] if bounds else kp_range[1]
+        left = kp_range[0]
+        ax.fill_between([left, right], 0.0, e_max, color='tab:green', alpha=0.12,
+                        label='e_ss <= e_max, Kp below the bound')
+    ax.set_xlim(kp_range)
+    ax.set_ylim(0.0, y_max)
+    ax.set_xlabel('proportional gain Kp [(m/s)/N]')
+    ax.set_ylabel('ramp steady-state force error e_ss [N]')
+    ax.set_title(title or 'Steady-state error vs Kp for ramp surfaces (e_ss = M/Kp)')
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize='small', loc='upper right')
+    return figure
+
+
+def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=None,
+                       k_gm_selected=None, title=None, log_y=True):
+    """
+    Draw the sinusoidal force-error amplitude against the control magnitude ``K_GM``.
+
+    The paper's Figs. 16, 18 and 21: for each ``(omega, amplitude)`` case, the exact
+    true-force error ``|K/(1+L(j w))| A`` (solid, with all gains scaled by ``K_GM``)
+    and the paper's Eq. (6) approximation ``A/(|Gc||G|)`` (dashed), computed by
+    :mod:`forcectl_ros.disturbance`.
+
+    Parameters
+    ----------
+    plant : Plant
+    gains : PidGains
+        The gains at ``K_GM = 1``.
+    cases : sequence of (str, float, float)
+        ``(label, omega [rad/s], amplitude [m])``.
+    k_gm : array_like, optional
+        Control magnitudes to sweep (default 0.1 .. 1.1 k_gm_max or 0.1 .. 7).
+    e_max : float, optional
+        Tolerated error [N] (horizontal line).
+    k_gm_max : float, optional
+        Gain margin: the stability bound on ``K_GM`` (vertical line).
+    k_gm_selected : float, optional
+        A chosen magnitude (Fig. 21's 1.5; dotted vertical line).
+    title : str, optional
+    log_y : bool
+        Logarithmic error axis.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from .disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
+
+    if k_gm is None:
+        top = 1.1 * k_gm_max if k_gm_max and math.isfinite(k_gm_max) else 7.0
+        k_gm = np.linspace(0.1, top, 200)
+    k_gm = np.asarray(k_gm, dtype=float)
+    figure, axes = new_figure()
+    ax = axes[0, 0]
+    for index, (label, omega, amplitude) in enumerate(cases):
+        color = _COLORS[index % len(_COLORS)]
+        exact = [sine_force_error_amplitude(plant, gains.scaled(k), omega, amplitude)
+                 for k in k_gm]
+        paper = [sine_force_error_amplitude_paper(plant, gains.scaled(k), omega, amplitude)
+                 for k in k_gm]
+        ax.plot(k_gm, exact, color=color, label=f'{label} exact')
+        ax.plot(k_gm, paper, color=color, linestyle='--', linewidth=1.0,
+                label=f'{label} Eq. (6)')
+    if e_max is not None:
+        ax.axhline(e_max, color='tab:red', linestyle='--', linewidth=1.2,
+                   label=f'e_max = {e_max:g} N')
+    if k_gm_max is not None and math.isfinite(k_gm_max):
+        ax.axvline(k_gm_max, color='black', linewidth=1.4,
+                   label=f'gain margin K_GM,max = {k_gm_max:.3g}')
+    if k_gm_selected is not None:
+        ax.axvline(k_gm_selected, color='tab:gray', linestyle=':', linewidth=1.4,
+                   label=f'selected K_GM = {k_gm_selected:g}')
+    if e_max is not None and k_gm_selected is not None:
+        ax.fill_between([k_gm[0], k_gm_selected], 1e-9 if log_y else 0.0, e_max,
+                        color='tab:green', alpha=0.10)
+    if log_y:
+        ax.set_yscale('log')
+    ax.set_xlim(k_gm[0], k_gm[-1])
+    ax.set_xlabel('control magnitude K_GM (all gains scaled) [-]')
+    ax.set_ylabel('force error amplitude [N]')
+    ax.set_title(title or 'Sinusoidal surface: force error vs control magnitude')
+    ax.grid(True, which='both', alpha=0.3)
+    ax.legend(fontsize='x-small', ncol=2, loc='upper right')
+    return figure
+
+
+def bode_figure(loops, *, omega=None, title=None):
+    """
+    Draw the Bode diagram of ``L(j w)`` (exact delay) with the margins marked (Fig. 11).
+
+    Parameters
+    ----------
+    loops : sequence of (str, Plant, PidGains, Margins)
+        Each loop's label, model and its :func:`forcectl_ros.margins.stability_margins`.
+    omega : array_like, optional
+        Frequencies [rad/s] (default 0.1 .. 1000 rad/s, log-spaced).
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from .model import loop_response
+
+    omega = np.logspace(-1, 2.7, 2000) if omega is None else np.asarray(omega, dtype=float)
+    figure, axes = new_figure(2, 1, size=(7.0, 6.0), sharex=True)
+    ax_mag, ax_phase = axes[0, 0], axes[1, 0]
+    for index, (label, plant, gains, margins) in enumerate(loops):
+        color = _COLORS[index % len(_COLORS)]
+        response = loop_response(plant, gains, omega)
+        magnitude_db = 20.0 * np.log10(np.abs(response))
+        phase_deg = np.degrees(np.unwrap(np.angle(response)))
+        # Put the low-frequency phase on the branch near -90 .. -180 deg.
+        phase_deg -= 360.0 * np.round((phase_deg[0] + 135.0) / 360.0)
+        summary = (f'{label}: GM {margins.gain_margin_db:.1f} dB ({margins.gain_margin:.2f}), '
+                   f'PM {margins.phase_margin_deg:.1f} deg')
+        ax_mag.semilogx(omega, magnitude_db, color=color, label=summary)
+        ax_phase.semilogx(omega, phase_deg, color=color, label=label)
+        w_pc = margins.phase_crossover_frequency
+        if math.isfinite(margins.gain_margin) and math.isfinite(w_pc):
+            at_pc = 20.0 * np.log10(abs(loop_response(plant, gains, w_pc)))
+            ax_mag.annotate('', xy=(w_pc, 0.0), xytext=(w_pc, at_pc),
+                            arrowprops={'arrowstyle': '->', 'color': color, 'linewidth': 1.5})
+            ax_mag.plot([w_pc], [at_pc], 'o', color=color, markersize=4)
+            ax_phase.plot([w_pc], [np.interp(w_pc, omega, phase_deg)], 'o', color=color,
+                          markersize=4)
+        w_gc = margins.gain_crossover_frequency
+        if math.isfinite(margins.phase_margin_deg) and math.isfinite(w_gc):
+            phase_gc = np.interp(w_gc, omega, phase_deg)
+            base = phase_gc - margins.phase_margin_deg
+            ax_phase.annotate('', xy=(w_gc, phase_gc), xytext=(w_gc, base),
+                              arrowprops={'arrowstyle': '<-', 'color': color,
+                                          'linewidth': 1.5})
+            ax_mag.plot([w_gc], [0.0], 's', color=color, markersize=4)
+    ax_mag.axhline(0.0, color='black', linewidth=0.8)
+    ax_phase.axhline(-180.0, color='black', linewidth=0.8, linestyle='--')
+    ax_mag.set_ylabel('|L(jw)| [dB]')
+    ax_phase.set_ylabel('phase of L(jw) [deg]')
+    ax_phase.set_xlabel('angular frequency w [rad/s]')
+    ax_mag.set_title(title or 'Open loop L(jw) with the exact delay: margins')
+    ax_phase.set_ylim(-360.0, 0.0)
+    ax_phase.set_yticks(np.arange(-360.0, 1.0, 45.0))
+    ax_mag.set_ylim(-60.0, max(ax_mag.get_ylim()[1], 10.0))
+    ax_phase.set_xlim(omega[0], omega[-1])
+    ax_phase.text(0.99, 0.97, 'arrows: gain margin (top) at the phase crossover, phase '
+                  'margin (bottom) at the gain crossover', transform=ax_phase.transAxes,
+                  ha='right', va='top', fontsize='x-small')
+    for ax in (ax_mag, ax_phase):
+        ax.grid(True, which='both', alpha=0.3)
+        ax.legend(fontsize='small', loc='lower left')
+    return figure
+
+
+def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None):
+    """
+    Draw the root locus of ``1 + k L(s)`` (Pade delay) with marked gains (Fig. 15).
+
+    Parameters
+    ----------
+    branches : ndarray of complex, shape (n_gains, n_poles)
+        Closed-loop poles for each gain of ``gain_values`` (from the core).
+    gain_values : ndarray of float
+        The multipliers ``k`` of the whole loop [-].
+    marks : sequence of (str, ndarray of complex)
+        Labelled pole sets, e.g. ``('k = 0.231 (zeta 0.7)', poles)``.
+    title : str, optional
+    zoom : tuple of float, optional
+        ``(real_min, real_max, imag_max)`` of a second, zoomed-in panel.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    branches = np.asarray(branches)
+    panels = 2 if zoom else 1
+    figure, axes = new_figure(panels, 1, size=(7.0, 4.0 * panels))
+    markers = ('s', 'D', '^', 'v', 'P')
+    for panel in range(panels):
+        ax = axes[panel, 0]
+        for column in range(branches.shape[1]):
+            ax.plot(branches[:, column].real, branches[:, column].imag, '.',
+                    color=_COLORS[column % len(_COLORS)], markersize=1.5)
+        ax.plot(branches[0].real, branches[0].imag, 'x', color='black', markersize=8,
+                label=f'open-loop poles (k = {gain_values[0]:g})')
+        for index, (label, poles) in enumerate(marks):
+            poles = np.asarray(poles)
+            ax.plot(poles.real, poles.imag, markers[index % len(markers)],
+                    color=_COLORS[(index + 3) % len(_COLORS)], markersize=7,
+                    markerfacecolor='none', markeredgewidth=1.6, label=label)
+        ax.axvline(0.0, color='black', linewidth=0.8)
+        ax.axhline(0.0, color='black', linewidth=0.5)
+        ax.set_xlabel('real part [1/s]')
+        ax.set_ylabel('imaginary part [rad/s]')
+        ax.grid(True, alpha=0.3)
+        if panel == 1:
+            real_min, real_max, imag_max = zoom
+            ax.set_xlim(real_min, real_max)
+            ax.set_ylim(-imag_max, imag_max)
+            ax.set_title('zoom around the origin', fontsize='medium')
+        else:
+            ax.set_title(title or 'Root locus of 1 + k L(s) (2nd-order Pade delay)')
+            ax.legend(fontsize='small', loc='upper left')
+    return figure
+
+
+def step_responses_figure(responses, *, setpoint=None, title=None, table=None):
+    """
+    Draw force step responses (Fig. 8: P, PD and PID of the measured force).
+
+    Parameters
+    ----------
+    responses : sequence of (str, ndarray, ndarray)
+        ``(label, t [s], force [N])``.
+    setpoint : float, optional
+        The step's final value [N] with a +-2 % band.
+    title : str, optional
+    table : sequence of str, optional
+        Lines of text shown in the plot's corner (e.g. the metrics).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    figure, axes = new_figure()
+    ax = axes[0, 0]
+    for index, (label, t, y) in enumerate(responses):
+        ax.plot(t, y, color=_COLORS[index % len(_COLORS)], label=label)
+    if setpoint is not None:
+        ax.axhline(setpoint, color='black', linewidth=0.8, linestyle='--',
+                   label=f'f_d = {setpoint:g} N')
+        ax.axhspan(0.98 * setpoint, 1.02 * setpoint, color='tab:gray', alpha=0.15,
+                   label='+-2 % band')
+    if table:
+        ax.text(0.98, 0.05, '\n'.join(table), transform=ax.transAxes, ha='right', va='bottom',
+                family='monospace', fontsize='small',
+                bbox={'facecolor': 'white', 'alpha': 0.8, 'edgecolor': 'tab:gray'})
+    ax.set_xlabel('time since the set-point step [s]')
+    ax.set_ylabel('measured force [N]')
+    ax.set_title(title or 'Step of the force set-point: measured force')
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize='small', loc='center right')
+    return figure
+
+
+def simulation_figure(result, *, title=None):
+    """
+    Draw a :class:`forcectl_ros.simulation.SimulationResult`: forces and surface vs time.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        Arrays ``t``, ``setpoint``, ``true_force``, ``measured_force``,
+        ``filtered_force``, ``surface_x``.
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    t = np.asarray(result.t)
+    figure, axes = new_figure(2, 1, size=(7.5, 5.5), sharex=True, height_ratios=(3, 1))
+    ax, ax_surface = axes[0, 0], axes[1, 0]
+    ax.plot(t, result.setpoint, color='black', linestyle='--', linewidth=1.0,
+            label='set-point f_d')
+    ax.plot(t, result.true_force, color='tab:blue', label='true contact force')
+    ax.plot(t, result.measured_force, color='tab:orange', linewidth=0.9,
+            label='measured (delayed)')
+    ax.plot(t, result.filtered_force, color='tab:green', linewidth=0.9, label='filtered')
+    ax.set_ylabel('normal force [N]')
+    ax.set_title(title or 'Closed-loop simulation')
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize='small', loc='lower right')
+    ax_surface.plot(t, 1000.0 * np.asarray(result.surface_x), color='tab:brown')
+    ax_surface.set_ylabel('surface x_e [mm]')
+    ax_surface.set_xlabel('time [s]')
+    ax_surface.grid(True, alpha=0.3)
+    return figure
+
+
+def force_trace_figure(t, series, *, phases=(), title=None, ylabel='normal force [N]'):
+    """
+    Draw recorded force traces against time with labelled phases (the demo's plot).
+
+    Parameters
+    ----------
+    t : array_like
+        Time [s].
+    series : sequence of (str, array_like)
+        ``(label, values)`` on the same time base.
+    phases : sequence of (str, float, float)
+        ``(label, t_start, t_end)`` shaded in alternating colours.
+    title : str, optional
+    ylabel : str
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    figure, axes = new_figure(size=(9.0, 4.8))
+    ax = axes[0, 0]
+    for index, (label, start, end) in enumerate(phases):
+        ax.axvspan(start, end, color=_COLORS[index % len(_COLORS)], alpha=0.08)
+        ax.text((start + end) / 2.0, 1.0, label, transform=ax.get_xaxis_transform(),
+                ha='center', va='bottom', fontsize='small')
+    styles = ('-', '-', '--', ':')
+    for index, (label, values) in enumerate(series):
+        ax.plot(t, values, linestyle=styles[index % len(styles)],
+                linewidth=1.0 if index else 1.3, label=label)
+    ax.set_xlabel('time [s]')
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or 'Force vs time', pad=16)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize='small', loc='lower right')
+    return figure
