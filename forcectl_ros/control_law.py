@@ -1,0 +1,411 @@
+"""
+The discrete force control law: low-pass filter, PID, saturation and rate limit.
+
+One small stateful class, :class:`ForceControlLaw`, turns each measured pressing
+force [N] into a normal velocity command [m/s].  The ``force_controller`` node,
+the supervisor and the offline simulator call the very same object, so a
+simulation and a run over DDS compute identical commands.
+
+Discretisation (per sample, with the actual ``dt`` of that sample)
+------------------------------------------------------------------
+Low-pass filter ``G_LP = 1/(tau_LP s + 1)``, exact for a zero-order-held input::
+
+    beta = exp(-dt / tau_LP)
+    f_filtered[k] = beta * f_filtered[k-1] + (1 - beta) * f[k-1]
+
+The filter output at sample ``k`` is the continuous filter's output at that
+instant when the sample ``f[k-1]`` was held since the previous one, so a step
+from rest matches the continuous filter exactly at every sample (and the
+gain is 1 at any ``dt``).  The filter starts at 0 like the paper's Simulink
+model (``reset(filtered_force)`` starts it elsewhere).
+
+PID on ``e = f_d - f_filtered`` (control_toolbox vocabulary)::
+
+    P = kp * e
+    s = e            (pid.derivative_on = 'error', the paper)
+    s = -f_filtered  (pid.derivative_on = 'measurement': no kick on set-point changes)
+    rate[k] = (T_f * rate[k-1] + s[k] - s[k-1]) / (T_f + dt)   # T_f = 0: backward difference
+    D = kd * rate
+    u[k] = P + I[k-1] + D                                          # forward-Euler integral
+    I[k] = clamp(I[k-1] + ki * e * dt, i_clamp_min, i_clamp_max)   # in m/s
+
+At rest (after construction or :meth:`reset`) the previous error is 0, so a
+set-point ``f_d`` at the first sample is a step from 0, as in the paper's
+Fig. 8 (with the derivative on the error this is the discrete derivative kick).
+
+Output: ``command = clamp(prev + clamp(u - prev, +-max_acceleration dt),
++-limit)`` with ``limit = command.max_velocity`` (or a tighter bound passed by
+the supervisor).  Anti-windup while the output differs from ``u``:
+``conditional_integration`` skips the integration when the error pushes
+further into the saturation, ``back_calculation`` adds
+``(command - u) dt / tracking_time_constant`` to the integral, ``none`` only
+clamps.
+
+A sample with a non-finite force or a non-finite or non-positive ``dt`` never
+reaches the filter or the derivative: it is ignored and the previous command
+is returned.  Every returned command is finite and within the bounds.
+"""
+
+import math
+from dataclasses import dataclass
+
+from .errors import ParameterError
+
+__all__ = ['ControlLawSettings', 'ForceControlLaw', 'ANTIWINDUP_STRATEGIES', 'DERIVATIVE_ON']
+
+ANTIWINDUP_STRATEGIES = ('none', 'conditional_integration', 'back_calculation')
+"""Values of ``pid.antiwindup_strategy`` (control_toolbox names)."""
+
+DERIVATIVE_ON = ('error', 'measurement')
+"""Values of ``pid.derivative_on``."""
+
+
+def _finite(value):
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+@dataclass(frozen=True)
+class ControlLawSettings:
+    """
+    Settings of :class:`ForceControlLaw` (read from the parameter schema).
+
+    Attributes
+    ----------
+    force_setpoint : float
+        Desired pressing force f_d [N].
+    filter_time_constant : float
+        Low-pass time constant tau_LP [s], > 0.
+    kp, kd, ki : float
+        PID gains [(m/s)/N], [m/N], [(m/s^2)/N], >= 0.
+    derivative_on : str
+        ``'error'`` (the paper) or ``'measurement'``.
+    derivative_filter_time_constant : float
+        First-order filter on the derivative [s]; 0 = ideal backward difference.
+    i_clamp_min, i_clamp_max : float
+        Bounds of the integral term's contribution to the command [m/s].
+    antiwindup_strategy : str
+        ``'none'``, ``'conditional_integration'`` or ``'back_calculation'``.
+    tracking_time_constant : float
+        Back-calculation tracking time constant [s], > 0; also the decay time
+        constant of a gain-change transfer term that the integral cannot absorb.
+    max_velocity : float
+        Output saturation [m/s], > 0.
+    max_acceleration : float
+        Output rate limit [m/s^2], > 0.
+    """
+
+    force_setpoint: float = 50.0
+    filter_time_constant: float = 0.05
+    kp: float = 0.004211
+    kd: float = 0.001111
+    ki: float = 0.0
+    derivative_on: str = 'error'
+    derivative_filter_time_constant: float = 0.0
+    i_clamp_min: float = -0.05
+    i_clamp_max: float = 0.05
+    antiwindup_strategy: str = 'conditional_integration'
+    tracking_time_constant: float = 0.1
+    max_velocity: float = 0.25
+    max_acceleration: float = 5.0
+
+    def __post_init__(self):
+        """Check every field (NaN-safe)."""
+        checks = [
+            ('force_setpoint', self.force_setpoint, 'must be a finite number', _finite),
+            ('filter.time_constant', self.filter_time_constant, 'must be > 0',
+             lambda v: _finite(v) and v > 0.0),
+            ('pid.kp', self.kp, 'must be >= 0', lambda v: _finite(v) and v >= 0.0),
+            ('pid.kd', self.kd, 'must be >= 0', lambda v: _finite(v) and v >= 0.0),
+            ('pid.ki', self.ki, 'must be >= 0', lambda v: _finite(v) and v >= 0.0),
+            ('pid.derivative_filter_time_constant', self.derivative_filter_time_constant,
+             'must be >= 0', lambda v: _finite(v) and v >= 0.0),
+            ('pid.i_clamp_min', self.i_clamp_min, 'must be a finite number', _finite),
+            ('pid.i_clamp_max', self.i_clamp_max, 'must be >= pid.i_clamp_min',
+             lambda v: _finite(v) and v >= self.i_clamp_min),
+            ('pid.tracking_time_constant', self.tracking_time_constant, 'must be > 0',
+             lambda v: _finite(v) and v > 0.0),
+            ('command.max_velocity', self.max_velocity, 'must be > 0',
+             lambda v: _finite(v) and v > 0.0),
+            ('command.max_acceleration', self.max_acceleration, 'must be > 0',
+             lambda v: _finite(v) and v > 0.0),
+        ]
+        for key, value, rule, ok in checks:
+            if not ok(value):
+                raise ParameterError(key, f'{rule} (got {value!r})')
+        if self.derivative_on not in DERIVATIVE_ON:
+            raise ParameterError('pid.derivative_on', 'must be one of error, measurement '
+                                 f'(got {self.derivative_on!r})')
+        if self.antiwindup_strategy not in ANTIWINDUP_STRATEGIES:
+            raise ParameterError('pid.antiwindup_strategy',
+                                 'must be one of ' + ', '.join(ANTIWINDUP_STRATEGIES)
+                                 + f' (got {self.antiwindup_strategy!r})')
+
+    @classmethod
+    def from_params(cls, params, **overrides):
+        """
+        Build the settings from a parameter mapping (dotted names).
+
+        Parameters
+        ----------
+        params : Mapping
+            A :class:`~forcectl_ros.params.ParameterSet` (or any mapping holding
+            ``force_setpoint``, ``filter.time_constant``, ``pid.*``,
+            ``command.max_velocity`` and ``command.max_acceleration``).
+        **overrides
+            Field values that replace the parameters (e.g. ``kp=0.01``).
+        """
+        values = dict(
+            force_setpoint=float(params['force_setpoint']),
+            filter_time_constant=float(params['filter.time_constant']),
+            kp=float(params['pid.kp']),
+            kd=float(params['pid.kd']),
+            ki=float(params['pid.ki']),
+            derivative_on=str(params['pid.derivative_on']),
+            derivative_filter_time_constant=float(params['pid.derivative_filter_time_constant']),
+            i_clamp_min=float(params['pid.i_clamp_min']),
+            i_clamp_max=float(params['pid.i_clamp_max']),
+            antiwindup_strategy=str(params['pid.antiwindup_strategy']),
+            tracking_time_constant=float(params['pid.tracking_time_constant']),
+            max_velocity=float(params['command.max_velocity']),
+            max_acceleration=float(params['command.max_acceleration']),
+        )
+        values.update(overrides)
+        return cls(**values)
+
+
+class ForceControlLaw:
+    """
+    Stateful discrete force control law: ``update(force, dt) -> command``.
+
+    Parameters
+    ----------
+    settings : ControlLawSettings
+        Gains, filter, limits.  ``set_gains`` and ``set_setpoint`` change them
+        at run time.
+
+    Examples
+    --------
+    >>> law = ForceControlLaw(ControlLawSettings(kp=0.004211, kd=0.0))
+    >>> law.update(0.0, 0.001)          # filter at 0: e = 50 N, Kp e = 0.21 m/s
+    0.005
+    >>> round(law.error, 6)
+    50.0
+    """
+
+    def __init__(self, settings):
+        if not isinstance(settings, ControlLawSettings):
+            raise TypeError('settings must be a ControlLawSettings')
+        self._s = settings
+        self._setpoint = settings.force_setpoint
+        self._kp = settings.kp
+        self._kd = settings.kd
+        self._ki = settings.ki
+        self._on_error = settings.derivative_on == 'error'
+        self._tf = settings.derivative_filter_time_constant
+        self._tau = settings.filter_time_constant
+        self._vmax = settings.max_velocity
+        self._amax = settings.max_acceleration
+        self._imin = settings.i_clamp_min
+        self._imax = settings.i_clamp_max
+        self._aw = settings.antiwindup_strategy
+        self._tt = settings.tracking_time_constant
+        self._dt_cache = None
+        self._beta = 0.0
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self, filtered_force=0.0):
+        """
+        Put the law at rest.
+
+        Parameters
+        ----------
+        filtered_force : float
+            Filter state [N] (0: the paper's start; ``f_d`` for steady contact).
+            The previous input sample is taken equal to it, the previous error
+            is 0, integral, derivative and command are 0.
+        """
+        f = float(filtered_force) if _finite(filtered_force) else 0.0
+        self._yf = f
+        self._u_prev = f
+        self._e = self._setpoint - f
+        self._s_prev = 0.0 if self._on_error else -f
+        self._rate = 0.0
+        self._i = 0.0
+        self._bump = 0.0
+        self._p = 0.0
+        self._raw = 0.0
+        self._cmd = 0.0
+
+    @property
+    def settings(self):
+        """The :class:`ControlLawSettings` given at construction."""
+        return self._s
+
+    @property
+    def filtered_force(self):
+        """Low-pass filtered force [N] after the last accepted sample."""
+        return self._yf
+
+    @property
+    def error(self):
+        """Force error ``f_d - f_filtered`` [N] of the last accepted sample."""
+        return self._e
+
+    @property
+    def command(self):
+        """Last returned normal velocity command [m/s]."""
+        return self._cmd
+
+    @property
+    def integral(self):
+        """Integral term's contribution to the command [m/s]."""
+        return self._i
+
+    @property
+    def setpoint(self):
+        """Desired force f_d [N]."""
+        return self._setpoint
+
+    @property
+    def gains(self):
+        """Current ``(kp, kd, ki)``."""
+        return (self._kp, self._kd, self._ki)
+
+    @property
+    def unsaturated_command(self):
+        """``P + I + D`` of the last sample, before saturation and rate limit [m/s]."""
+        return self._raw
+
+    # ---------------------------------------------------------------- changes
+    def set_setpoint(self, force):
+        """
+        Change the desired force f_d [N].
+
+        With ``derivative_on='error'`` the next sample sees the step in the
+        error (the paper's behaviour); ``'measurement'`` has no kick.
+        """
+        if not _finite(force):
+            raise ParameterError('force_setpoint', f'must be a finite number (got {force!r})')
+        self._setpoint = float(force)
+
+    def set_gains(self, kp, kd, ki):
+        """
+        Change the PID gains without a jump of the output (bumpless).
+
+        The unsaturated output ``P + I + D`` evaluated on the last sample with
+        the new gains is made equal to the old one: the difference goes into
+        the integral (within its clamp) when ``ki > 0``; what the integral
+        cannot take is held in a transfer term that decays with
+        ``pid.tracking_time_constant``, so a PD ends up as a pure PD.
+
+        Raises
+        ------
+        ParameterError
+            If a gain is negative or not finite, or all three are 0.
+        """
+        for key, value in (('pid.kp', kp), ('pid.kd', kd), ('pid.ki', ki)):
+            if not (_finite(value) and value >= 0.0):
+                raise ParameterError(key, f'must be >= 0 (got {value!r})')
+        if kp == 0.0 and kd == 0.0 and ki == 0.0:
+            raise ParameterError('pid.kp', 'pid.kp, pid.kd and pid.ki must not all be 0')
+        old = self._kp * self._e + self._kd * self._rate
+        new = kp * self._e + kd * self._rate
+        delta = old - new
+        self._kp, self._kd, self._ki = float(kp), float(kd), float(ki)
+        if self._ki > 0.0:
+            target = self._i + delta
+            clamped = min(self._imax, max(self._imin, target))
+            self._i = clamped
+            delta = target - clamped
+        self._bump += delta
+
+    def track(self, command):
+        """
+        Tell the law the command actually sent when a supervisor overrode it [m/s].
+
+        The next rate limit and the back-calculation start from it.
+        """
+        if _finite(command):
+            self._cmd = min(self._vmax, max(-self._vmax, float(command)))
+
+    # ----------------------------------------------------------------- update
+    def update(self, force, dt, *, max_velocity=None, hold_integral=False):
+        """
+        Process one sample and return the normal velocity command.
+
+        Parameters
+        ----------
+        force : float
+            Measured pressing force [N].
+        dt : float
+            Time since the previous sample [s] (difference of stamps), > 0.
+        max_velocity : float, optional
+            A tighter output bound for this sample [m/s] (the supervisor's
+            approach bound, 0 to hold still); never looser than
+            ``command.max_velocity``.
+        hold_integral : bool
+            Freeze the integral (the supervisor's approach state).
+
+        Returns
+        -------
+        float
+            Command [m/s], finite, ``|command| <= limit`` and
+            ``|command - previous| <= max_acceleration * dt`` (a tighter
+            ``max_velocity`` may cut it further toward 0).  An invalid sample
+            (non-finite force, non-finite or non-positive dt) is ignored and
+            the previous command is returned.
+        """
+        limit = self._vmax
+        if max_velocity is not None:
+            if not (_finite(max_velocity) and max_velocity >= 0.0):
+                max_velocity = 0.0
+            limit = min(limit, max_velocity)
+        if not (_finite(force) and _finite(dt) and dt > 0.0):
+            prev = self._cmd
+            return min(limit, max(-limit, prev))
+        if dt != self._dt_cache:
+            self._dt_cache = dt
+            self._beta = math.exp(-dt / self._tau)
+        beta = self._beta
+        yf = beta * self._yf + (1.0 - beta) * self._u_prev
+        e = self._setpoint - yf
+        s = e if self._on_error else -yf
+        tf = self._tf
+        rate = (tf * self._rate + (s - self._s_prev)) / (tf + dt)
+        p = self._kp * e
+        d = self._kd * rate
+        bump = self._bump
+        if bump != 0.0:
+            bump *= math.exp(-dt / self._tt)
+            if abs(bump) < 1e-15:
+                bump = 0.0
+        i_old = self._i
+        raw = p + i_old + d + bump
+        step = self._amax * dt
+        prev = self._cmd
+        cmd = min(prev + step, max(prev - step, raw))
+        cmd = min(limit, max(-limit, cmd))
+        i_new = i_old
+        if not hold_integral and self._ki > 0.0:
+            increment = self._ki * e * dt
+            if self._aw == 'conditional_integration':
+                if cmd != raw and (raw - cmd) * increment > 0.0:
+                    increment = 0.0
+            elif self._aw == 'back_calculation':
+                increment += (cmd - raw) * dt / self._tt
+            i_new = min(self._imax, max(self._imin, i_old + increment))
+        values = (yf, rate, i_new, raw, cmd, bump)
+        if not all(math.isfinite(v) for v in values):
+            return min(limit, max(-limit, prev))
+        self._yf = yf
+        self._u_prev = float(force)
+        self._e = e
+        self._s_prev = s
+        self._rate = rate
+        self._p = p
+        self._i = i_new
+        self._bump = bump
+        self._raw = raw
+        self._cmd = cmd
+        return cmd

@@ -1,0 +1,335 @@
+"""
+The simulated robot, surface and force sensor (the paper's Fig. 3 plant).
+
+Conventions
+-----------
+``x`` is the tool position along the normal axis [m], positive into the
+surface, measured from the undisturbed surface (``x = 0`` touches it).  The
+surface unevenness ``x_d(y) = Surface.height(y)`` [m] is the paper's
+disturbance ``x_d``: positive means the surface has moved *toward* the robot,
+so the force rises.  The unilateral contact force is::
+
+    f = K * max(0, x + x_d(y))        # the paper's f = K (x - x_e) with x_e = -x_d
+
+``PlantSimulator.surface_x`` reports ``x_d(y)`` (the disturbance the paper
+plots in Figs. 9, 10, 14).
+
+Robot ``1/(s (tau s + 1))`` on the normal and on the tangential axis, forward
+Euler like the paper's Simulink ``ode1`` (velocity state ``v``)::
+
+    x[k+1] = x[k] + dt * v[k]
+    v[k+1] = v[k] + dt / tau * (u[k] - v[k])
+
+The sensor returns the true force of ``n = round(delay / dt)`` steps ago (the
+transport delay as a sample buffer: 8 ms = 8 samples at 1 kHz), plus the
+constant ``sensor.bias`` and seeded Gaussian noise ``sensor.noise_std``.
+"""
+
+import math
+import random
+from collections import deque
+
+from .errors import ParameterError
+
+__all__ = ['Surface', 'PlantSimulator', 'PROFILES']
+
+PROFILES = ('flat', 'ramp', 'trapezoid', 'sine')
+"""Values of ``surface.profile``."""
+
+
+class Surface:
+    """
+    Surface unevenness ``x_d(y)`` along the tangential position ``y``.
+
+    Profiles (``u = y - start``; every profile is 0 for ``u <= 0``):
+
+    - ``flat``: 0.
+    - ``ramp``: ``slope * u`` (rises without end; ramp rate ``M = slope * v_y``).
+    - ``trapezoid``: periodic with period ``wavelength``: up with ``slope``
+      over ``r = amplitude / slope``, flat at ``amplitude`` for
+      ``(wavelength - 2 r) / 2``, down with ``slope`` over ``r``, flat at 0
+      for ``(wavelength - 2 r) / 2``; needs ``slope > 0`` and
+      ``wavelength >= 2 amplitude / slope``.
+    - ``sine``: ``amplitude * sin(2 pi u / wavelength)``
+      (``omega = 2 pi v_y / wavelength``).
+
+    Parameters
+    ----------
+    profile : str
+        One of :data:`PROFILES`.
+    slope : float
+        dx_d/dy of the ramp and trapezoid flanks [m/m].
+    amplitude : float
+        Sine amplitude / trapezoid height [m], >= 0.
+    wavelength : float
+        Sine / trapezoid period [m], > 0.
+    start : float
+        Position where the unevenness begins [m].
+    """
+
+    def __init__(self, profile='flat', slope=0.0, amplitude=0.0, wavelength=0.1, start=0.0):
+        if profile not in PROFILES:
+            raise ParameterError('surface.profile',
+                                 f'must be one of {", ".join(PROFILES)} (got {profile!r})')
+        for key, value in (('surface.slope', slope), ('surface.start', start)):
+            if not math.isfinite(value):
+                raise ParameterError(key, f'must be a finite number (got {value!r})')
+        if not (math.isfinite(amplitude) and amplitude >= 0.0):
+            raise ParameterError('surface.amplitude', f'must be >= 0 (got {amplitude!r})')
+        if not (math.isfinite(wavelength) and wavelength > 0.0):
+            raise ParameterError('surface.wavelength', f'must be > 0 (got {wavelength!r})')
+        if profile == 'trapezoid':
+            if not slope > 0.0:
+                raise ParameterError('surface.slope',
+                                     f'must be > 0 for a trapezoid (got {slope!r})')
+            if wavelength < 2.0 * amplitude / slope:
+                raise ParameterError(
+                    'surface.wavelength',
+                    f'must be >= 2 amplitude / slope = {2.0 * amplitude / slope:g} m for a '
+                    f'trapezoid (got {wavelength!r})')
+        self.profile = profile
+        self.slope = float(slope)
+        self.amplitude = float(amplitude)
+        self.wavelength = float(wavelength)
+        self.start = float(start)
+        self._k = 2.0 * math.pi / self.wavelength
+        self._rise = self.amplitude / self.slope if profile == 'trapezoid' else 0.0
+        self._flat = (self.wavelength - 2.0 * self._rise) / 2.0
+
+    @classmethod
+    def from_params(cls, params):
+        """Build from ``surface.profile/slope/amplitude/wavelength/start``."""
+        return cls(profile=str(params['surface.profile']),
+                   slope=float(params['surface.slope']),
+                   amplitude=float(params['surface.amplitude']),
+                   wavelength=float(params['surface.wavelength']),
+                   start=float(params['surface.start']))
+
+    def height(self, y):
+        """
+        Return the unevenness ``x_d(y)`` [m] at tangential position ``y`` [m].
+
+        Positive is toward the robot (the force rises).
+        """
+        u = y - self.start
+        if u <= 0.0:
+            return 0.0
+        profile = self.profile
+        if profile == 'ramp':
+            return self.slope * u
+        if profile == 'sine':
+            return self.amplitude * math.sin(self._k * u)
+        if profile == 'trapezoid':
+            u = math.fmod(u, self.wavelength)
+            rise, flat = self._rise, self._flat
+            if u < rise:
+                return self.slope * u
+            if u < rise + flat:
+                return self.amplitude
+            if u < 2.0 * rise + flat:
+                return self.amplitude - self.slope * (u - rise - flat)
+            return 0.0
+        return 0.0
+
+    def __repr__(self):
+        return (f'Surface({self.profile!r}, slope={self.slope!r}, amplitude={self.amplitude!r}, '
+                f'wavelength={self.wavelength!r}, start={self.start!r})')
+
+
+class PlantSimulator:
+    """
+    Robot, unilateral elastic contact and delayed force sensor.
+
+    Parameters
+    ----------
+    robot_time_constant : float
+        tau of the robot velocity loop [s], > 0.
+    stiffness : float
+        K [N/m], > 0.
+    delay : float
+        Transport delay T [s], >= 0; held as ``round(T / dt)`` samples.
+    dt : float
+        Nominal step [s], > 0 (sets the delay buffer length).
+    surface : Surface, optional
+        Default: flat.
+    initial_penetration : float
+        ``x`` at start [m] (positive pressed in: force ``K x``).
+    y0 : float
+        Initial tangential position [m].
+    tangential_velocity : float
+        Initial tangential velocity [m/s] (the robot already moving).
+    noise_std, bias : float
+        Sensor noise standard deviation and constant bias [N].
+    seed : int
+        Seed of the noise generator.
+
+    Notes
+    -----
+    The plant starts at rest (normal velocity 0); the delay buffer holds the
+    initial true force, as if it had been there forever.  Sample ``k`` is
+    :attr:`measured_force` before the ``k``-th call of :meth:`step`.
+    """
+
+    def __init__(self, robot_time_constant=0.05, stiffness=3000.0, delay=0.008, dt=0.001, *,
+                 surface=None, initial_penetration=0.0, y0=0.0, tangential_velocity=0.0,
+                 noise_std=0.0, bias=0.0, seed=0):
+        if not (math.isfinite(robot_time_constant) and robot_time_constant > 0.0):
+            raise ParameterError('plant.robot_time_constant',
+                                 f'must be > 0 (got {robot_time_constant!r})')
+        if not (math.isfinite(stiffness) and stiffness > 0.0):
+            raise ParameterError('plant.stiffness', f'must be > 0 (got {stiffness!r})')
+        if not (math.isfinite(delay) and delay >= 0.0):
+            raise ParameterError('plant.delay', f'must be >= 0 (got {delay!r})')
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ParameterError('control.rate', f'step must be > 0 (got dt={dt!r})')
+        if not (math.isfinite(noise_std) and noise_std >= 0.0):
+            raise ParameterError('sensor.noise_std', f'must be >= 0 (got {noise_std!r})')
+        for key, value in (('plant.initial_penetration', initial_penetration),
+                           ('sensor.bias', bias), ('y0', y0),
+                           ('task.tangential_velocity', tangential_velocity)):
+            if not math.isfinite(value):
+                raise ParameterError(key, f'must be a finite number (got {value!r})')
+        self.robot_time_constant = float(robot_time_constant)
+        self.stiffness = float(stiffness)
+        self.delay = float(delay)
+        self.dt = float(dt)
+        self.surface = surface if surface is not None else Surface('flat')
+        self.noise_std = float(noise_std)
+        self.bias = float(bias)
+        self.seed = int(seed)
+        self.delay_samples = int(round(self.delay / self.dt))
+        self._rng = random.Random(self.seed)
+        self._x = float(initial_penetration)
+        self._vx = 0.0
+        self._y = float(y0)
+        self._vy = float(tangential_velocity)
+        self._t = 0.0
+        self._xd = self.surface.height(self._y)
+        self._f = self._force()
+        self._buffer = deque([self._f] * self.delay_samples)
+        self._measured = self._sense(self._f)
+
+    @classmethod
+    def from_params(cls, params, dt=None, **overrides):
+        """
+        Build from ``plant.*``, ``surface.*`` and ``sensor.*`` parameters.
+
+        Parameters
+        ----------
+        params : Mapping
+            Parameter set (dotted names).
+        dt : float, optional
+            Step [s]; default ``1 / sensor.rate`` if present, else ``1 / control.rate``.
+        **overrides
+            Constructor keywords that replace the parameters (``y0``,
+            ``tangential_velocity``, ``initial_penetration``, ``surface``...).
+        """
+        if dt is None:
+            rate = params['sensor.rate'] if 'sensor.rate' in params else params['control.rate']
+            dt = 1.0 / float(rate)
+        kwargs = dict(
+            robot_time_constant=float(params['plant.robot_time_constant']),
+            stiffness=float(params['plant.stiffness']),
+            delay=float(params['plant.delay']),
+            dt=float(dt),
+            surface=Surface.from_params(params),
+            initial_penetration=float(params.get('plant.initial_penetration', 0.0)),
+            noise_std=float(params.get('sensor.noise_std', 0.0)),
+            bias=float(params.get('sensor.bias', 0.0)),
+            seed=int(params.get('sensor.seed', 0)),
+        )
+        kwargs.update(overrides)
+        return cls(**kwargs)
+
+    def _force(self):
+        pen = self._x + self._xd
+        return self.stiffness * pen if pen > 0.0 else 0.0
+
+    def _sense(self, delayed):
+        if self.noise_std > 0.0:
+            return delayed + self.bias + self._rng.gauss(0.0, self.noise_std)
+        return delayed + self.bias
+
+    def step(self, v_normal, v_tangential=0.0, dt=None):
+        """
+        Advance one step with the commanded velocities held over ``dt``.
+
+        Parameters
+        ----------
+        v_normal, v_tangential : float
+            Commanded velocities [m/s] (positive normal = into the surface).
+            A non-finite command is treated as 0 (the robot stops).
+        dt : float, optional
+            Step [s], > 0; default the nominal :attr:`dt`.  The delay stays
+            :attr:`delay_samples` steps long.
+
+        Returns
+        -------
+        float
+            The new :attr:`measured_force` [N].
+        """
+        if dt is None:
+            dt = self.dt
+        elif not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f'dt must be > 0 (got {dt!r})')
+        if not math.isfinite(v_normal):
+            v_normal = 0.0
+        if not math.isfinite(v_tangential):
+            v_tangential = 0.0
+        a = dt / self.robot_time_constant
+        vx, vy = self._vx, self._vy
+        self._x += dt * vx
+        self._y += dt * vy
+        self._vx = vx + a * (v_normal - vx)
+        self._vy = vy + a * (v_tangential - vy)
+        self._t += dt
+        self._xd = self.surface.height(self._y)
+        self._f = self._force()
+        buffer = self._buffer
+        if buffer:
+            buffer.append(self._f)
+            delayed = buffer.popleft()
+        else:
+            delayed = self._f
+        self._measured = self._sense(delayed)
+        return self._measured
+
+    @property
+    def measured_force(self):
+        """Sensor output [N]: delayed true force plus bias and noise."""
+        return self._measured
+
+    @property
+    def true_force(self):
+        """Contact force now [N], ``K max(0, x + x_d(y))``."""
+        return self._f
+
+    @property
+    def x(self):
+        """Normal tool position [m], positive into the undisturbed surface."""
+        return self._x
+
+    @property
+    def y(self):
+        """Tangential position [m]."""
+        return self._y
+
+    @property
+    def normal_velocity(self):
+        """Robot normal velocity [m/s]."""
+        return self._vx
+
+    @property
+    def tangential_velocity(self):
+        """Robot tangential velocity [m/s]."""
+        return self._vy
+
+    @property
+    def surface_x(self):
+        """Surface unevenness ``x_d(y)`` at the tool [m], positive toward the robot."""
+        return self._xd
+
+    @property
+    def time(self):
+        """Simulated time since construction [s]."""
+        return self._t
