@@ -1,0 +1,166 @@
+"""
+The ``force_design`` node: gains and the maximum task speed on request.
+
+Service ``~/design`` (std_srvs/srv/Trigger) runs the core's design with the
+node's parameters (the CLI's keys) and answers ``success=True`` with, in
+``message``, the same JSON document as ``forcectl design --json``; when no
+gains meet the constraints it answers ``success=False`` and the reason.
+
+With ``design.apply_to`` set to a node name (e.g. ``force_controller``) the
+designed ``pid.kp``, ``pid.kd`` and ``pid.ki`` are pushed, all three at once,
+through that node's standard ``set_parameters_atomically`` service
+(rcl_interfaces/srv/SetParametersAtomically: one change, so the controller
+checks the margin of the final gains and applies them in one bumpless step).
+The reply's document then holds ``"applied": {"node", "successful", "reason",
+"parameters"}`` and ``success`` is false if the push was refused or timed out.
+The service callback is a coroutine: it awaits the push on a reentrant
+callback group, so the executor keeps spinning meanwhile (no deadlock).
+"""
+
+import time
+
+from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.task import Future
+from std_srvs.srv import Trigger
+
+from ..cli import design_summary
+from ..errors import ForceCtlError, InfeasibleDesignError
+from ..jsonio import to_json
+from ..params import DESIGN, resolve
+from .ros_params import NodeParameters
+from .runner import run
+
+__all__ = ['DesignServiceNode', 'main', 'NODE_NAME', 'PUSH_TIMEOUT']
+
+NODE_NAME = 'force_design'
+PUSH_TIMEOUT = 3.0
+"""Longest wait for the target's parameter service to appear and to answer [s]."""
+
+
+class DesignServiceNode(Node):
+    """
+    Node ``force_design`` serving ``~/design``.
+
+    Parameters
+    ----------
+    node_name : str
+        Node name (default ``force_design``).
+    **kwargs
+        Passed to :class:`rclpy.node.Node` (``context=``, ``parameter_overrides=``...).
+    """
+
+    def __init__(self, node_name=NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._parameters = NodeParameters(self, DESIGN)
+        self._push_group = ReentrantCallbackGroup()
+        self._clients = {}
+        self.last_latency = float('nan')
+        self._service = self.create_service(
+            Trigger, '~/design', self._on_design,
+            callback_group=MutuallyExclusiveCallbackGroup())
+        self.get_logger().info(
+            f'{self.get_name()} ready: ~/design ({self._parameters["design.structure"]}, '
+            f'min gain margin {self._parameters["design.min_gain_margin"]:g}, apply_to '
+            f'{self._parameters["design.apply_to"] or "off"})')
+
+    @property
+    def params(self):
+        """The node's current parameters (:class:`forcectl_ros.params.ParameterSet`)."""
+        return self._parameters.params
+
+    async def _on_design(self, request, response):
+        start = time.perf_counter()
+        params = resolve(dict(self._parameters.params))  # every key, defaults outside the scope
+        try:
+            document = design_summary(params)
+        except InfeasibleDesignError as error:
+            response.success = False
+            response.message = f'infeasible: {error}'
+            self.get_logger().warning(f'design: {response.message}')
+            self.last_latency = time.perf_counter() - start
+            return response
+        except ForceCtlError as error:
+            response.success = False
+            response.message = f'error: {error}'
+            self.get_logger().error(f'design: {response.message}')
+            self.last_latency = time.perf_counter() - start
+            return response
+        response.success = True
+        target = params['design.apply_to']
+        if target:
+            gains = document['gains']
+            values = {'pid.kp': float(gains['kp']), 'pid.kd': float(gains['kd']),
+                      'pid.ki': float(gains['ki'])}
+            ok, reason = await self._push(target, values)
+            document['applied'] = {'node': target, 'successful': ok, 'reason': reason,
+                                   'parameters': values}
+            response.success = ok
+            if ok:
+                self.get_logger().info(
+                    f'design: set pid.kp={values["pid.kp"]:.6g} pid.kd={values["pid.kd"]:.6g} '
+                    f'pid.ki={values["pid.ki"]:.6g} on {target}')
+            else:
+                self.get_logger().error(f'design: pushing the gains to {target} failed: '
+                                        f'{reason}')
+        response.message = to_json(document)
+        self.last_latency = time.perf_counter() - start
+        return response
+
+    def _client(self, target):
+        client = self._clients.get(target)
+        if client is None:
+            client = self.create_client(SetParametersAtomically,
+                                        f'{target}/set_parameters_atomically',
+                                        callback_group=self._push_group)
+            self._clients[target] = client
+        return client
+
+    async def _until(self, condition, timeout):
+        # Await ``condition()`` becoming true, polled by a timer of the reentrant group.
+        if condition():
+            return True
+        waiter = Future()
+        deadline = time.monotonic() + timeout
+
+        def poll():
+            if waiter.done():
+                return
+            if condition():
+                waiter.set_result(True)
+            elif time.monotonic() > deadline:
+                waiter.set_result(False)
+
+        timer = self.create_timer(0.01, poll, callback_group=self._push_group)
+        try:
+            return await waiter
+        finally:
+            self.destroy_timer(timer)
+
+    async def _push(self, target, values):
+        client = self._client(target)
+        if not await self._until(client.service_is_ready, PUSH_TIMEOUT):
+            return False, (f'node {target!r} has no parameter service '
+                           f'({client.srv_name} not available after {PUSH_TIMEOUT:g} s)')
+        request = SetParametersAtomically.Request()
+        request.parameters = [Parameter(name, Parameter.Type.DOUBLE, value).to_parameter_msg()
+                              for name, value in values.items()]
+        future = client.call_async(request)
+        if not await self._until(future.done, PUSH_TIMEOUT):
+            client.remove_pending_request(future)
+            return False, f'{client.srv_name} did not answer within {PUSH_TIMEOUT:g} s'
+        result = future.result().result
+        if not result.successful:
+            return False, f'{target} refused the gains: {result.reason}'
+        return True, ''
+
+
+def main(args=None):
+    """Run the ``force_design`` node (``design_service`` executable)."""
+    return run(DesignServiceNode, args, program='design_service')
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
