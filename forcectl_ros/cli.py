@@ -54,7 +54,7 @@ _PLUGINS = {
     'bench': ('forcectl_ros.bench', 'performance benchmarks of the core'),
 }
 
-_STEP_DURATION = 10.0  # [s] long enough for the slowest Table 1 loop to settle within 2 %
+_STEP_DURATION = 3.0  # [s] the Table 1 loops settle within 1 s; retried 4x longer if not
 
 _EPILOG = """\
 exit status: 0 success; 1 no solution (infeasible design: no gains meet
@@ -210,6 +210,22 @@ def _margin_rows(doc):
 # Documents (shared with the report)
 # --------------------------------------------------------------------------------------------
 
+def _step_metrics(plant, gains, setpoint, stable=True):
+    """Measured- and true-force step metrics of the continuous loop (longer if unsettled)."""
+    from .stepmetrics import loop_simulation, step_metrics
+
+    if not setpoint > 0.0:
+        nan = float('nan')
+        return (dict(overshoot_percent=nan, settling_time=nan, peak=nan),) * 2
+    for duration in (_STEP_DURATION, 4.0 * _STEP_DURATION):
+        trace = loop_simulation(plant, gains, duration, setpoint=setpoint)
+        measured = step_metrics(trace.t, trace.measured_force, final=setpoint)
+        true = step_metrics(trace.t, trace.true_force, final=setpoint)
+        if math.isfinite(measured.settling_time) or not stable:
+            break
+    return _asdict(measured), _asdict(true)
+
+
 def analysis_summary(params):
     """
     Analyse the configured loop: margins, step, ramp and sine disturbance, task speed.
@@ -233,7 +249,6 @@ def analysis_summary(params):
     from .margins import discrete_margins, stability_margins
     from .model import gains_from_params, plant_from_params
     from .speed import ramp_v_max, sine_omega_max, sine_v_max
-    from .stepmetrics import closed_loop_step, step_metrics
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)
@@ -241,10 +256,7 @@ def analysis_summary(params):
     discrete = discrete_margins(plant, gains, params['control.rate'],
                                 derivative_on=params['pid.derivative_on'])
     setpoint = params['force_setpoint']
-    t, y = closed_loop_step(plant, gains, setpoint, _STEP_DURATION, signal='measured')
-    step = step_metrics(t, y, final=setpoint)
-    t_true, y_true = closed_loop_step(plant, gains, setpoint, _STEP_DURATION, signal='true')
-    step_true = step_metrics(t_true, y_true, final=setpoint)
+    step, step_true = _step_metrics(plant, gains, setpoint, margins.stable)
 
     e_max = params['task.max_force_error']
     speed = params['task.tangential_velocity']
@@ -257,6 +269,7 @@ def analysis_summary(params):
     document = {
         **_margin_fields(margins),
         'kp_only_gain_margin': margins.kp_only_gain_margin,
+        'stable': margins.stable,
         'discrete': {
             'rate': params['control.rate'],
             'gain_margin': discrete.gain_margin,
@@ -267,11 +280,11 @@ def analysis_summary(params):
         },
         'step': {
             'setpoint': setpoint,
-            'overshoot_percent': step.overshoot_percent,
-            'settling_time': step.settling_time,
-            'peak': step.peak,
-            'true_force_overshoot_percent': step_true.overshoot_percent,
-            'true_force_settling_time': step_true.settling_time,
+            'overshoot_percent': step['overshoot_percent'],
+            'settling_time': step['settling_time'],
+            'peak': step['peak'],
+            'true_force_overshoot_percent': step_true['overshoot_percent'],
+            'true_force_settling_time': step_true['settling_time'],
         },
         'ramp': {
             'slope': slope,
@@ -399,21 +412,8 @@ def tuning_summary(params, structure, settling_time, overshoot):
     from .tuning import tune
 
     result = tune(plant_from_params(params), structure, settling_time, overshoot)
-    gains = result.gains
-    step = result.step
-    document = {
-        'structure': structure,
-        'target': {'settling_time': settling_time, 'overshoot_percent': overshoot},
-        'gains': {'kp': gains.kp, 'kd': gains.kd, 'ki': gains.ki},
-        'step': {'overshoot_percent': step.overshoot_percent,
-                 'settling_time': step.settling_time},
-    }
-    for name in ('gain_margin', 'gain_margin_db', 'phase_margin_deg', 'converged', 'cost'):
-        if hasattr(result, name):
-            document[name] = getattr(result, name)
-    margins = getattr(result, 'margins', None)
-    if margins is not None:
-        document.update(_margin_fields(margins))
+    document = result.to_dict()
+    document['kp_only_gain_margin'] = result.margins.kp_only_gain_margin
     return document
 
 
@@ -634,8 +634,9 @@ def build_parser(argv=()):
                        description='Simulate a scenario of the nonlinear discrete loop.',
                        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
-    p.add_argument('--scenario', choices=('step', 'ramp', 'sine'), default='step',
-                   help='step of force_setpoint, ramp or sine surface (default: step)')
+    p.add_argument('--scenario', choices=('step', 'ramp', 'sine', 'surface'), default='step',
+                   help='step of force_setpoint, ramp or sine surface, or the configured '
+                        'surface.profile (default: step)')
     p.add_argument('--duration', type=_number, default=None, metavar='S',
                    help="simulated time [s] (default: the scenario's own)")
     p.add_argument('--supervised', action='store_true',

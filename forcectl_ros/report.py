@@ -1,0 +1,480 @@
+"""
+The HTML report: the paper's figures and the numbers behind them, in one folder.
+
+:func:`build_report` writes PNG figures (via :mod:`forcectl_ros.plots`) and an
+``index.html`` that shows them beside the analysis of the configured loop, the
+design, the tuning of Table 1, the simulation checks and the reproduction table
+(read from ``docs/reproduction.md`` when present, else computed here from the core).
+"""
+
+import html
+import math
+import os
+import re
+import time
+
+import numpy as np
+
+from .errors import ForceCtlError
+
+__all__ = ['FIGURES', 'build_report', 'markdown_to_html', 'reproduction_rows']
+
+FIGURES = (
+    ('fig05_ramp_curves.png', 'Figs. 5, 6: ramp steady-state error e_ss = M/Kp against Kp for '
+                              'multiples of M, with the gain-margin bound on Kp.'),
+    ('fig13_ramp_design.png', 'Figs. 7, 13, 20: design region e_ss <= e_max below the gain-margin '
+                              'bound, and the selected Kp giving the largest ramp rate M_max.'),
+    ('fig08_steps.png', 'Fig. 8: measured-force step of the P, PD and PID controllers of Table 1 '
+                        '(continuous loop, exact delay).'),
+    ('fig11_bode.png', 'Fig. 11: Bode diagram of L(jw) with the exact delay, margins marked.'),
+    ('fig15_root_locus.png', 'Fig. 15: root locus (2nd-order Pade) with the critical gain and '
+                             'the gain for damping 0.7.'),
+    ('fig16_sine_amplitudes.png', 'Fig. 16: sinusoidal force error against the control '
+                                  'magnitude K_GM for several amplitudes (PID of Table 1).'),
+    ('fig18_sine_frequencies.png', 'Figs. 18, 21: sinusoidal force error against K_GM for '
+                                   'several frequencies, with e_max and the selected K_GM.'),
+    ('sim_step.png', 'Simulation (1 ms Euler, the ROS control law): step of the set-point.'),
+    ('sim_ramp.png', 'Simulation: ramp surface at the configured tangential speed.'),
+    ('sim_sine.png', 'Simulation: sinusoidal surface at the configured tangential speed.'),
+)
+"""File name and caption of every figure :func:`build_report` writes."""
+
+_PAPER_M = 0.00314          # ramp rate of the paper's Fig. 9 [m/s]
+_PAPER_OMEGA = 0.628        # sine frequency of Figs. 10, 16 [rad/s]
+_PAPER_AMPLITUDES = (0.005, 0.01, 0.02, 0.04, 0.08)   # Fig. 16 [m]
+_PAPER_FREQUENCIES = (0.628, 1.25, 2.5, 5.0)          # Fig. 18 [rad/s]
+_PAPER_KP_SELECTED = 0.005  # Fig. 20 [(m/s)/N]
+_PAPER_KGM_SELECTED = 1.5   # Fig. 21 [-]
+
+_CSS = """
+body { font-family: sans-serif; max-width: 1100px; margin: 1.5em auto; color: #222; }
+h1 { font-size: 1.5em; } h2 { font-size: 1.2em; border-bottom: 1px solid #ccc; }
+table { border-collapse: collapse; margin: 0.5em 0 1em 0; font-size: 0.92em; }
+th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: left; }
+td.num { text-align: right; font-family: monospace; }
+th { background: #f2f2f2; }
+figure { display: inline-block; margin: 0.5em; max-width: 520px; vertical-align: top; }
+figure img { width: 100%; border: 1px solid #ddd; }
+figcaption { font-size: 0.85em; color: #444; }
+.error { color: #a00; } .note { color: #555; font-size: 0.9em; }
+code { background: #f4f4f4; padding: 0 3px; }
+"""
+
+
+def _fmt(value, digits=4):
+    if value is None:
+        return '-'
+    if isinstance(value, bool):
+        return 'yes' if value else 'no'
+    if isinstance(value, (int, float, np.floating)):
+        value = float(value)
+        if math.isnan(value):
+            return 'nan'
+        if math.isinf(value):
+            return 'inf' if value > 0 else '-inf'
+        return f'{value:.{digits}g}'
+    return str(value)
+
+
+def _table(header, rows):
+    out = ['<table>', '<tr>' + ''.join(f'<th>{html.escape(str(h))}</th>' for h in header)
+           + '</tr>']
+    for row in rows:
+        cells = []
+        for cell in row:
+            text = html.escape(_fmt(cell))
+            numeric = isinstance(cell, (int, float, np.floating)) and not isinstance(cell, bool)
+            cells.append(f'<td class="num">{text}</td>' if numeric else f'<td>{text}</td>')
+        out.append('<tr>' + ''.join(cells) + '</tr>')
+    out.append('</table>')
+    return '\n'.join(out)
+
+
+def _inline(text):
+    text = html.escape(text)
+    text = re.sub(r'`([^`]+)`', r'<code>\1</code>', text)
+    return re.sub(r'\*\*([^*]+)\*\*', r'<b>\1</b>', text)
+
+
+def markdown_to_html(text):
+    """
+    Convert the small Markdown subset of ``docs/*.md`` (headings, tables, lists, text).
+
+    Parameters
+    ----------
+    text : str
+        Markdown source.
+
+    Returns
+    -------
+    str
+        HTML fragment (everything escaped; inline code and bold kept).
+    """
+    out = []
+    lines = text.splitlines()
+    i = 0
+    while i < len(lines):
+        line = lines[i].rstrip()
+        if line.startswith('|'):
+            block = []
+            while i < len(lines) and lines[i].strip().startswith('|'):
+                block.append(lines[i].strip())
+                i += 1
+            rows = [[cell.strip() for cell in row.strip('|').split('|')] for row in block
+                    if not re.fullmatch(r'\|?[\s:|-]+\|?', row)]
+            if rows:
+                out.append('<table>')
+                out.append('<tr>' + ''.join(f'<th>{_inline(c)}</th>' for c in rows[0])
+                           + '</tr>')
+                for row in rows[1:]:
+                    out.append('<tr>' + ''.join(f'<td>{_inline(c)}</td>' for c in row)
+                               + '</tr>')
+                out.append('</table>')
+            continue
+        heading = re.match(r'(#{1,6})\s+(.*)', line)
+        if heading:
+            level = min(len(heading.group(1)) + 2, 6)
+            out.append(f'<h{level}>{_inline(heading.group(2))}</h{level}>')
+        elif re.match(r'\s*[-*]\s+', line):
+            items = []
+            while i < len(lines) and re.match(r'\s*[-*]\s+', lines[i]):
+                items.append(re.sub(r'^\s*[-*]\s+', '', lines[i]))
+                i += 1
+            out.append('<ul>' + ''.join(f'<li>{_inline(item)}</li>' for item in items)
+                       + '</ul>')
+            continue
+        elif line.strip():
+            out.append(f'<p>{_inline(line)}</p>')
+        i += 1
+    return '\n'.join(out)
+
+
+def _paper_loops(plant):
+    from .cli import TABLE1
+    from .model import PidGains
+
+    return {name: PidGains(row['kp'], row['kd'], row['ki']) for name, row in TABLE1.items()}
+
+
+def reproduction_rows(plant):
+    """
+    Compute the reproduction table of the paper's Section 4 from the core.
+
+    Parameters
+    ----------
+    plant : Plant
+        The loop (the paper's: tau = 0.05 s, T = 0.008 s, K = 3000 N/m, tau_LP = 0.05 s).
+
+    Returns
+    -------
+    list of tuple
+        ``(quantity, paper, ours, note)``.
+    """
+    from .cli import TABLE1
+    from .disturbance import ramp_steady_state_error, sine_force_error_amplitude
+    from .margins import stability_margins
+    from .rootlocus import damping_gain
+    from .speed import ramp_v_max, sine_omega_max
+
+    loops = _paper_loops(plant)
+    rows = []
+    for name, gains in loops.items():
+        step = _step(plant, gains)
+        rows.append((f'{name} overshoot (Table 1) [%]', TABLE1[name]['overshoot'],
+                     step.overshoot_percent, 'measured force'))
+        rows.append((f'{name} settling time (Table 1) [s]', TABLE1[name]['settling_time'],
+                     step.settling_time, '2 % band'))
+    pd, pid = loops['PD'], loops['PID']
+    m_pd, m_pid = stability_margins(plant, pd), stability_margins(plant, pid)
+    rows.append(('PD gain margin [dB]', 11.1, m_pd.gain_margin_db, 'exact delay'))
+    rows.append(('PID gain margin [dB]', 16.0, m_pid.gain_margin_db, 'exact delay'))
+    rows.append(('PD stiffness bound K_max [N/m]', 3.6 * plant.stiffness, m_pd.stiffness_max,
+                 'K GM'))
+    rows.append(('e_ss for M = 0.00314 (Fig. 9) [N]', 0.74,
+                 ramp_steady_state_error(pd, _PAPER_M), 'M/Kp'))
+    rows.append(('e_ss for 4M, Kp = 0.013 (Fig. 14) [N]', 0.96,
+                 ramp_steady_state_error(pd.with_kp(0.013), 4 * _PAPER_M), 'M/Kp'))
+    locus = damping_gain(plant, pd, zeta=0.7, pade_order=2)
+    rows.append(('root locus gain for zeta = 0.7 (Fig. 15)', 0.231, locus.gain, 'Pade 2'))
+    rows.append(('root locus critical gain (Fig. 15)', 6.3, locus.critical_gain,
+                 'Pade 2 (the paper marks 6.3; the PD gain margin is 3.58)'))
+    for amplitude, paper in zip((0.01, 0.02, 0.04, 0.08), (0.25, 0.5, 1.0, 2.0)):
+        rows.append((f'sine error A = {amplitude:g} m, w = 0.628 (Fig. 17) [N]', paper,
+                     sine_force_error_amplitude(plant, pid, _PAPER_OMEGA, amplitude),
+                     'PID, exact |K/(1+L)| A'))
+    for omega, paper in zip(_PAPER_FREQUENCIES, (0.5, 1.0, 3.5, 10.0)):
+        rows.append((f'sine error A = 0.01 m, w = {omega:g} (Fig. 19) [N]', paper,
+                     sine_force_error_amplitude(plant, pid, omega, 0.01), 'PID, exact'))
+    rows.append(('v_max ramp, Kp = 0.005, e_max = 3 N (Fig. 20) [m/s]', 0.0126,
+                 ramp_v_max(pd.with_kp(_PAPER_KP_SELECTED), 0.314, 3.0),
+                 'slope 0.314: continuous, not read off the 4M curve'))
+    omega_max = sine_omega_max(plant, pid.scaled(_PAPER_KGM_SELECTED), 0.01, 3.0)
+    rows.append(('omega_max, K_GM = 1.5, e_max = 3 N (Fig. 21) [rad/s]', 2.5, omega_max,
+                 'PID, exact; the paper picks the nearest curve'))
+    rows.append(('v_max sine, lambda = 0.1 m (Fig. 21) [m/s]', 0.0199,
+                 0.1 * omega_max / (2.0 * math.pi), 'lambda w / (2 pi)'))
+    return rows
+
+
+def _step(plant, gains, setpoint=50.0):
+    from .stepmetrics import step_response_metrics
+
+    return step_response_metrics(plant, gains, setpoint=setpoint, duration=3.0)
+
+
+def _section(title, body):
+    return f'<h2>{html.escape(title)}</h2>\n{body}'
+
+
+def _error_block(error):
+    return f'<p class="error">{html.escape(str(error))}</p>'
+
+
+def _analysis_section(doc):
+    rows = [
+        ('gain margin', doc['gain_margin'], '-'),
+        ('gain margin', doc['gain_margin_db'], 'dB'),
+        ('phase crossover frequency', doc['phase_crossover_frequency'], 'rad/s'),
+        ('phase margin', doc['phase_margin_deg'], 'deg'),
+        ('gain crossover frequency', doc['gain_crossover_frequency'], 'rad/s'),
+        ('stiffness max (K GM)', doc['stiffness_max'], 'N/m'),
+        ('Kp-only gain margin', doc['kp_only_gain_margin'], '-'),
+        (f"discrete gain margin at {_fmt(doc['discrete']['rate'])} Hz",
+         doc['discrete']['gain_margin'], '-'),
+        ('discrete phase margin', doc['discrete']['phase_margin_deg'], 'deg'),
+        ('step overshoot (measured force)', doc['step']['overshoot_percent'], '%'),
+        ('step settling time (2 %)', doc['step']['settling_time'], 's'),
+        ('step overshoot (true force)', doc['step']['true_force_overshoot_percent'], '%'),
+        ('ramp rate M = slope v_y', doc['ramp']['rate'], 'm/s'),
+        ('ramp steady-state error', doc['ramp']['steady_state_error'], 'N'),
+        ('ramp peak error', doc['ramp']['peak_error'], 'N'),
+        ('ramp v_max', doc['ramp']['v_max'], 'm/s'),
+        ('sine frequency', doc['sine']['omega'], 'rad/s'),
+        ('sine force error amplitude (exact)', doc['sine']['force_error_amplitude'], 'N'),
+        ('sine force error amplitude (Eq. 6)', doc['sine']['force_error_amplitude_paper'], 'N'),
+        ('sine omega_max', doc['sine']['omega_max'], 'rad/s'),
+        ('sine v_max', doc['sine']['v_max'], 'm/s'),
+    ]
+    gains = doc['gains']
+    intro = (f"<p>Gains kp = {_fmt(gains['kp'])} (m/s)/N, kd = {_fmt(gains['kd'])} m/N, "
+             f"ki = {_fmt(gains['ki'])} (m/s^2)/N; e_max = "
+             f"{_fmt(doc['ramp']['max_force_error'])} N.</p>")
+    return intro + _table(('quantity', 'value', 'unit'), rows)
+
+
+def _design_section(doc):
+    gains = doc['gains']
+    rows = [('structure', doc.get('structure'), ''), ('kp', gains['kp'], '(m/s)/N'),
+            ('kd', gains['kd'], 'm/N'), ('ki', gains['ki'], '(m/s^2)/N'),
+            ('gain margin', doc['gain_margin'], '-'),
+            ('gain margin', doc['gain_margin_db'], 'dB'),
+            ('phase margin', doc['phase_margin_deg'], 'deg'),
+            ('discrete gain margin', doc['discrete']['gain_margin'], '-'),
+            ('v_max', doc['v_max'], 'm/s'),
+            ('binding constraint', doc['binding_constraint'], '')]
+    for key, value in doc.get('check', {}).items():
+        if isinstance(value, (int, float, str, bool)):
+            rows.append((f'check: {key}', value, ''))
+    return _table(('quantity', 'value', 'unit'), rows)
+
+
+def _tuning_section(plant):
+    from .cli import TABLE1
+    from .tuning import tune
+
+    rows = []
+    for name, row in TABLE1.items():
+        try:
+            result = tune(plant, name, row['settling_time'], row['overshoot'])
+        except ForceCtlError as error:
+            rows.append((name, row['kp'], row['kd'], row['ki'], '-', '-', '-',
+                         row['overshoot'], '-', row['settling_time'], str(error)))
+            continue
+        gains = result.gains
+        rows.append((name, row['kp'], row['kd'], row['ki'], gains.kp, gains.kd, gains.ki,
+                     row['overshoot'], result.step.overshoot_percent, row['settling_time'],
+                     result.step.settling_time))
+    header = ('structure', 'paper kp', 'paper kd', 'paper ki', 'tuned kp', 'tuned kd',
+              'tuned ki', 'target OS [%]', 'achieved OS [%]', 'target ts [s]',
+              'achieved ts [s]')
+    return ('<p>Gains tuned from the Table 1 specs (measured-force step, 2 % settling) '
+            "beside the paper's pidTuner gains.</p>" + _table(header, rows))
+
+
+def _simulation_section(params, analysis, results):
+    predicted = {
+        'step': ('overshoot_percent', analysis['step']['overshoot_percent'],
+                 'linear model, measured force'),
+        'ramp': ('steady_state_error', analysis['ramp']['steady_state_error'], 'M/Kp'),
+        'sine': ('error_amplitude', analysis['sine']['force_error_amplitude'],
+                 'exact |K/(1+L)| A'),
+    }
+    rows = []
+    for scenario, result in results.items():
+        summary = result.summary
+        key, value, note = predicted[scenario]
+        rows.append((scenario, key, value, getattr(summary, key, float('nan')), note))
+        if scenario == 'step':
+            rows.append((scenario, 'settling_time', analysis['step']['settling_time'],
+                         summary.settling_time, 'linear model'))
+    return ('<p>The nonlinear 1 ms simulation (the ROS control law, saturation and rate '
+            'limit) against the linear prediction.</p>'
+            + _table(('scenario', 'metric', 'predicted', 'simulated', 'note'), rows))
+
+
+def _reproduction_section(plant, root):
+    path = os.path.join(root, 'docs', 'reproduction.md')
+    if os.path.isfile(path):
+        with open(path, encoding='utf-8') as stream:
+            text = stream.read()
+        return ('<p class="note">From <code>docs/reproduction.md</code>.</p>'
+                + markdown_to_html(text))
+    rows = reproduction_rows(plant)
+    return _table(('quantity', 'paper', 'ours', 'note'), rows)
+
+
+def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
+    from . import plots
+    from .margins import stability_margins
+    from .rootlocus import damping_gain, root_locus
+
+    loops = _paper_loops(plant)
+    pd, pid = loops['PD'], loops['PID']
+    m_pd, m_pid = stability_margins(plant, pd), stability_margins(plant, pid)
+    e_max = params['task.max_force_error']
+    rate = params['surface.slope'] * params['task.tangential_velocity'] or _PAPER_M
+    multiples = (1, 2, 3, 4)
+    rates = [k * rate for k in multiples]
+    labels = [f'{k}M = {k * rate:.3g} m/s' if k > 1 else f'M = {rate:.3g} m/s'
+              for k in multiples]
+    bound = margins.gain_margin * gains.kp
+    written = {}
+
+    def save(name, figure):
+        written[name] = plots.save_figure(figure, os.path.join(out_dir, name))
+
+    save('fig05_ramp_curves.png', plots.ramp_design_figure(
+        gains, rates, rate_labels=labels,
+        kp_bounds=[('gain-margin bound K_GM,max Kp', bound),
+                   ('Kp-only bound', margins.kp_only_gain_margin * gains.kp)],
+        title='Ramp steady-state error vs Kp (Figs. 5, 6)'))
+    save('fig13_ramp_design.png', plots.ramp_design_figure(
+        gains, rates, rate_labels=labels, e_max=e_max,
+        kp_bounds=[('gain-margin bound K_GM,max Kp', bound)],
+        kp_selected=_PAPER_KP_SELECTED,
+        title=f'Design region: e_ss <= {e_max:g} N below the gain-margin bound '
+              '(Figs. 7, 13, 20)'))
+    responses = []
+    table = []
+    for name, loop_gains in loops.items():
+        from .stepmetrics import closed_loop_step, step_metrics
+
+        t, y = closed_loop_step(plant, loop_gains, 50.0, 3.0, signal='measured')
+        metrics = step_metrics(t, y, final=50.0)
+        responses.append((name, t, y))
+        table.append(f'{name:<4} OS {metrics.overshoot_percent:5.1f} %  '
+                     f'ts {metrics.settling_time:4.2f} s')
+    save('fig08_steps.png', plots.step_responses_figure(
+        responses, setpoint=50.0, table=table,
+        title='Step of 50 N: measured force, Table 1 gains (Fig. 8)'))
+    save('fig11_bode.png', plots.bode_figure(
+        [('PD (Table 1)', plant, pd, m_pd), ('PID (Table 1)', plant, pid, m_pid)],
+        title='Open loop L(jw), exact delay (Fig. 11)'))
+    locus = root_locus(plant, pd, pade_order=2)
+    target = damping_gain(plant, pd, zeta=0.7, pade_order=2)
+    marks = [(f'k = {target.gain:.3g} (damping 0.7)', target.poles)]
+    critical = damping_gain(plant, pd, zeta=0.7, pade_order=2).critical_gain
+    if math.isfinite(critical):
+        marks.append((f'critical k = {critical:.3g}', locus.poles_at(critical)))
+    marks.append((f'k = {0.013 / pd.kp:.3g} (Kp = 0.013)', locus.poles_at(0.013 / pd.kp)))
+    save('fig15_root_locus.png', plots.root_locus_figure(
+        locus.poles, locus.gains, marks=marks, zoom=(-60.0, 10.0, 60.0),
+        title='Root locus of 1 + k L(s), PD of Table 1, Pade 2 (Fig. 15)'))
+    save('fig16_sine_amplitudes.png', plots.sine_design_figure(
+        plant, pid, [(f'A = {a:g} m', _PAPER_OMEGA, a) for a in _PAPER_AMPLITUDES],
+        k_gm_max=m_pid.gain_margin,
+        title='Sine surface, w = 0.628 rad/s: error vs K_GM, PID (Fig. 16)'))
+    save('fig18_sine_frequencies.png', plots.sine_design_figure(
+        plant, pid, [(f'w = {w:g} rad/s', w, 0.01) for w in _PAPER_FREQUENCIES],
+        k_gm_max=m_pid.gain_margin, e_max=e_max, k_gm_selected=_PAPER_KGM_SELECTED,
+        title='Sine surface, A = 0.01 m: error vs K_GM, PID (Figs. 18, 21)'))
+    for scenario, result in sim_results.items():
+        save(f'sim_{scenario}.png', plots.simulation_figure(
+            result, title=f'Simulation, {scenario} scenario (kp {gains.kp:.4g}, '
+                          f'kd {gains.kd:.4g}, ki {gains.ki:.4g})'))
+    return written
+
+
+def build_report(params, out_dir, *, params_file=None):
+    """
+    Write the figures and ``index.html`` of the report into ``out_dir``.
+
+    Parameters
+    ----------
+    params : forcectl_ros.params.ParameterSet
+        The resolved parameters (the configured loop, surface and task).
+    out_dir : str
+        Output folder (created).
+    params_file : str, optional
+        Shown in the report's header.
+
+    Returns
+    -------
+    str
+        Path of ``index.html``.
+    """
+    from .cli import analysis_summary, design_summary
+    from .margins import stability_margins
+    from .model import gains_from_params, plant_from_params
+    from .simulation import simulate
+
+    start = time.perf_counter()
+    os.makedirs(out_dir, exist_ok=True)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    plant = plant_from_params(params)
+    gains = gains_from_params(params)
+    margins = stability_margins(plant, gains)
+    analysis = analysis_summary(params)
+    sim_results = {}
+    sim_errors = []
+    for scenario in ('step', 'ramp', 'sine'):
+        try:
+            sim_results[scenario] = simulate(params, scenario=scenario)
+        except ForceCtlError as error:
+            sim_errors.append(f'{scenario}: {error}')
+    written = _figures(params, plant, gains, margins, analysis, out_dir, sim_results)
+
+    sections = [_section('Analysis of the configured loop', _analysis_section(analysis))]
+    try:
+        sections.append(_section('Design (maximum task speed under the margin constraints)',
+                                 _design_section(design_summary(params))))
+    except ForceCtlError as error:
+        sections.append(_section('Design', _error_block(f'infeasible: {error}')))
+    sections.append(_section('Tuning of Table 1', _tuning_section(plant)))
+    body = _simulation_section(params, analysis, sim_results)
+    body += ''.join(_error_block(text) for text in sim_errors)
+    sections.append(_section('Simulation checks', body))
+    sections.append(_section('Reproduction of the paper (Section 4)',
+                             _reproduction_section(plant, root)))
+    figures = []
+    for name, caption in FIGURES:
+        if name in written:
+            figures.append(f'<figure><a href="{name}"><img src="{name}" alt="{name}"></a>'
+                           f'<figcaption>{html.escape(caption)}</figcaption></figure>')
+    sections.append(_section('Figures', '\n'.join(figures)))
+    source = html.escape(params_file or 'config/paper.yaml')
+    elapsed = time.perf_counter() - start
+    page = (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        '<title>forcectl report</title>'
+        f'<style>{_CSS}</style></head><body>\n'
+        '<h1>forcectl report: direct force control on uneven surfaces</h1>\n'
+        f'<p class="note">Parameters: <code>{source}</code>; plant tau = '
+        f'{_fmt(plant.robot_time_constant)} s, T = {_fmt(plant.delay)} s, K = '
+        f'{_fmt(plant.stiffness)} N/m, tau_LP = {_fmt(plant.filter_time_constant)} s. '
+        f'Built in {elapsed:.1f} s.</p>\n'
+        + '\n'.join(sections) + '\n</body></html>\n')
+    index = os.path.join(out_dir, 'index.html')
+    with open(index, 'w', encoding='utf-8') as stream:
+        stream.write(page)
+    return index
