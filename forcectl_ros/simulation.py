@@ -1,0 +1,620 @@
+"""
+Closed-loop simulation of the force loop: nonlinear sample loop and linear fast path.
+
+:func:`simulate` runs the very objects the ROS nodes run
+(:class:`~forcectl_ros.control_law.ForceControlLaw`, optionally inside the
+:class:`~forcectl_ros.supervisor.Supervisor`, and
+:class:`~forcectl_ros.plant.PlantSimulator`) at the fixed step
+``1/control.rate``, in the order of the lockstep run over DDS: the plant's
+sample ``k`` (stamp ``k dt``) goes to the controller, its command drives
+``plant.step`` to sample ``k + 1``.  The robot is Euler-integrated like the
+paper's Simulink ``ode1``; the delay is an exact sample buffer.
+
+:func:`simulate_linear` is the same discrete loop (in contact, no saturation,
+no rate limit) as a closed-loop transfer function in ``z^-1`` run through
+``scipy.signal.lfilter``: a fast path for sweeps.  The two agree to rounding.
+
+Scenarios
+---------
+``step``
+    Set-point step from 0 to ``force_setpoint`` at ``t = 0``; the tool touches
+    a flat surface at zero force (``plant.initial_penetration``), the law is
+    at rest (the paper's Fig. 8, Table 1).  Overshoot and settling time are
+    those of the filtered force (after delay and filter, the signal the
+    paper's loop feeds back), 2 % band.
+``ramp`` / ``sine``
+    Steady contact at ``f_d`` (tool pressed ``f_d/K`` in, filter at ``f_d``),
+    tangential motion at ``task.tangential_velocity`` from the start, the
+    ``surface.slope`` ramp (Fig. 9) or the ``surface.amplitude`` /
+    ``surface.wavelength`` sine (Figs. 10, 17) beginning ``onset = 1 s`` in.
+``surface``
+    As ``ramp`` but over the configured ``surface.profile`` (e.g. trapezoid).
+
+Errors are ``e = f_d - f`` of the true contact force ``f`` (negative when the
+surface pushes the force above ``f_d``).
+"""
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .control_law import ControlLawSettings, ForceControlLaw
+from .errors import ParameterError
+from .plant import PlantSimulator, Surface
+
+__all__ = [
+    'SCENARIOS',
+    'Scenario',
+    'SimulationSummary',
+    'SimulationResult',
+    'LinearSimulation',
+    'simulate',
+    'simulate_linear',
+    'summarize',
+]
+
+SCENARIOS = ('step', 'ramp', 'sine', 'surface')
+"""Names accepted by :func:`simulate`."""
+
+_ONSET = 1.0
+_STEP_DURATION = 3.0
+_RAMP_AFTER = 5.0
+_PERIODS = 3
+
+
+def _step_metrics(t, y, final):
+    try:
+        from .stepmetrics import step_metrics
+    except ImportError:
+        step_metrics = None
+    if step_metrics is not None:
+        metrics = step_metrics(t, y, final)
+        return float(metrics.overshoot_percent), float(metrics.settling_time)
+    return _own_step_metrics(t, y, final)
+
+
+def _own_step_metrics(t, y, final, band=0.02):
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if not (final != 0.0 and np.all(np.isfinite(y))):
+        return math.nan, math.nan
+    overshoot = max(0.0, (float(np.max(y)) - final) / abs(final) * 100.0)
+    outside = np.nonzero(np.abs(y - final) > band * abs(final))[0]
+    if outside.size == 0:
+        return overshoot, float(t[0])
+    last = outside[-1]
+    if last + 1 >= len(t):
+        return overshoot, math.inf
+    return overshoot, float(t[last + 1] - t[0])
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """
+    A named simulation scenario built from the parameters.
+
+    Attributes
+    ----------
+    name : str
+        ``'step'``, ``'ramp'``, ``'sine'`` or ``'surface'``.
+    duration : float
+        Simulated time [s].
+    setpoint : float
+        Desired force f_d from ``t = 0`` [N].
+    initial_force : float
+        Steady contact force at start [N] (0 for the step: touching, no force).
+    surface : Surface
+        Unevenness along ``y``.
+    tangential_velocity : float
+        Tangential speed [m/s] (the robot moves already at ``t = 0``; 0 for the step).
+    y0 : float
+        Initial tangential position [m] (``surface.start - v_y * onset``).
+    onset : float
+        Time the unevenness begins [s] (0 for the step: the set-point step).
+    period : float
+        Period of the disturbance [s] (``wavelength / v_y``; ``nan`` if none).
+    """
+
+    name: str
+    duration: float
+    setpoint: float
+    initial_force: float
+    surface: Surface
+    tangential_velocity: float
+    y0: float
+    onset: float
+    period: float
+
+    @classmethod
+    def from_params(cls, params, name='step', duration=None):
+        """
+        Build a scenario.
+
+        Raises
+        ------
+        ParameterError
+            For an unknown name or a non-positive duration, or a disturbance
+            scenario with ``task.tangential_velocity = 0``.
+        """
+        if name not in SCENARIOS:
+            raise ParameterError('scenario', f'must be one of {", ".join(SCENARIOS)} '
+                                 f'(got {name!r})')
+        if duration is not None and not (math.isfinite(duration) and duration > 0.0):
+            raise ParameterError('duration', f'must be > 0 (got {duration!r})')
+        f_d = float(params['force_setpoint'])
+        if name == 'step':
+            pen = float(params.get('plant.initial_penetration', 0.0))
+            force0 = float(params['plant.stiffness']) * max(0.0, pen)
+            return cls(name='step', duration=duration or _STEP_DURATION, setpoint=f_d,
+                       initial_force=force0, surface=Surface('flat'),
+                       tangential_velocity=0.0, y0=0.0, onset=0.0, period=math.nan)
+        v_y = float(params['task.tangential_velocity'])
+        if not v_y > 0.0:
+            raise ParameterError('task.tangential_velocity',
+                                 f'must be > 0 for the {name} scenario (got {v_y!r})')
+        profile = {'ramp': 'ramp', 'sine': 'sine'}.get(name, params['surface.profile'])
+        surface = Surface(profile=profile, slope=float(params['surface.slope']),
+                          amplitude=float(params['surface.amplitude']),
+                          wavelength=float(params['surface.wavelength']),
+                          start=float(params['surface.start']))
+        period = surface.wavelength / v_y if profile in ('sine', 'trapezoid') else math.nan
+        if duration is None:
+            duration = _ONSET + (_PERIODS * period if math.isfinite(period) else _RAMP_AFTER)
+        return cls(name=name, duration=float(duration), setpoint=f_d, initial_force=f_d,
+                   surface=surface, tangential_velocity=v_y,
+                   y0=surface.start - v_y * _ONSET, onset=_ONSET, period=period)
+
+
+@dataclass(frozen=True)
+class SimulationSummary:
+    """
+    Summary metrics of one simulation (errors of the true contact force).
+
+    Attributes
+    ----------
+    overshoot_percent : float
+        Step: overshoot of the filtered force over f_d [%] (``nan`` otherwise).
+    settling_time : float
+        Step: last exit from the 2 % band of the filtered force [s]
+        (``inf`` if never settled, ``nan`` otherwise).
+    steady_state_error : float
+        Mean of ``f_d - f`` over the last 10 % of the run [N] (signed).
+    peak_error : float
+        Largest ``|f_d - f|`` after the disturbance onset [N]; for the step the
+        true-force overshoot ``max(f) - f_d`` [N].
+    error_amplitude : float
+        Half peak-to-peak of ``f_d - f`` over the last disturbance period
+        (the last 10 % of the run if there is none) [N].
+    max_abs_force_error : float
+        Largest ``|f_d - f|`` over the whole run [N].
+    stable : bool
+        The oscillation decays: the half peak-to-peak of the error about its
+        trend in the last fifth of the run is below 1.05 times that in the
+        fifth before (or below 1 mN), contact is kept after the onset, every
+        value is finite.
+    diverged : bool
+        ``not stable``.
+    lost_contact : bool
+        The true force dropped to 0 after the onset (step: after first reaching f_d).
+    """
+
+    overshoot_percent: float
+    settling_time: float
+    steady_state_error: float
+    peak_error: float
+    error_amplitude: float
+    max_abs_force_error: float
+    stable: bool
+    diverged: bool
+    lost_contact: bool
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """
+    Time series of one simulation (numpy arrays, one value per sample).
+
+    Attributes
+    ----------
+    t : ndarray
+        Sample times ``k dt`` [s].
+    setpoint, true_force, measured_force, filtered_force : ndarray
+        f_d, contact force, sensor output (delayed, noisy), filter output [N].
+    command, tangential_command : ndarray
+        Commanded normal and tangential velocity [m/s].
+    x, y : ndarray
+        Tool normal and tangential position [m].
+    surface_x : ndarray
+        Surface unevenness ``x_d(y)`` at the tool [m], positive toward the robot.
+    state : tuple of str
+        Supervisor state per sample (``'contact'`` everywhere without supervisor).
+    fault : tuple of str
+        Supervisor fault per sample (``''`` = none).
+    summary : SimulationSummary
+    scenario : str
+    gains : tuple
+        ``(kp, kd, ki)`` used.
+    rate : float
+        Control rate [Hz].
+    """
+
+    t: np.ndarray
+    setpoint: np.ndarray
+    true_force: np.ndarray
+    measured_force: np.ndarray
+    filtered_force: np.ndarray
+    command: np.ndarray
+    tangential_command: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    surface_x: np.ndarray
+    state: tuple
+    fault: tuple
+    summary: SimulationSummary
+    scenario: str
+    gains: tuple
+    rate: float
+
+    @property
+    def error(self):
+        """``f_d - f`` of the true force [N]."""
+        return self.setpoint - self.true_force
+
+
+def _gains_tuple(gains, params):
+    if gains is None:
+        return (float(params['pid.kp']), float(params['pid.kd']), float(params['pid.ki']))
+    if hasattr(gains, 'kp'):
+        return (float(gains.kp), float(getattr(gains, 'kd', 0.0)),
+                float(getattr(gains, 'ki', 0.0)))
+    if isinstance(gains, dict):
+        return (float(gains.get('kp', 0.0)), float(gains.get('kd', 0.0)),
+                float(gains.get('ki', 0.0)))
+    kp, kd, ki = (tuple(gains) + (0.0, 0.0))[:3]
+    return (float(kp), float(kd), float(ki))
+
+
+def simulate(params, scenario='step', duration=None, *, supervised=False, gains=None):
+    """
+    Run the nonlinear closed loop sample by sample.
+
+    Parameters
+    ----------
+    params : ParameterSet
+        All parameters (``resolve(values)`` without scope): plant, filter,
+        PID, command limits, surface, sensor (noise, bias, seed), control
+        rate, and the safety settings when ``supervised``.
+    scenario : str or Scenario
+        ``'step'``, ``'ramp'``, ``'sine'``, ``'surface'`` or a built :class:`Scenario`.
+    duration : float, optional
+        Simulated time [s]; default the scenario's own.
+    supervised : bool
+        Put the :class:`~forcectl_ros.supervisor.Supervisor` in the loop
+        (enabled at ``t = 0``; approach first).  A dropped sample holds the
+        previous command.
+    gains : PidGains or (kp, kd, ki), optional
+        Override of ``pid.kp/kd/ki``.
+
+    Returns
+    -------
+    SimulationResult
+    """
+    if not isinstance(scenario, Scenario):
+        scenario = Scenario.from_params(params, scenario, duration)
+    elif duration is not None:
+        scenario = replace(scenario, duration=float(duration))
+    rate = float(params['control.rate'])
+    if not (math.isfinite(rate) and rate > 0.0):
+        raise ParameterError('control.rate', f'must be > 0 (got {rate!r})')
+    dt = 1.0 / rate
+    kp, kd, ki = _gains_tuple(gains, params)
+    settings = ControlLawSettings.from_params(params, kp=kp, kd=kd, ki=ki,
+                                              force_setpoint=scenario.setpoint)
+    law = ForceControlLaw(settings)
+    law.reset(filtered_force=scenario.initial_force)
+    stiffness = float(params['plant.stiffness'])
+    plant = PlantSimulator.from_params(
+        params, dt=dt, surface=scenario.surface, y0=scenario.y0,
+        tangential_velocity=scenario.tangential_velocity,
+        initial_penetration=(scenario.initial_force / stiffness if scenario.name != 'step'
+                             else float(params.get('plant.initial_penetration', 0.0))))
+    n = int(round(scenario.duration * rate)) + 1
+    supervisor = None
+    if supervised:
+        from .supervisor import SafetySettings, Supervisor
+
+        supervisor = Supervisor(law, SafetySettings.from_params(params))
+        supervisor.enable(True)
+    meas = [0.0] * n
+    true = [0.0] * n
+    filt = [0.0] * n
+    cmd = [0.0] * n
+    tan = [0.0] * n
+    xs = [0.0] * n
+    ys = [0.0] * n
+    xd = [0.0] * n
+    step = plant.step
+    v_t = scenario.tangential_velocity
+    if supervisor is None:
+        update = law.update
+        for k in range(n):
+            m = plant.measured_force
+            meas[k] = m
+            true[k] = plant.true_force
+            xs[k] = plant.x
+            ys[k] = plant.y
+            xd[k] = plant.surface_x
+            u = update(m, dt)
+            filt[k] = law.filtered_force
+            cmd[k] = u
+            tan[k] = v_t
+            step(u, v_t, dt)
+        states = ('contact',) * n
+        faults = ('',) * n
+    else:
+        states = [''] * n
+        faults = [''] * n
+        on_sample = supervisor.on_sample
+        u = 0.0
+        w = 0.0
+        for k in range(n):
+            stamp = k * dt
+            m = plant.measured_force
+            meas[k] = m
+            true[k] = plant.true_force
+            xs[k] = plant.x
+            ys[k] = plant.y
+            xd[k] = plant.surface_x
+            command = on_sample(m, stamp, stamp)
+            if command is not None:
+                u = command.normal
+                w = command.tangential
+                states[k] = command.state
+                faults[k] = command.fault
+            else:
+                states[k] = supervisor.state
+                faults[k] = supervisor.fault_name
+            filt[k] = law.filtered_force
+            cmd[k] = u
+            tan[k] = w
+            step(u, w, dt)
+        states = tuple(states)
+        faults = tuple(faults)
+    t = np.arange(n) * dt
+    arrays = dict(t=t, setpoint=np.full(n, scenario.setpoint), true_force=np.array(true),
+                  measured_force=np.array(meas), filtered_force=np.array(filt),
+                  command=np.array(cmd), tangential_command=np.array(tan), x=np.array(xs),
+                  y=np.array(ys), surface_x=np.array(xd))
+    summary = summarize(scenario, arrays['t'], arrays['setpoint'], arrays['true_force'],
+                        arrays['filtered_force'])
+    return SimulationResult(**arrays, state=states, fault=faults, summary=summary,
+                            scenario=scenario.name, gains=(kp, kd, ki), rate=rate)
+
+
+def summarize(scenario, t, setpoint, true_force, filtered_force):
+    """
+    Compute the :class:`SimulationSummary` of a run.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Gives the onset, the period and whether it is a step.
+    t, setpoint, true_force, filtered_force : array_like
+        Time series [s], [N].
+    """
+    t = np.asarray(t, dtype=float)
+    r = np.asarray(setpoint, dtype=float)
+    f = np.asarray(true_force, dtype=float)
+    yf = np.asarray(filtered_force, dtype=float)
+    e = r - f
+    n = len(t)
+    finite = bool(np.all(np.isfinite(e)) and np.all(np.isfinite(yf)))
+    dt = float(t[1] - t[0]) if n > 1 else 1.0
+    tail = max(1, n // 10)
+    if scenario.name == 'step':
+        overshoot, settling = _step_metrics(t, yf, float(r[-1]))
+        peak = float(np.max(f) - r[-1])
+        reached = np.nonzero(f >= r)[0]
+        after = reached[0] if reached.size else n
+    else:
+        overshoot, settling = math.nan, math.nan
+        after = min(n - 1, int(math.ceil(scenario.onset / dt - 1e-9)))
+        peak = float(np.max(np.abs(e[after:])))
+    if math.isfinite(scenario.period):
+        last = max(1, min(n, int(round(scenario.period / dt))))
+    else:
+        last = tail
+    window = e[n - last:]
+    amplitude = float(np.max(window) - np.min(window)) / 2.0
+    lost = bool(after < n and np.any(f[after:] <= 0.0))
+    stable = finite and not lost and _decays(e, n)
+    return SimulationSummary(
+        overshoot_percent=float(overshoot), settling_time=float(settling),
+        steady_state_error=float(np.mean(e[n - tail:])), peak_error=peak,
+        error_amplitude=amplitude, max_abs_force_error=float(np.max(np.abs(e))),
+        stable=bool(stable), diverged=not stable, lost_contact=lost)
+
+
+def _decays(e, n):
+    fifth = n // 5
+    if fifth < 4:
+        return True
+
+    def swing(segment):
+        # Half peak-to-peak about the straight-line trend (a ramp error is not an oscillation).
+        k = np.arange(len(segment), dtype=float)
+        coeffs = np.polyfit(k, segment, 1)
+        residual = segment - np.polyval(coeffs, k)
+        return float(np.max(residual) - np.min(residual)) / 2.0
+
+    late = swing(e[n - fifth:])
+    early = swing(e[n - 2 * fifth:n - fifth])
+    return late < 1e-3 or late < 1.05 * early
+
+
+@dataclass(frozen=True)
+class LinearSimulation:
+    """
+    Output of :func:`simulate_linear` (arrays per sample).
+
+    Attributes
+    ----------
+    t : ndarray
+        ``k dt`` [s].
+    setpoint, disturbance : ndarray
+        Inputs: f_d [N] and ``x_d`` [m].
+    true_force, measured_force, filtered_force : ndarray
+        Contact force, delayed sensor force, filter output [N].
+    command : ndarray
+        Normal velocity command [m/s].
+    error : ndarray
+        ``f_d - f`` of the true force [N].
+    """
+
+    t: np.ndarray
+    setpoint: np.ndarray
+    disturbance: np.ndarray
+    true_force: np.ndarray
+    measured_force: np.ndarray
+    filtered_force: np.ndarray
+    command: np.ndarray
+    error: np.ndarray
+
+
+def _poly_add(a, b):
+    out = np.zeros(max(len(a), len(b)))
+    out[:len(a)] += a
+    out[:len(b)] += b
+    return out
+
+
+def loop_polynomials(plant, gains, rate, derivative_on='error',
+                     derivative_filter_time_constant=0.0):
+    """
+    Polynomials in ``z^-1`` (ascending powers) of the discrete loop of :func:`simulate`.
+
+    Returns
+    -------
+    dict
+        ``robot`` (num, den) ``X/U``; ``filter`` (num, den) ``F_filt/F_meas``;
+        ``controller_reference`` and ``controller_feedback`` (num, common den)
+        with ``U = C1 F_d - C2 F_filt``; ``delay`` (samples); ``characteristic``
+        the closed-loop denominator ``dP dC dF + K nP nC2 nF z^-n``.
+    """
+    tau = float(plant.robot_time_constant)
+    tau_lp = float(plant.filter_time_constant)
+    stiffness = float(plant.stiffness)
+    dt = 1.0 / float(rate)
+    n = int(round(float(plant.delay) / dt))
+    kp, kd, ki = gains
+    a = dt / tau
+    n_p = np.array([0.0, 0.0, a * dt])
+    d_p = np.convolve([1.0, -1.0], [1.0, -(1.0 - a)])
+    beta = math.exp(-dt / tau_lp)
+    n_f = np.array([0.0, 1.0 - beta])
+    d_f = np.array([1.0, -beta])
+    tf = float(derivative_filter_time_constant)
+    dd = np.array([tf + dt, -tf])
+    if ki > 0.0:
+        d_c = np.convolve([1.0, -1.0], dd)
+        c_p = kp * d_c
+        c_i = ki * dt * np.convolve([0.0, 1.0], dd)
+        c_d = kd * np.convolve([1.0, -1.0], [1.0, -1.0])
+    else:
+        d_c = dd
+        c_p = kp * dd
+        c_i = np.zeros(1)
+        c_d = kd * np.array([1.0, -1.0])
+    c_pi = _poly_add(c_p, c_i)
+    c2 = _poly_add(c_pi, c_d)
+    c1 = c2 if derivative_on == 'error' else c_pi
+    open_num = stiffness * np.convolve(np.convolve(n_p, c2), n_f)
+    open_num = np.concatenate([np.zeros(n), open_num])
+    char = _poly_add(np.convolve(np.convolve(d_p, d_c), d_f), open_num)
+    return {'robot': (n_p, d_p), 'filter': (n_f, d_f), 'controller_reference': (c1, d_c),
+            'controller_feedback': (c2, d_c), 'delay': n, 'characteristic': char,
+            'stiffness': stiffness}
+
+
+def simulate_linear(plant, gains, duration=None, *, rate=1000.0, setpoint=50.0,
+                    disturbance=None, initial_force=0.0, derivative_on='error',
+                    derivative_filter_time_constant=0.0):
+    """
+    Run the discrete loop of :func:`simulate` as a linear filter (in contact, unsaturated).
+
+    The closed-loop transfer functions ``F/F_d = K nP nC1 dF / D`` and
+    ``F/X_d = K dP dC dF / D`` (``D`` from :func:`loop_polynomials`) are run
+    through ``scipy.signal.lfilter`` from the equilibrium at ``initial_force``
+    (law at rest, tool pressed ``initial_force/K`` in).
+
+    Parameters
+    ----------
+    plant : Plant
+        ``robot_time_constant``, ``delay``, ``stiffness``, ``filter_time_constant``.
+    gains : PidGains or (kp, kd, ki)
+    duration : float, optional
+        Simulated time [s]; default from the length of an array input, else 3 s.
+    rate : float
+        Sample rate [Hz].
+    setpoint : float or array_like
+        f_d per sample [N] (a scalar: from ``t = 0``, a step from
+        ``initial_force``).
+    disturbance : array_like, optional
+        ``x_d`` per sample [m] (positive toward the robot), default 0.
+    initial_force : float
+        Steady force (and filter state) before ``t = 0`` [N].
+    derivative_on : str
+        ``'error'`` or ``'measurement'``.
+    derivative_filter_time_constant : float
+        As ``pid.derivative_filter_time_constant`` [s].
+
+    Returns
+    -------
+    LinearSimulation
+    """
+    from scipy.signal import lfilter
+
+    if not (math.isfinite(rate) and rate > 0.0):
+        raise ParameterError('control.rate', f'must be > 0 (got {rate!r})')
+    if derivative_on not in ('error', 'measurement'):
+        raise ParameterError('pid.derivative_on', f'must be error or measurement '
+                             f'(got {derivative_on!r})')
+    kp, kd, ki = _gains_tuple(gains, None) if gains is not None else (None, None, None)
+    if kp is None:
+        raise ParameterError('pid.kp', 'gains are required')
+    lengths = [len(np.atleast_1d(v)) for v in (setpoint, disturbance)
+               if v is not None and np.ndim(v) > 0]
+    if duration is not None:
+        n = int(round(duration * rate)) + 1
+    elif lengths:
+        n = max(lengths)
+    else:
+        n = int(round(_STEP_DURATION * rate)) + 1
+    r = np.broadcast_to(np.asarray(setpoint, dtype=float), (n,)) if np.ndim(setpoint) == 0 \
+        else np.asarray(setpoint, dtype=float)[:n]
+    h = np.zeros(n) if disturbance is None else np.asarray(disturbance, dtype=float)[:n]
+    if len(r) < n or len(h) < n:
+        raise ValueError('setpoint and disturbance arrays must cover the duration')
+    poly = loop_polynomials(plant, (kp, kd, ki), rate, derivative_on,
+                            derivative_filter_time_constant)
+    n_p, d_p = poly['robot']
+    n_f, d_f = poly['filter']
+    c1, d_c = poly['controller_reference']
+    c2, _ = poly['controller_feedback']
+    char = poly['characteristic']
+    stiffness = poly['stiffness']
+    delay = poly['delay']
+    dr = r - initial_force
+    f_from_r = stiffness * np.convolve(np.convolve(n_p, c1), d_f)
+    f_from_h = stiffness * np.convolve(np.convolve(d_p, d_c), d_f)
+    df = lfilter(f_from_r, char, dr) + lfilter(f_from_h, char, h)
+    f = initial_force + df
+    dm = np.concatenate([np.zeros(delay), df[:n - delay]]) if delay else df
+    dyf = lfilter(n_f, d_f, dm)
+    du = lfilter(c1, d_c, dr) - lfilter(c2, d_c, dyf)
+    t = np.arange(n) / rate
+    return LinearSimulation(t=t, setpoint=np.array(r), disturbance=np.array(h), true_force=f,
+                            measured_force=initial_force + dm,
+                            filtered_force=initial_force + dyf, command=du,
+                            error=r - f)
