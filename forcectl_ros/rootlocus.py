@@ -21,6 +21,7 @@ from .model import delay_free_polynomials
 
 __all__ = [
     'RootLocusResult',
+    'RootLocus',
     'pade_loop_polynomials',
     'closed_loop_poles',
     'dominant_damping',
@@ -58,7 +59,8 @@ class RootLocusResult:
     locus_gains : ndarray
         Gains of the sampled locus (for plots).
     locus_poles : ndarray
-        Poles of the sampled locus, shape ``(len(locus_gains), order)``, sorted per row.
+        Poles of the sampled locus, shape ``(len(locus_gains), order)``, one continuous
+        branch per column.
     """
 
     gain: float
@@ -117,21 +119,72 @@ def dominant_damping(poles):
     return float(-pair[0].real / abs(pair[0]))
 
 
-def root_locus(plant, gains, locus_gains, pade_order=2):
+@dataclass(frozen=True)
+class RootLocus:
     """
-    Return the closed-loop poles for each multiplier in ``locus_gains``.
+    Sampled root locus of ``den(s) + k num(s) = 0``.
+
+    Attributes
+    ----------
+    gains : ndarray
+        Multipliers ``k`` on the whole controller, increasing, starting at 0.
+    poles : ndarray
+        Closed-loop poles [rad/s], shape ``(len(gains), order)``; each column is one
+        continuous branch (poles matched to the nearest of the previous row).
+    num, den : ndarray
+        Polynomials of the Pade loop ``L(s) = num/den``.
+    """
+
+    gains: np.ndarray
+    poles: np.ndarray = field(repr=False)
+    num: np.ndarray = field(repr=False)
+    den: np.ndarray = field(repr=False)
+
+    def poles_at(self, k):
+        """Return the closed-loop poles at multiplier ``k`` [rad/s]."""
+        return closed_loop_poles(self.num, self.den, float(k))
+
+
+def _branches(rows):
+    """Reorder each row so that columns follow continuous branches."""
+    from scipy.optimize import linear_sum_assignment
+
+    ordered = [np.sort_complex(rows[0])]
+    for row in rows[1:]:
+        previous = ordered[-1]
+        cost = np.abs(previous[:, None] - row[None, :])
+        _, columns = linear_sum_assignment(cost)
+        ordered.append(row[columns])
+    return np.array(ordered)
+
+
+def root_locus(plant, gains, pade_order=2, gains_values=None):
+    """
+    Return the root locus of ``1 + k L_pade(s)`` over multipliers ``k``.
+
+    Parameters
+    ----------
+    plant : Plant
+    gains : PidGains
+        The controller that ``k`` scales.
+    pade_order : int
+        Order of the Pade delay (the paper's Fig. 15 uses 2).
+    gains_values : array_like, optional
+        Multipliers to sample; default 0 then 600 log-spaced from 1e-3 to 1e2.
 
     Returns
     -------
-    ndarray
-        Shape ``(len(locus_gains), order)``; each row sorted by real part.
+    RootLocus
     """
     num, den = pade_loop_polynomials(plant, gains, pade_order)
-    rows = []
-    for k in np.asarray(locus_gains, dtype=float):
-        poles = closed_loop_poles(num, den, k)
-        rows.append(np.sort_complex(poles))
-    return np.array(rows)
+    if gains_values is None:
+        ks = np.concatenate(([0.0], np.logspace(-3.0, 2.0, 600)))
+    else:
+        ks = np.sort(np.asarray(gains_values, dtype=float).reshape(-1))
+        if ks.size == 0 or not np.all(np.isfinite(ks)) or ks[0] < 0.0:
+            raise ParameterError('gains_values', 'must be finite multipliers >= 0')
+    rows = [closed_loop_poles(num, den, k) for k in ks]
+    return RootLocus(gains=ks, poles=_branches(rows), num=num, den=den)
 
 
 def damping_gain(plant, gains, zeta=0.7, pade_order=2, *, k_min=1e-4, k_max=1e4,
@@ -192,7 +245,7 @@ def damping_gain(plant, gains, zeta=0.7, pade_order=2, *, k_min=1e-4, k_max=1e4,
             pole_set = closed_loop_poles(num, den, gain)
             pair = _dominant_pair(pole_set)
             break
-    locus = np.array([np.sort_complex(p) for p in poles])
+    locus = _branches(poles)
     return RootLocusResult(gain=float(gain), critical_gain=float(critical), zeta=float(zeta),
                            pade_order=int(pade_order), poles=pole_set,
                            dominant_poles=pair if pair is not None else np.array([]),
