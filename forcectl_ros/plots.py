@@ -187,19 +187,23 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
         top = 1.1 * k_gm_max if k_gm_max and math.isfinite(k_gm_max) else 7.0
         k_gm = np.linspace(0.1, top, 200)
     k_gm = np.asarray(k_gm, dtype=float)
-    figure, axes = new_figure()
+    figure, axes = new_figure(size=(8.5, 4.5))
     ax = axes[0, 0]
+    lowest = math.inf
     for index, (label, omega, amplitude) in enumerate(cases):
         color = _COLORS[index % len(_COLORS)]
         exact = [sine_force_error_amplitude(plant, gains.scaled(k), omega, amplitude)
                  for k in k_gm]
         paper = [sine_force_error_amplitude_paper(plant, gains.scaled(k), omega, amplitude)
                  for k in k_gm]
-        ax.plot(k_gm, exact, color=color, label=f'{label} exact')
-        ax.plot(k_gm, paper, color=color, linestyle='--', linewidth=1.0,
-                label=f'{label} Eq. (6)')
+        lowest = min(lowest, min(exact), min(paper))
+        ax.plot(k_gm, exact, color=color, label=label)
+        ax.plot(k_gm, paper, color=color, linestyle='--', linewidth=1.0)
+    ax.plot([], [], color='tab:gray', label='exact |K/(1+K_GM L)| A')
+    ax.plot([], [], color='tab:gray', linestyle='--', linewidth=1.0,
+            label='Eq. (6): A/(K_GM |Gc||G|)')
     if e_max is not None:
-        ax.axhline(e_max, color='tab:red', linestyle='--', linewidth=1.2,
+        ax.axhline(e_max, color='tab:red', linestyle='-.', linewidth=1.2,
                    label=f'e_max = {e_max:g} N')
     if k_gm_max is not None and math.isfinite(k_gm_max):
         ax.axvline(k_gm_max, color='black', linewidth=1.4,
@@ -207,17 +211,19 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
     if k_gm_selected is not None:
         ax.axvline(k_gm_selected, color='tab:gray', linestyle=':', linewidth=1.4,
                    label=f'selected K_GM = {k_gm_selected:g}')
-    if e_max is not None and k_gm_selected is not None:
-        ax.fill_between([k_gm[0], k_gm_selected], 1e-9 if log_y else 0.0, e_max,
-                        color='tab:green', alpha=0.10)
     if log_y:
         ax.set_yscale('log')
+    bottom = 0.5 * lowest if log_y and lowest > 0.0 else 0.0
+    ax.set_ylim(bottom=bottom)
+    if e_max is not None and k_gm_selected is not None:
+        ax.fill_between([k_gm[0], k_gm_selected], bottom, e_max, color='tab:green', alpha=0.10,
+                        label='e <= e_max at K_GM <= selected')
     ax.set_xlim(k_gm[0], k_gm[-1])
     ax.set_xlabel('control magnitude K_GM (all gains scaled) [-]')
     ax.set_ylabel('force error amplitude [N]')
     ax.set_title(title or 'Sinusoidal surface: force error vs control magnitude')
     ax.grid(True, which='both', alpha=0.3)
-    ax.legend(fontsize='x-small', ncol=2, loc='upper right')
+    ax.legend(fontsize='small', loc='upper left', bbox_to_anchor=(1.01, 1.0))
     return figure
 
 
@@ -314,9 +320,8 @@ def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None)
     markers = ('s', 'D', '^', 'v', 'P')
     for panel in range(panels):
         ax = axes[panel, 0]
-        for column in range(branches.shape[1]):
-            ax.plot(branches[:, column].real, branches[:, column].imag, '.',
-                    color=_COLORS[column % len(_COLORS)], markersize=1.5)
+        ax.plot(branches.real.ravel(), branches.imag.ravel(), '.', color='tab:blue',
+                markersize=1.5, label='closed-loop poles, k from 0 up')
         ax.plot(branches[0].real, branches[0].imag, 'x', color='black', markersize=8,
                 label=f'open-loop poles (k = {gain_values[0]:g})')
         for index, (label, poles) in enumerate(marks):
@@ -336,7 +341,7 @@ def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None)
             ax.set_title('zoom around the origin', fontsize='medium')
         else:
             ax.set_title(title or 'Root locus of 1 + k L(s) (2nd-order Pade delay)')
-            ax.legend(fontsize='small', loc='upper left')
+            ax.legend(fontsize='small', loc='center')
     return figure
 
 
@@ -395,7 +400,7 @@ def simulation_figure(result, *, title=None):
     matplotlib.figure.Figure
     """
     t = np.asarray(result.t)
-    figure, axes = new_figure(2, 1, size=(7.5, 5.5), sharex=True, height_ratios=(3, 1))
+    figure, axes = new_figure(2, 1, size=(9.0, 5.5), sharex=True, height_ratios=(3, 1))
     ax, ax_surface = axes[0, 0], axes[1, 0]
     ax.plot(t, result.setpoint, color='black', linestyle='--', linewidth=1.0,
             label='set-point f_d')
@@ -406,9 +411,11 @@ def simulation_figure(result, *, title=None):
     ax.set_ylabel('normal force [N]')
     ax.set_title(title or 'Closed-loop simulation')
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize='small', loc='lower right')
-    ax_surface.plot(t, 1000.0 * np.asarray(result.surface_x), color='tab:brown')
-    ax_surface.set_ylabel('surface x_e [mm]')
+    ax.legend(fontsize='small', loc='upper left', bbox_to_anchor=(1.01, 1.0))
+    ax_surface.plot(t, 1000.0 * np.asarray(result.surface_x), color='tab:brown',
+                    label='surface x_d(y)\n(+ = toward the tool)')
+    ax_surface.legend(fontsize='small', loc='upper left', bbox_to_anchor=(1.01, 1.0))
+    ax_surface.set_ylabel('surface x_d [mm]')
     ax_surface.set_xlabel('time [s]')
     ax_surface.grid(True, alpha=0.3)
     return figure

@@ -354,7 +354,7 @@ def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
         written[name] = plots.save_figure(figure, os.path.join(out_dir, name))
 
     save('fig05_ramp_curves.png', plots.ramp_design_figure(
-        gains, rates, rate_labels=labels,
+        gains, rates, rate_labels=labels, y_max=2.0 * max(rates) / gains.kp,
         kp_bounds=[('gain-margin bound K_GM,max Kp', bound),
                    ('Kp-only bound', margins.kp_only_gain_margin * gains.kp)],
         title='Ramp steady-state error vs Kp (Figs. 5, 6)'))
@@ -380,15 +380,19 @@ def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
     save('fig11_bode.png', plots.bode_figure(
         [('PD (Table 1)', plant, pd, m_pd), ('PID (Table 1)', plant, pid, m_pid)],
         title='Open loop L(jw), exact delay (Fig. 11)'))
-    locus = root_locus(plant, pd, pade_order=2)
     target = damping_gain(plant, pd, zeta=0.7, pade_order=2)
+    critical = target.critical_gain
+    top = 1.5 * critical if math.isfinite(critical) else 20.0
+    k_values = np.concatenate([[0.0], np.geomspace(1e-3, top, 600)])
+    branches = root_locus(plant, pd, k_values, pade_order=2)
     marks = [(f'k = {target.gain:.3g} (damping 0.7)', target.poles)]
-    critical = damping_gain(plant, pd, zeta=0.7, pade_order=2).critical_gain
     if math.isfinite(critical):
-        marks.append((f'critical k = {critical:.3g}', locus.poles_at(critical)))
-    marks.append((f'k = {0.013 / pd.kp:.3g} (Kp = 0.013)', locus.poles_at(0.013 / pd.kp)))
+        marks.append((f'critical k = {critical:.3g}',
+                      root_locus(plant, pd, [critical], pade_order=2)[0]))
+    k_013 = 0.013 / pd.kp
+    marks.append((f'k = {k_013:.3g} (Kp = 0.013)', root_locus(plant, pd, [k_013], 2)[0]))
     save('fig15_root_locus.png', plots.root_locus_figure(
-        locus.poles, locus.gains, marks=marks, zoom=(-60.0, 10.0, 60.0),
+        branches, k_values, marks=marks, zoom=(-40.0, 5.0, 40.0),
         title='Root locus of 1 + k L(s), PD of Table 1, Pade 2 (Fig. 15)'))
     save('fig16_sine_amplitudes.png', plots.sine_design_figure(
         plant, pid, [(f'A = {a:g} m', _PAPER_OMEGA, a) for a in _PAPER_AMPLITUDES],
