@@ -54,7 +54,7 @@ class DesignServiceNode(Node):
 
     def __init__(self, node_name=NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
-        self._parameters = NodeParameters(self, DESIGN)
+        self._schema = NodeParameters(self, DESIGN)
         self._push_group = ReentrantCallbackGroup()
         self._clients = {}
         self.last_latency = float('nan')
@@ -62,18 +62,18 @@ class DesignServiceNode(Node):
             Trigger, '~/design', self._on_design,
             callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(
-            f'{self.get_name()} ready: ~/design ({self._parameters["design.structure"]}, '
-            f'min gain margin {self._parameters["design.min_gain_margin"]:g}, apply_to '
-            f'{self._parameters["design.apply_to"] or "off"})')
+            f'{self.get_name()} ready: ~/design ({self._schema["design.structure"]}, '
+            f'min gain margin {self._schema["design.min_gain_margin"]:g}, apply_to '
+            f'{self._schema["design.apply_to"] or "off"})')
 
     @property
     def params(self):
         """The node's current parameters (:class:`forcectl_ros.params.ParameterSet`)."""
-        return self._parameters.params
+        return self._schema.params
 
     async def _on_design(self, request, response):
         start = time.perf_counter()
-        params = resolve(dict(self._parameters.params))  # every key, defaults outside the scope
+        params = resolve(dict(self._schema.params))  # every key, defaults outside the scope
         try:
             document = design_summary(params)
         except InfeasibleDesignError as error:

@@ -81,9 +81,9 @@ class SimPlantNode(Node):
 
     def __init__(self, node_name=NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
-        self._parameters = NodeParameters(self, PLANT, read_only=READ_ONLY,
+        self._schema = NodeParameters(self, PLANT, read_only=READ_ONLY,
                                           check=self._check, on_change=self._apply)
-        p = self._parameters.params
+        p = self._schema.params
         self.lockstep = p['lockstep']
         self._dt_ns = max(1, round(1e9 / p['sensor.rate']))
         self.plant = PlantSimulator.from_params(p, dt=1.0 / p['sensor.rate'])
@@ -129,7 +129,7 @@ class SimPlantNode(Node):
     @property
     def params(self):
         """The node's current parameters (:class:`forcectl_ros.params.ParameterSet`)."""
-        return self._parameters.params
+        return self._schema.params
 
     @staticmethod
     def _check(params, changed):

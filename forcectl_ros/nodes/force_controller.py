@@ -1,0 +1,364 @@
+"""
+The ``force_controller`` node: force in (WrenchStamped), velocity out (Twist).
+
+A thin shell around the core: the very :class:`~forcectl_ros.control_law.ForceControlLaw`
+and :class:`~forcectl_ros.supervisor.Supervisor` objects the offline simulator
+uses, called in the same order, so a lockstep run over DDS equals
+``forcectl simulate`` sample for sample.
+
+Topics
+------
+``wrench`` (in, geometry_msgs/WrenchStamped, sensor-data QoS: best effort, so
+reliable and best-effort publishers both match)
+    The pressing force is ``force_sign * wrench.force.<axis.normal>``; with
+    ``sensor.frame_id`` set, a sample in another frame is refused.  The filter and
+    the derivative use the interval between header stamps (receive time when the
+    stamp is zero).
+``cmd_vel`` (out, geometry_msgs/Twist or TwistStamped with ``command.stamped``;
+reliable, depth 10)
+    ``linear.<axis.normal> = force_sign * v_normal`` (positive = into the
+    surface for ``force_sign = +1``), ``linear.<axis.tangential> =
+    task.tangential_velocity`` only while in contact and enabled, all else 0.
+``~/state`` (out, geometry_msgs/Vector3Stamped, one per command)
+    ``x`` filtered force [N], ``y`` error ``f_d - f_filtered`` [N], ``z`` normal
+    velocity command [m/s]; stamp of the sample.
+``/diagnostics`` (out, diagnostic_msgs/DiagnosticArray at ``diagnostics.rate``)
+    State, fault reason, input rate, filtered force, error RMS, processing
+    latency, dropped-sample counters.
+
+Services
+--------
+``~/enable`` (std_srvs/SetBool), ``~/tare`` (std_srvs/Trigger: average the next
+``sensor.tare_samples`` samples as the bias), ``~/reset`` (std_srvs/Trigger:
+clear a latched fault).
+
+Timing
+------
+``control.mode: event`` (default) runs the law on each sample;
+``control.mode: timer`` at ``control.rate`` on the latest sample.  In both
+modes a timer at ``control.rate`` runs the watchdog, judged by receive time on
+the steady clock (never by header stamps).
+"""
+
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+from rclpy.node import Node
+from std_srvs.srv import SetBool, Trigger
+
+from ..control_law import ControlLawSettings, ForceControlLaw
+from ..errors import ParameterError
+from ..margins import stability_margins
+from ..model import gains_from_params, plant_from_params
+from ..params import CONTROLLER
+from ..supervisor import SafetySettings, Supervisor
+from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, axis_reader, set_stamp
+from .ros_params import NodeParameters
+from .runner import run
+
+__all__ = ['ForceControllerNode', 'main', 'NODE_NAME', 'READ_ONLY', 'LIVE_KEYS',
+           'check_gain_margin', 'STATE_CODES']
+
+NODE_NAME = 'force_controller'
+
+READ_ONLY = ('control.mode', 'control.rate', 'command.stamped', 'axis.normal',
+             'axis.tangential', 'force_sign', 'diagnostics.rate', 'autostart')
+"""Keys fixed at start (message types, axes, timers)."""
+
+LIVE_KEYS = ('pid.kp', 'pid.kd', 'pid.ki', 'force_setpoint', 'sensor.frame_id',
+             'command.frame_id', 'safety.allow_low_margin', 'design.min_gain_margin')
+"""Keys applied at once while running (gains bumpless through ``set_gains``); every other
+key rebuilds the law and the supervisor, which is only allowed while disabled."""
+
+STATE_CODES = {'disabled': 0, 'approach': 1, 'contact': 2, 'fault': 3}
+"""Numeric state in ``/diagnostics`` (``state_code``)."""
+
+_MARGIN_KEYS = ('pid.kp', 'pid.kd', 'pid.ki', 'plant.robot_time_constant', 'plant.delay',
+                'plant.stiffness', 'filter.time_constant', 'design.min_gain_margin',
+                'safety.allow_low_margin')
+
+
+def check_gain_margin(params, changed):
+    """
+    Refuse gains whose gain margin on the configured plant is below ``design.min_gain_margin``.
+
+    Parameters
+    ----------
+    params : Mapping
+        Candidate parameters (``pid.*``, ``plant.*``, ``filter.time_constant``,
+        ``design.min_gain_margin``, ``safety.allow_low_margin``).
+    changed : tuple of str
+        Keys being changed; nothing is computed unless one of them affects the margin.
+
+    Raises
+    ------
+    ParameterError
+        Naming the first changed gain (or plant key), unless ``safety.allow_low_margin``.
+    """
+    if params['safety.allow_low_margin']:
+        return
+    relevant = [key for key in changed if key in _MARGIN_KEYS]
+    if not relevant:
+        return
+    margins = stability_margins(plant_from_params(params), gains_from_params(params))
+    limit = params['design.min_gain_margin']
+    if not margins.gain_margin >= limit:
+        gains = [key for key in relevant if key.startswith('pid.')]
+        key = (gains or relevant)[0]
+        raise ParameterError(
+            key, f'gain margin {margins.gain_margin:.3g} of kp={params["pid.kp"]:g} '
+            f'kd={params["pid.kd"]:g} ki={params["pid.ki"]:g} on this plant is below '
+            f'design.min_gain_margin {limit:g} (set safety.allow_low_margin to accept it)')
+
+
+class ForceControllerNode(Node):
+    """
+    Node ``force_controller``.
+
+    Parameters
+    ----------
+    node_name : str
+        Node name (default ``force_controller``).
+    **kwargs
+        Passed to :class:`rclpy.node.Node` (``context=``, ``parameter_overrides=``...).
+
+    Raises
+    ------
+    ForceCtlError
+        For invalid parameters at start (the message names the key).
+    """
+
+    def __init__(self, node_name=NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._schema = NodeParameters(self, CONTROLLER, read_only=READ_ONLY,
+                                          check=self._check, on_change=self._apply)
+        p = self._schema.params
+        self._build_core(p)
+        self._timer_mode = p['control.mode'] == 'timer'
+        self._get_force = axis_reader(p['axis.normal'])
+        self._sign = p['force_sign']
+        self._frame_id = p['sensor.frame_id']
+        self._writer = TwistWriter(stamped=p['command.stamped'], normal_axis=p['axis.normal'],
+                                   tangential_axis=p['axis.tangential'], sign=p['force_sign'],
+                                   frame_id=p['command.frame_id'])
+        self._clock = self.get_clock()
+        self._stamp_epoch_ns = None
+        self._state_msg = Vector3Stamped()
+        self._state_msg.header.frame_id = p['sensor.frame_id']
+        self._last_state = None
+        self._last_fault = None
+        self._reset_window()
+        self.samples_received = 0
+        self.commands_published = 0
+        self.frame_mismatches = 0
+        self._cmd_pub = self.create_publisher(self._writer.msg_type, 'cmd_vel', COMMAND_QOS)
+        self._state_pub = self.create_publisher(Vector3Stamped, '~/state', STATE_QOS)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._wrench_sub = self.create_subscription(WrenchStamped, 'wrench', self._on_wrench,
+                                                    SENSOR_QOS)
+        self.create_service(SetBool, '~/enable', self._on_enable)
+        self.create_service(Trigger, '~/tare', self._on_tare)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self._tick_timer = self.create_timer(1.0 / p['control.rate'], self._on_tick)
+        self._diag_timer = self.create_timer(1.0 / p['diagnostics.rate'], self._on_diagnostics)
+        if p['autostart']:
+            self.supervisor.enable(True)
+        self._log_transition()
+        self.get_logger().info(
+            f'{self.get_name()} ready: {p["control.mode"]} mode at {p["control.rate"]:g} Hz, '
+            f'f_d={p["force_setpoint"]:g} N, kp={p["pid.kp"]:g} kd={p["pid.kd"]:g} '
+            f'ki={p["pid.ki"]:g}, normal axis {p["axis.normal"]} (sign {p["force_sign"]:+g}), '
+            + ('enabled' if p['autostart'] else 'waiting for ~/enable'))
+
+    # ------------------------------------------------------------- the core
+    def _build_core(self, params):
+        self.law = ForceControlLaw(ControlLawSettings.from_params(params))
+        self.supervisor = Supervisor(self.law, SafetySettings.from_params(params))
+
+    @property
+    def params(self):
+        """The node's current parameters (:class:`forcectl_ros.params.ParameterSet`)."""
+        return self._schema.params
+
+    @property
+    def state(self):
+        """Supervisor state: ``disabled``, ``approach``, ``contact`` or ``fault``."""
+        return self.supervisor.state
+
+    # ------------------------------------------------------------ parameters
+    def _check(self, params, changed):
+        check_gain_margin(params, changed)
+        rebuild = [key for key in changed if key not in LIVE_KEYS]
+        if rebuild and getattr(self, 'supervisor', None) is not None:
+            if self.supervisor.state != 'disabled':
+                raise ParameterError(
+                    rebuild[0], 'can only change while disabled (call ~/enable false first); '
+                    'live keys: ' + ', '.join(LIVE_KEYS))
+            # Build the new objects now so that their own checks can refuse the change.
+            ForceControlLaw(ControlLawSettings.from_params(params))
+            SafetySettings.from_params(params)
+
+    def _apply(self, params, changed):
+        if any(key not in LIVE_KEYS for key in changed):
+            self._build_core(params)
+        else:
+            if any(key.startswith('pid.') for key in changed):
+                self.law.set_gains(params['pid.kp'], params['pid.kd'], params['pid.ki'])
+            if 'force_setpoint' in changed:
+                self.supervisor.set_setpoint(params['force_setpoint'])
+        self._frame_id = params['sensor.frame_id']
+        self._state_msg.header.frame_id = params['sensor.frame_id']
+        if self._writer.stamped:
+            self._writer.msg.header.frame_id = params['command.frame_id']
+        self.get_logger().info('parameters changed: ' + ', '.join(
+            f'{key}={params[key]!r}' for key in changed))
+
+    # ------------------------------------------------------------ the loop
+    def _on_wrench(self, msg):
+        start = time.perf_counter_ns()
+        receive = time.monotonic()
+        self.samples_received += 1
+        self._window_samples += 1
+        header = msg.header
+        if self._frame_id and header.frame_id != self._frame_id:
+            self.frame_mismatches += 1
+            command = self.supervisor.on_frame_mismatch(header.frame_id, receive)
+        else:
+            stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+            if stamp_ns == 0:
+                stamp = receive
+            else:
+                if self._stamp_epoch_ns is None:
+                    self._stamp_epoch_ns = stamp_ns
+                stamp = (stamp_ns - self._stamp_epoch_ns) * 1e-9
+            force = self._sign * self._get_force(msg.wrench.force)
+            command = self.supervisor.on_sample(force, stamp, receive)
+            if self._timer_mode:
+                command = None
+        if command is not None:
+            self._publish(command, header.stamp)
+        self._window_latency_ns += time.perf_counter_ns() - start
+        self._window_latency_max_ns = max(self._window_latency_max_ns,
+                                          time.perf_counter_ns() - start)
+
+    def _on_tick(self):
+        command = self.supervisor.on_tick(time.monotonic())
+        if command is not None:
+            self._publish(command, None)
+
+    def _publish(self, command, stamp):
+        now_ns = self._clock.now().nanoseconds
+        self._cmd_pub.publish(self._writer.fill(command.normal, command.tangential, now_ns))
+        self.commands_published += 1
+        law = self.law
+        error = law.error
+        self._window_error_sq += error * error
+        self._window_errors += 1
+        state = self._state_msg
+        if stamp is None:
+            set_stamp(state.header.stamp, now_ns)
+        else:
+            state.header.stamp = stamp
+        vector = state.vector
+        vector.x = law.filtered_force
+        vector.y = error
+        vector.z = command.normal
+        self._state_pub.publish(state)
+        if command.state != self._last_state or command.fault != self._last_fault:
+            self._log_transition()
+
+    def _log_transition(self):
+        state, fault = self.supervisor.state, self.supervisor.fault
+        if state == self._last_state and fault == self._last_fault:
+            return
+        self._last_state, self._last_fault = state, fault
+        if state == 'fault':
+            self.get_logger().error(f'state fault: {fault}')
+        else:
+            self.get_logger().info(f'state {state}')
+
+    # -------------------------------------------------------------- services
+    def _on_enable(self, request, response):
+        self.supervisor.enable(bool(request.data))
+        self._log_transition()
+        response.success = True
+        response.message = f'state {self.supervisor.state}'
+        return response
+
+    def _on_tare(self, request, response):
+        samples = self.params['sensor.tare_samples']
+        ok, message = self.supervisor.tare_start(samples)
+        response.success = bool(ok)
+        response.message = message
+        return response
+
+    def _on_reset(self, request, response):
+        ok, reason = self.supervisor.reset()
+        self._log_transition()
+        response.success = bool(ok)
+        response.message = reason or f'state {self.supervisor.state}'
+        return response
+
+    # ----------------------------------------------------------- diagnostics
+    def _reset_window(self):
+        self._window_start = time.monotonic()
+        self._window_samples = 0
+        self._window_error_sq = 0.0
+        self._window_errors = 0
+        self._window_latency_ns = 0
+        self._window_latency_max_ns = 0
+
+    def diagnostic_status(self):
+        """Return the ``DiagnosticStatus`` of the last window and start a new window."""
+        elapsed = max(time.monotonic() - self._window_start, 1e-9)
+        samples = self._window_samples
+        rms = (self._window_error_sq / self._window_errors) ** 0.5 if self._window_errors else 0.0
+        latency = self._window_latency_ns / samples * 1e-3 if samples else 0.0
+        supervisor = self.supervisor
+        state, fault = supervisor.state, supervisor.fault
+        status = DiagnosticStatus()
+        status.name = f'{self.get_name()}: force control'
+        status.hardware_id = self._frame_id or self.get_fully_qualified_name()
+        if state == 'fault':
+            status.level = DiagnosticStatus.ERROR
+            status.message = f'fault: {fault}'
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = state
+        values = {
+            'state': state,
+            'state_code': str(STATE_CODES.get(state, -1)),
+            'fault': fault or '',
+            'input_rate_hz': f'{samples / elapsed:.1f}',
+            'filtered_force': f'{self.law.filtered_force:.6f}',
+            'force_setpoint': f'{self.law.setpoint:.6f}',
+            'command': f'{self.law.command:.6f}',
+            'error_rms': f'{rms:.6f}',
+            'latency_mean_us': f'{latency:.1f}',
+            'latency_max_us': f'{self._window_latency_max_ns * 1e-3:.1f}',
+            'samples_received': str(self.samples_received),
+            'commands_published': str(self.commands_published),
+            'frame_mismatches': str(self.frame_mismatches),
+        }
+        for key, value in supervisor.status().items():
+            values.setdefault(key, str(value))
+        status.values = [KeyValue(key=key, value=value) for key, value in values.items()]
+        self._reset_window()
+        return status
+
+    def _on_diagnostics(self):
+        self._log_transition()
+        msg = DiagnosticArray()
+        msg.header.stamp = self._clock.now().to_msg()
+        msg.status = [self.diagnostic_status()]
+        self._diag_pub.publish(msg)
+
+
+def main(args=None):
+    """Run the ``force_controller`` node."""
+    return run(ForceControllerNode, args, program='force_controller')
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,180 @@
+"""
+Parameters of the three nodes: declared from the schema, checked at start and at run time.
+
+In-process nodes in a private context; changes go through the nodes' standard
+parameter services (rcl_interfaces/srv/SetParameters), as ``ros2 param set`` would.
+"""
+
+import math
+
+import pytest
+from node_harness import RosHarness, parameter, run_to_exit
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import DescribeParameters
+
+from forcectl_ros.margins import stability_margins
+from forcectl_ros.model import PidGains, Plant
+from forcectl_ros.nodes import force_controller, sim_plant
+from forcectl_ros.nodes.design_service import DesignServiceNode
+from forcectl_ros.nodes.force_controller import ForceControllerNode
+from forcectl_ros.nodes.sim_plant import SimPlantNode
+from forcectl_ros.params import CONTROLLER, DESIGN, PLANT, specs_for
+
+pytestmark = pytest.mark.ros
+
+_TYPES = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
+          bool: ParameterType.PARAMETER_BOOL, str: ParameterType.PARAMETER_STRING}
+
+
+@pytest.fixture
+def ros():
+    harness = RosHarness()
+    yield harness
+    harness.close()
+
+
+@pytest.mark.parametrize('factory, scope, read_only', [
+    (ForceControllerNode, CONTROLLER, force_controller.READ_ONLY),
+    (SimPlantNode, PLANT, sim_plant.READ_ONLY),
+    (DesignServiceNode, DESIGN, ()),
+])
+def test_every_schema_key_is_declared_and_described(ros, factory, scope, read_only):
+    node = ros.add(factory(context=ros.context))
+    specs = specs_for(scope)
+    request = DescribeParameters.Request(names=list(specs))
+    reply = ros.call(DescribeParameters, f'/{node.get_name()}/describe_parameters', request)
+    assert [d.name for d in reply.descriptors] == list(specs)
+    for descriptor in reply.descriptors:
+        spec = specs[descriptor.name]
+        assert descriptor.description == spec.description
+        assert descriptor.type == _TYPES[spec.type]
+        assert descriptor.read_only == (spec.name in read_only)
+        assert spec.rule_text() in descriptor.additional_constraints
+        if spec.type is float and (spec.minimum is not None or spec.maximum is not None):
+            (rng,) = descriptor.floating_point_range
+            low = -math.inf if spec.minimum is None else spec.minimum
+            high = math.inf if spec.maximum is None else spec.maximum
+            assert (rng.from_value, rng.to_value) == (low, high)
+        elif spec.type is int and spec.minimum is not None:
+            (rng,) = descriptor.integer_range
+            assert rng.from_value == spec.minimum
+        else:
+            assert not descriptor.floating_point_range and not descriptor.integer_range
+        assert node.get_parameter(spec.name).value == spec.default
+
+
+@pytest.mark.parametrize('key, value, needle', [
+    ('pid.kp', -0.001, 'pid.kp'),
+    ('pid.kd', math.nan, 'pid.kd'),
+    ('pid.ki', math.inf, 'pid.ki'),
+    ('filter.time_constant', 0.0, 'filter.time_constant: must be > 0'),
+    ('filter.time_constant', -0.05, 'filter.time_constant'),
+    ('safety.approach_velocity', 0.5, 'safety.approach_velocity: must be <= command.max_velocity'),
+    ('command.max_velocity', 0.005, 'safety.approach_velocity: must be <= command.max_velocity'),
+    ('pid.kp', 4 * 0.004211, 'pid.kp: gain margin'),
+    ('plant.stiffness', 4 * 3000.0, 'plant.stiffness: gain margin'),
+    ('pid.derivative_on', 'setpoint', 'pid.derivative_on: must be one of error, measurement'),
+    ('pid.i_clamp_min', 1.0, 'pid.i_clamp_min: must be <= pid.i_clamp_max'),
+    ('force_setpoint', -1.0, 'force_setpoint'),
+    ('control.mode', 'timer', 'read-only'),
+])
+def test_controller_rejects_invalid_updates_with_the_key(ros, key, value, needle):
+    node = ros.add(ForceControllerNode(context=ros.context))
+    before = node.get_parameter(key).value
+    law = node.law
+    (result,) = ros.set_parameters('force_controller', {key: value})
+    assert not result.successful
+    assert needle in result.reason
+    assert node.get_parameter(key).value == before
+    assert node.law is law and node.law.gains == (0.004211, 0.001111, 0.0)
+
+
+def test_low_margin_gains_rejected_unless_allowed(ros):
+    node = ros.add(ForceControllerNode(context=ros.context))
+    plant = Plant(0.05, 0.008, 3000.0, 0.05)
+    gains = PidGains(0.004211, 0.001111).scaled(1.5)  # margin 3.58 / 1.5 = 2.39 >= 2: accepted
+    assert stability_margins(plant, gains).gain_margin > 2.0
+    results = ros.set_parameters('force_controller', {'pid.kp': gains.kp, 'pid.kd': gains.kd},
+                                 atomically=True)
+    assert results[0].successful, results[0].reason
+    assert node.law.gains == (gains.kp, gains.kd, 0.0)
+    strong = PidGains(0.004211, 0.001111).scaled(2.5)  # margin 1.43 < 2: refused
+    results = ros.set_parameters('force_controller', {'pid.kp': strong.kp, 'pid.kd': strong.kd},
+                                 atomically=True)
+    assert not results[0].successful
+    assert 'gain margin 1.43' in results[0].reason and 'pid.kp' in results[0].reason
+    results = ros.set_parameters('force_controller', {'safety.allow_low_margin': True})
+    assert results[0].successful, results[0].reason
+    results = ros.set_parameters('force_controller', {'pid.kp': strong.kp, 'pid.kd': strong.kd},
+                                 atomically=True)
+    assert results[0].successful, results[0].reason
+    assert node.law.gains == (strong.kp, strong.kd, 0.0)
+
+
+def test_gain_change_is_applied_to_the_running_law_and_int_is_accepted_for_float(ros):
+    node = ros.add(ForceControllerNode(context=ros.context, parameter_overrides=[
+        parameter('autostart', True)]))
+    law = node.law
+    results = ros.set_parameters('force_controller', {'pid.kp': 0.003, 'force_setpoint': 40})
+    assert [r.successful for r in results] == [True, True], [r.reason for r in results]
+    assert node.law is law  # bumpless set_gains on the same object, not a rebuild
+    assert law.gains == (0.003, 0.001111, 0.0)
+    assert law.setpoint == 40.0
+    assert node.get_parameter('force_setpoint').value == 40.0
+    assert node.params['force_setpoint'] == 40.0
+    # A key outside the live set is refused while enabled, accepted once disabled.
+    (result,) = ros.set_parameters('force_controller', {'filter.time_constant': 0.02})
+    assert not result.successful and 'only change while disabled' in result.reason
+    node.supervisor.enable(False)
+    (result,) = ros.set_parameters('force_controller', {'filter.time_constant': 0.02})
+    assert result.successful, result.reason
+    assert node.law.settings.filter_time_constant == 0.02
+    assert node.law.gains == (0.003, 0.001111, 0.0)
+
+
+@pytest.mark.parametrize('key, value, needle', [
+    ('plant.stiffness', -5.0, 'plant.stiffness'),
+    ('plant.robot_time_constant', math.nan, 'plant.robot_time_constant'),
+    ('surface.profile', 'bumpy', 'surface.profile: must be one of flat, ramp, trapezoid, sine'),
+    ('sensor.noise_std', -1.0, 'sensor.noise_std'),
+    ('lockstep', True, 'read-only'),
+])
+def test_sim_plant_rejects_invalid_updates(ros, key, value, needle):
+    node = ros.add(SimPlantNode(context=ros.context))
+    (result,) = ros.set_parameters('sim_plant', {key: value})
+    assert not result.successful
+    assert needle in result.reason
+    assert node.plant.stiffness == 3000.0
+
+
+def test_sim_plant_checks_the_surface_geometry_and_applies_valid_changes(ros):
+    node = ros.add(SimPlantNode(context=ros.context))
+    (result,) = ros.set_parameters('sim_plant', {
+        'surface.profile': 'trapezoid', 'surface.amplitude': 0.01, 'surface.slope': 0.314,
+        'surface.wavelength': 0.05}, atomically=True)
+    assert not result.successful and 'surface.wavelength: must be >= 2 amplitude / slope' \
+        in result.reason
+    (result,) = ros.set_parameters('sim_plant', {
+        'surface.profile': 'sine', 'surface.amplitude': 0.002, 'plant.stiffness': 6000},
+        atomically=True)
+    assert result.successful, result.reason
+    assert node.plant.stiffness == 6000.0
+    assert node.plant.surface.profile == 'sine' and node.plant.surface.amplitude == 0.002
+
+
+@pytest.mark.parametrize('executable, args, message', [
+    ('sim_plant', ['-p', 'plant.stiffness:=-1.0'],
+     'sim_plant: error: plant.stiffness: must be > 0 (got -1.0)'),
+    ('sim_plant', ['-p', 'plant.stifness:=3000.0'],
+     "sim_plant: error: plant.stifness: unknown parameter (did you mean 'plant.stiffness'?)"),
+    ('force_controller', ['-p', 'pid.kp:=0.0105275', '-p', 'pid.kd:=0.0027775'],
+     'force_controller: error: pid.kp: gain margin 1.43 '),
+    ('design_service', ['-p', 'design.structure:=PIDF'],
+     'design_service: error: design.structure: must be one of P, PI, PD, PID'),
+])
+def test_invalid_start_parameters_exit_with_one_clear_line(executable, args, message):
+    status, output = run_to_exit(executable, *args)
+    assert status == 2, output
+    lines = [line for line in output.splitlines() if line.strip()]
+    assert len(lines) == 1, output
+    assert lines[0].startswith(message), output
