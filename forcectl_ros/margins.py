@@ -26,13 +26,15 @@ import numpy as np
 from scipy.optimize import brentq
 
 from .errors import ParameterError
-from .model import PidGains, loop_response
+from .model import PidGains, Plant, loop_response
 
 __all__ = [
     'Margins',
     'stability_margins',
     'discrete_margins',
     'discrete_loop_response',
+    'hold_approximation_margins',
+    'ROBOT_MODELS',
     'frequency_grid',
     'is_stable',
 ]
@@ -319,19 +321,32 @@ def _check_rate(rate_hz):
     return rate
 
 
-def _robot_zoh(plant, period):
+ROBOT_MODELS = ('zoh', 'euler')
+"""Robot discretisations of :func:`discrete_margins`: ``'zoh'`` the physical continuous
+robot behind the command's zero-order hold (exact), ``'euler'`` the forward-Euler robot of
+:class:`forcectl_ros.plant.PlantSimulator` (``x[k+1] = x[k] + dt v[k]``)."""
+
+
+def _robot_sampled(plant, period, robot):
     """
     Return ``(num, pole, lag)``: the sampled ``K G`` seen through the delay, in ``z``.
 
-    The robot ``K/(s (tau s + 1))`` is driven by a zero-order hold; its sampled transfer
-    function is ``num(z)/((z - 1)(z - pole))``.  The sensor reads the contact force
-    ``T = (d + f) Ts`` late (``d`` whole samples, fraction ``f``), so the sampled output
-    is the state at ``theta = (1 - f) Ts`` after the previous sample (the modified
-    z-transform); ``lag`` is the remaining whole-sample delay.
+    The transfer function from the command ``u[k]`` to the sensor sample is
+    ``num(z) z^(-lag) / ((z - 1)(z - pole))``.
+
+    ``'zoh'``: the robot ``K/(s (tau s + 1))`` driven by a zero-order hold; the sensor
+    reads the contact force ``T = (d + f) Ts`` late (``d`` whole samples, fraction ``f``),
+    so the sample is the state ``theta = (1 - f) Ts`` after the previous sample (the
+    modified z-transform).  ``'euler'``: the simulator's forward-Euler robot with the
+    delay rounded to ``round(T/Ts)`` samples, as its sample buffer does.
     """
     from scipy.linalg import expm
 
     tau = plant.robot_time_constant
+    if robot == 'euler':
+        a_step = period / tau
+        num = np.array([0.0, 0.0, plant.stiffness * period * a_step])
+        return num, 1.0 - a_step, int(round(plant.delay / period))
     a = np.array([[0.0, 1.0], [0.0, -1.0 / tau]])
     b = np.array([[0.0], [1.0 / tau]])
     c = np.array([[plant.stiffness, 0.0]])
@@ -361,35 +376,40 @@ def _robot_zoh(plant, period):
     return num, math.exp(-period / tau), lag
 
 
-def _sampled_controller(plant, gains, period):
+def _sampled_controller(plant, gains, period, derivative_filter):
     """
     Return ``(num, den, integrators)`` in ``z`` of the control law: filter then PID.
 
-    Filter ``y_k = y_(k-1) + alpha (f_k - y_(k-1))`` with ``alpha = 1 - e^(-Ts/tau_LP)``,
-    derivative ``Kd (e_k - e_(k-1))/Ts`` (backward difference), integral
-    ``i_k = i_(k-1) + Ki Ts e_k`` (Euler, current sample included).  The transfer
+    As :mod:`forcectl_ros.control_law` runs it: filter
+    ``y[k] = beta y[k-1] + (1 - beta) f[k-1]`` (``beta = e^(-Ts/tau_LP)``, exact for the
+    held previous sample), ``u[k] = Kp e[k] + I[k-1] + Kd rate[k]`` with
+    ``rate[k] = (T_f rate[k-1] + e[k] - e[k-1])/(T_f + Ts)`` (backward difference for
+    ``T_f = 0``) and ``I[k] = I[k-1] + Ki Ts e[k]`` (forward Euler).  The transfer
     function is ``num(z)/(den(z) (z - 1)^integrators)``.
     """
-    alpha = 1.0 - math.exp(-period / plant.filter_time_constant)
-    f_num, f_den = np.array([alpha, 0.0]), np.array([1.0, -(1.0 - alpha)])
-    kd_ts = gains.kd / period
+    beta = math.exp(-period / plant.filter_time_constant)
+    f_num, f_den = np.array([1.0 - beta]), np.array([1.0, -beta])
+    t_f = derivative_filter
+    # Kd (z - 1)/((T_f + Ts) z - T_f)
+    d_den = np.array([t_f + period, -t_f])
     if gains.ki > 0.0:
-        # (Kp z (z - 1) + Kd/Ts (z - 1)^2 + Ki Ts z^2) / (z (z - 1))
-        c_num = (gains.kp * np.array([1.0, -1.0, 0.0]) + kd_ts * np.array([1.0, -2.0, 1.0])
-                 + gains.ki * period * np.array([1.0, 0.0, 0.0]))
+        # Kp + Kd (z-1)/d_den(z) + Ki Ts/(z - 1)  over  d_den(z) (z - 1)
+        c_num = np.polyadd(gains.kp * np.polymul(d_den, [1.0, -1.0])
+                           + gains.kd * np.array([1.0, -2.0, 1.0]),
+                           gains.ki * period * d_den)
         integrators = 1
     else:
-        # (Kp z + Kd/Ts (z - 1)) / z
-        c_num = gains.kp * np.array([1.0, 0.0]) + kd_ts * np.array([1.0, -1.0])
+        c_num = np.polyadd(gains.kp * d_den, gains.kd * np.array([1.0, -1.0]))
         integrators = 0
-    return np.polymul(f_num, c_num), np.polymul(f_den, [1.0, 0.0]), integrators
+    return np.polymul(f_num, c_num), np.polymul(f_den, d_den), integrators
 
 
-def _make_discrete_loop(plant, period):
-    r_num, pole, lag = _robot_zoh(plant, period)
+def _make_discrete_loop(plant, period, robot='zoh', derivative_filter=0.0):
+    r_num, pole, lag = _robot_sampled(plant, period, robot)
 
     def make_loop(gains):
-        c_num, c_den, integrators = _sampled_controller(plant, gains, period)
+        c_num, c_den, integrators = _sampled_controller(plant, gains, period,
+                                                        derivative_filter)
         num = np.polymul(r_num, c_num)
         den = np.polymul([1.0, -pole], c_den)
         power = 1 + integrators  # factors (z - 1): the robot's integrator and the PID's
@@ -418,36 +438,53 @@ def _make_discrete_loop(plant, period):
     return make_loop
 
 
-def discrete_loop_response(plant, gains, rate_hz, omega):
+def _discrete_options(rate_hz, derivative_on, robot, derivative_filter):
+    if derivative_on not in ('error', 'measurement'):
+        raise ParameterError('pid.derivative_on',
+                             f'must be one of error, measurement (got {derivative_on!r})')
+    if robot not in ROBOT_MODELS:
+        raise ParameterError('robot', f"must be one of {', '.join(ROBOT_MODELS)} "
+                             f'(got {robot!r})')
+    if not (math.isfinite(derivative_filter) and derivative_filter >= 0.0):
+        raise ParameterError('pid.derivative_filter_time_constant',
+                             f'must be >= 0 (got {derivative_filter!r})')
+    return 1.0 / _check_rate(rate_hz)
+
+
+def discrete_loop_response(plant, gains, rate_hz, omega, *, robot='zoh',
+                           derivative_filter_time_constant=0.0):
     """
     Return the sampled loop gain ``L(e^(j w Ts))`` of the control law at ``rate_hz``.
 
-    The exact sampled system: the robot driven by a zero-order hold, the force
-    sampled ``T`` late (whole plus fractional samples), the control law's filter,
-    backward-difference derivative and Euler integral (see :func:`discrete_margins`).
+    See :func:`discrete_margins` for the model.
 
     Parameters
     ----------
     omega : float or array_like
         Angular frequency [rad/s], in ``(0, pi rate_hz]``.
     """
-    period = 1.0 / _check_rate(rate_hz)
-    return _make_discrete_loop(plant, period)(gains)[1](omega)
+    period = _discrete_options(rate_hz, 'error', robot, derivative_filter_time_constant)
+    make_loop = _make_discrete_loop(plant, period, robot, derivative_filter_time_constant)
+    return make_loop(gains)[1](omega)
 
 
-def discrete_margins(plant, gains, rate_hz=1000.0, derivative_on='error'):
+def discrete_margins(plant, gains, rate_hz=1000.0, derivative_on='error', *, robot='zoh',
+                     derivative_filter_time_constant=0.0):
     """
-    Return the margins of the loop with the controller sampled at ``rate_hz``.
+    Return the margins of the loop with the control law sampled at ``rate_hz``.
 
     The loop is the exact sampled system evaluated on ``z = e^(j w Ts)``,
-    ``w`` in ``(0, pi/Ts]``: the robot ``K/(s (tau s + 1))`` behind a zero-order hold
-    (exact discretisation), the contact force sampled ``T`` late (modified
-    z-transform for a fractional number of samples), then the control law as it runs:
-    first-order filter ``y_k = y_(k-1) + (1 - e^(-Ts/tau_LP)) (f_k - y_(k-1))``,
-    ``Kp e_k + Kd (e_k - e_(k-1))/Ts + Ki Ts sum(e)``.  Sampling costs phase
-    (about half a sample for the hold and half for the backward difference, partly
-    given back by the filter using the newest sample): the paper's PD goes from
-    GM 3.58 to 3.38 at 1 kHz.
+    ``w`` in ``(0, pi/Ts]`` (``Ts = 1/rate_hz``): the robot behind the command's
+    zero-order hold (exact discretisation; or the simulator's forward-Euler robot),
+    the contact force sampled ``T`` late (modified z-transform for a fractional
+    number of samples), then :mod:`forcectl_ros.control_law` exactly as it runs:
+    the filter on the previous sample ``y[k] = beta y[k-1] + (1 - beta) f[k-1]``,
+    ``Kp e[k]``, the backward-difference derivative and the forward-Euler integral.
+
+    Each of the hold, the filter (on the held previous sample) and the backward
+    difference costs about half a sample of phase, so the PD of Table 1 goes from
+    GM 3.58 (continuous) to 3.03 at 1 kHz (the textbook hold-only approximation
+    ``e^(-j w Ts/2)`` gives 3.38, see :func:`hold_approximation_margins`).
 
     Parameters
     ----------
@@ -457,20 +494,49 @@ def discrete_margins(plant, gains, rate_hz=1000.0, derivative_on='error'):
         Controller sample rate [Hz], > 0.
     derivative_on : {'error', 'measurement'}
         Where the derivative acts.  The loop gain is the same for both (the set-point
-        is constant), so the margins are too; the argument is checked and accepted for
-        symmetry with the control law.
+        is constant), so the margins are too; checked and accepted for symmetry with
+        the control law.
+    robot : {'zoh', 'euler'}
+        ``'zoh'``: the physical robot (default); ``'euler'``: the forward-Euler robot
+        of the plant simulator (its instability boundary).
+    derivative_filter_time_constant : float
+        ``T_f`` of the control law's derivative filter [s], 0 = backward difference.
 
     Returns
     -------
     Margins
         Frequencies in rad/s (continuous-time equivalent ``w``).
     """
-    if derivative_on not in ('error', 'measurement'):
-        raise ParameterError('pid.derivative_on',
-                             f'must be one of error, measurement (got {derivative_on!r})')
-    period = 1.0 / _check_rate(rate_hz)
+    period = _discrete_options(rate_hz, derivative_on, robot, derivative_filter_time_constant)
     nyquist = math.pi / period
     grid = frequency_grid(plant)
     grid = grid[grid < nyquist]
     grid = np.union1d(grid, np.linspace(grid[-1], nyquist, 400))
-    return _analyse(plant, gains, _make_discrete_loop(plant, period), grid, endpoint=True)
+    make_loop = _make_discrete_loop(plant, period, robot, derivative_filter_time_constant)
+    return _analyse(plant, gains, make_loop, grid, endpoint=True)
+
+
+def hold_approximation_margins(plant, gains, rate_hz=1000.0, extra_samples=0.5):
+    """
+    Return the continuous margins with the sampling approximated by a delay.
+
+    ``L(j w) e^(-j w extra_samples Ts)``: the textbook zero-order-hold approximation
+    (``extra_samples = 0.5``) keeps the controller continuous; 1.5 approximates the
+    control law's hold, filter on the previous sample and backward difference.  A
+    cross-check of :func:`discrete_margins`.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Sample rate [Hz].
+    extra_samples : float
+        Extra delay in samples, >= 0.
+    """
+    period = 1.0 / _check_rate(rate_hz)
+    if not (math.isfinite(extra_samples) and extra_samples >= 0.0):
+        raise ParameterError('extra_samples', f'must be >= 0 (got {extra_samples!r})')
+    longer = Plant(plant.robot_time_constant, plant.delay + extra_samples * period,
+                   plant.stiffness, plant.filter_time_constant)
+    margins = stability_margins(longer, gains)
+    return Margins(**{**margins.__dict__, 'stiffness_max': plant.stiffness
+                      * margins.gain_margin})
