@@ -71,7 +71,7 @@ def test_every_schema_key_is_declared_and_described(ros, factory, scope, read_on
     ('filter.time_constant', -0.05, 'filter.time_constant'),
     ('safety.approach_velocity', 0.5, 'safety.approach_velocity: must be <= command.max_velocity'),
     ('command.max_velocity', 0.005, 'safety.approach_velocity: must be <= command.max_velocity'),
-    ('pid.kp', 4 * 0.004211, 'pid.kp: gain margin'),
+    ('pid.kp', 9 * 0.004211, 'pid.kp: gain margin'),
     ('plant.stiffness', 4 * 3000.0, 'plant.stiffness: gain margin'),
     ('pid.derivative_on', 'setpoint', 'pid.derivative_on: must be one of error, measurement'),
     ('pid.i_clamp_min', 1.0, 'pid.i_clamp_min: must be <= pid.i_clamp_max'),

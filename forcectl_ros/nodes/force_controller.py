@@ -149,7 +149,6 @@ class ForceControllerNode(Node):
         self._last_state = None
         self._last_fault = None
         self._reset_window()
-        self.samples_received = 0
         self.commands_published = 0
         self.frame_mismatches = 0
         self._cmd_pub = self.create_publisher(self._writer.msg_type, 'cmd_vel', COMMAND_QOS)
@@ -163,8 +162,8 @@ class ForceControllerNode(Node):
         self._tick_timer = self.create_timer(1.0 / p['control.rate'], self._on_tick)
         self._diag_timer = self.create_timer(1.0 / p['diagnostics.rate'], self._on_diagnostics)
         if p['autostart']:
-            self.supervisor.enable(True)
-        self._log_transition()
+            self.supervisor.enable(True, time.monotonic())
+        self._log_transitions()
         self.get_logger().info(
             f'{self.get_name()} ready: {p["control.mode"]} mode at {p["control.rate"]:g} Hz, '
             f'f_d={p["force_setpoint"]:g} N, kp={p["pid.kp"]:g} kd={p["pid.kd"]:g} '
@@ -173,8 +172,13 @@ class ForceControllerNode(Node):
 
     # ------------------------------------------------------------- the core
     def _build_core(self, params):
+        old = getattr(self, 'supervisor', None)
         self.law = ForceControlLaw(ControlLawSettings.from_params(params))
         self.supervisor = Supervisor(self.law, SafetySettings.from_params(params))
+        self._latest = None
+        if old is not None and old.bias != 0.0:
+            self.get_logger().warning(f'tare bias {old.bias:.3f} N cleared by the rebuild: '
+                                      'call ~/tare again')
 
     @property
     def params(self):
@@ -206,7 +210,7 @@ class ForceControllerNode(Node):
             if any(key.startswith('pid.') for key in changed):
                 self.law.set_gains(params['pid.kp'], params['pid.kd'], params['pid.ki'])
             if 'force_setpoint' in changed:
-                self.supervisor.set_setpoint(params['force_setpoint'])
+                self.law.set_setpoint(params['force_setpoint'])
         self._frame_id = params['sensor.frame_id']
         self._state_msg.header.frame_id = params['sensor.frame_id']
         if self._writer.stamped:
@@ -215,35 +219,57 @@ class ForceControllerNode(Node):
             f'{key}={params[key]!r}' for key in changed))
 
     # ------------------------------------------------------------ the loop
+    def _stamp(self, header):
+        # Header stamp as seconds since the first stamp (exact integer nanoseconds first, so
+        # the interval keeps full precision); None (receive time) for an unset stamp.
+        stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+        if stamp_ns == 0:
+            return None
+        if self._stamp_epoch_ns is None:
+            self._stamp_epoch_ns = stamp_ns
+        return (stamp_ns - self._stamp_epoch_ns) / 1e9
+
     def _on_wrench(self, msg):
         start = time.perf_counter_ns()
         receive = time.monotonic()
-        self.samples_received += 1
         self._window_samples += 1
         header = msg.header
         if self._frame_id and header.frame_id != self._frame_id:
             self.frame_mismatches += 1
-            command = self.supervisor.on_frame_mismatch(header.frame_id, receive)
+            command = self.supervisor.fault(
+                'frame_mismatch', f'wrench in frame {header.frame_id!r}, expected '
+                f'{self._frame_id!r}', receive)
+        elif self._timer_mode:
+            self._latest = (self._sign * self._get_force(msg.wrench.force), self._stamp(header),
+                            receive, header.stamp)
+            return
         else:
-            stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
-            if stamp_ns == 0:
-                stamp = receive
-            else:
-                if self._stamp_epoch_ns is None:
-                    self._stamp_epoch_ns = stamp_ns
-                stamp = (stamp_ns - self._stamp_epoch_ns) * 1e-9
             force = self._sign * self._get_force(msg.wrench.force)
-            command = self.supervisor.on_sample(force, stamp, receive)
-            if self._timer_mode:
-                command = None
-        if command is not None:
-            self._publish(command, header.stamp)
-        self._window_latency_ns += time.perf_counter_ns() - start
-        self._window_latency_max_ns = max(self._window_latency_max_ns,
-                                          time.perf_counter_ns() - start)
+            command = self.supervisor.on_sample(force, self._stamp(header), receive)
+            if command is None:  # dropped sample: the previous command stands
+                command = self.supervisor.current_command()
+        self._publish(command, header.stamp)
+        elapsed = time.perf_counter_ns() - start
+        self._window_latency_ns += elapsed
+        if elapsed > self._window_latency_max_ns:
+            self._window_latency_max_ns = elapsed
 
     def _on_tick(self):
-        command = self.supervisor.on_tick(time.monotonic())
+        now = time.monotonic()
+        supervisor = self.supervisor
+        if self._timer_mode:
+            latest = self._latest
+            if latest is not None:
+                self._latest = None
+                force, stamp, receive, header_stamp = latest
+                command = supervisor.on_sample(force, stamp, receive)
+                if command is None:
+                    command = supervisor.current_command()
+                self._publish(command, header_stamp)
+                return
+        command = supervisor.on_tick(now)
+        if command is None and self._timer_mode and supervisor.enabled:
+            command = supervisor.current_command()  # a steady stream at control.rate
         if command is not None:
             self._publish(command, None)
 
@@ -266,38 +292,38 @@ class ForceControllerNode(Node):
         vector.z = command.normal
         self._state_pub.publish(state)
         if command.state != self._last_state or command.fault != self._last_fault:
-            self._log_transition()
+            self._log_transitions()
 
-    def _log_transition(self):
-        state, fault = self.supervisor.state, self.supervisor.fault
-        if state == self._last_state and fault == self._last_fault:
-            return
-        self._last_state, self._last_fault = state, fault
-        if state == 'fault':
-            self.get_logger().error(f'state fault: {fault}')
-        else:
-            self.get_logger().info(f'state {state}')
+    def _log_transitions(self):
+        supervisor = self.supervisor
+        self._last_state, self._last_fault = supervisor.state, supervisor.fault_name
+        logger = self.get_logger()
+        for change in supervisor.drain_transitions():
+            text = f'{change.from_state} -> {change.to_state}: {change.reason}'
+            if change.to_state == 'fault':
+                logger.error(f'fault {change.fault}: {text}')
+            else:
+                logger.info(text)
 
     # -------------------------------------------------------------- services
     def _on_enable(self, request, response):
-        self.supervisor.enable(bool(request.data))
-        self._log_transition()
-        response.success = True
-        response.message = f'state {self.supervisor.state}'
+        ok, message = self.supervisor.enable(bool(request.data), time.monotonic())
+        self._log_transitions()
+        response.success = bool(ok)
+        response.message = f'{message}; state {self.supervisor.state}'
         return response
 
     def _on_tare(self, request, response):
-        samples = self.params['sensor.tare_samples']
-        ok, message = self.supervisor.tare_start(samples)
+        ok, message = self.supervisor.tare_start(self.params['sensor.tare_samples'])
         response.success = bool(ok)
         response.message = message
         return response
 
     def _on_reset(self, request, response):
-        ok, reason = self.supervisor.reset()
-        self._log_transition()
+        ok, reason = self.supervisor.reset(time.monotonic())
+        self._log_transitions()
         response.success = bool(ok)
-        response.message = reason or f'state {self.supervisor.state}'
+        response.message = reason
         return response
 
     # ----------------------------------------------------------- diagnostics
@@ -315,40 +341,49 @@ class ForceControllerNode(Node):
         samples = self._window_samples
         rms = (self._window_error_sq / self._window_errors) ** 0.5 if self._window_errors else 0.0
         latency = self._window_latency_ns / samples * 1e-3 if samples else 0.0
-        supervisor = self.supervisor
-        state, fault = supervisor.state, supervisor.fault
+        st = self.supervisor.status()
         status = DiagnosticStatus()
         status.name = f'{self.get_name()}: force control'
         status.hardware_id = self._frame_id or self.get_fully_qualified_name()
-        if state == 'fault':
+        if st.state == 'fault':
             status.level = DiagnosticStatus.ERROR
-            status.message = f'fault: {fault}'
+            status.message = f'fault: {st.fault}: {st.reason}'
         else:
             status.level = DiagnosticStatus.OK
-            status.message = state
-        values = {
-            'state': state,
-            'state_code': str(STATE_CODES.get(state, -1)),
-            'fault': fault or '',
-            'input_rate_hz': f'{samples / elapsed:.1f}',
-            'filtered_force': f'{self.law.filtered_force:.6f}',
-            'force_setpoint': f'{self.law.setpoint:.6f}',
-            'command': f'{self.law.command:.6f}',
-            'error_rms': f'{rms:.6f}',
-            'latency_mean_us': f'{latency:.1f}',
-            'latency_max_us': f'{self._window_latency_max_ns * 1e-3:.1f}',
-            'samples_received': str(self.samples_received),
-            'commands_published': str(self.commands_published),
-            'frame_mismatches': str(self.frame_mismatches),
-        }
-        for key, value in supervisor.status().items():
-            values.setdefault(key, str(value))
-        status.values = [KeyValue(key=key, value=value) for key, value in values.items()]
+            status.message = st.state
+        values = [
+            ('state', st.state),
+            ('state_code', str(STATE_CODES.get(st.state, -1))),
+            ('fault', st.fault),
+            ('reason', st.reason),
+            ('enabled', str(st.enabled).lower()),
+            ('input_rate_hz', f'{samples / elapsed:.1f}'),
+            ('filtered_force', f'{st.filtered_force:.6f}'),
+            ('force_setpoint', f'{self.law.setpoint:.6f}'),
+            ('force_limit', f'{st.force_limit:.6f}'),
+            ('command', f'{st.normal:.6f}'),
+            ('tangential_command', f'{st.tangential:.6f}'),
+            ('error_rms', f'{rms:.6f}'),
+            ('error_peak_window', f'{st.error_peak:.6f}'),
+            ('latency_mean_us', f'{latency:.1f}'),
+            ('latency_max_us', f'{self._window_latency_max_ns * 1e-3:.1f}'),
+            ('samples_received', str(st.samples)),
+            ('dropped_bad_samples', str(st.dropped_bad)),
+            ('dropped_stamp_samples', str(st.dropped_stamp)),
+            ('consecutive_bad_samples', str(st.consecutive_bad)),
+            ('sensor_timeouts', str(st.timeouts)),
+            ('frame_mismatches', str(self.frame_mismatches)),
+            ('commands_published', str(self.commands_published)),
+            ('tare_bias', f'{st.bias:.6f}'),
+            ('tare_pending', str(st.tare_pending)),
+            ('transitions', str(st.transitions)),
+        ]
+        status.values = [KeyValue(key=key, value=value) for key, value in values]
         self._reset_window()
         return status
 
     def _on_diagnostics(self):
-        self._log_transition()
+        self._log_transitions()
         msg = DiagnosticArray()
         msg.header.stamp = self._clock.now().to_msg()
         msg.status = [self.diagnostic_status()]
