@@ -110,7 +110,7 @@ def load_parameters(params_file=None, assignments=()):
 def _json_text(document):
     from .jsonio import to_json
 
-    return to_json(document)
+    return to_json(document, indent=2)
 
 
 def _fmt(value):
@@ -666,6 +666,8 @@ def build_parser(argv=()):
     p.add_argument('--quick', action='store_true',
                    help='shorter phases and no report (for tests)')
     p.add_argument('--no-report', action='store_true', help='skip the HTML report')
+    p.add_argument('--lockstep', action='store_true',
+                   help='sim_plant steps once per command (deterministic) instead of real time')
     _debug(p)
     p.set_defaults(func=_cmd_demo)
 

@@ -1,0 +1,627 @@
+"""
+``forcectl demo``: the three ROS 2 nodes closing the paper's loop over DDS.
+
+Starts ``sim_plant``, ``force_controller`` and ``design_service`` as separate
+processes (each ``--ros-args --params-file <file> -p ...``, in its own process
+group, on a private ``ROS_DOMAIN_ID`` with localhost-only discovery), then runs
+the paper's scenario from a small rclpy client node in this process:
+
+1. enable the controller (``~/enable``); it approaches the surface from a small gap
+   and settles at a low force;
+2. step the set-point to ``force_setpoint`` (parameter service): overshoot and 2 %
+   settling of the filtered force;
+3. a sinusoidal surface (``sim_plant`` ``surface.*`` changed at run time): force error
+   amplitude;
+4. a ramp surface, switched in at a zero of the sine: steady-state error ``M/Kp``;
+5. ask ``force_design`` for gains (``design.apply_to: force_controller`` pushes them)
+   and keep the ramp going: the error with the designed gains.
+
+It prints measured against predicted values, writes ``force.png``, ``demo.json``,
+the nodes' logs and the report into the output folder, and stops its processes on
+exit, on Ctrl-C and on SIGTERM.  A failure names the process that died and shows
+its last log lines.
+"""
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import ForceCtlError
+
+__all__ = ['DemoError', 'DemoTiming', 'NodeProcess', 'run_demo', 'demo_domain_id']
+
+_NODES = ('sim_plant', 'force_controller', 'design_service')
+_GAP = 0.002                  # initial gap to the surface: the approach [m]
+_LOW_FORCE = 10.0             # force held before the set-point step [N]
+_SINE_PERIOD = 2.5            # sine period in the demo: lambda = v_y * period [s]
+
+
+class DemoError(ForceCtlError):
+    """The demo could not complete; the message says which step or process failed."""
+
+
+@dataclass(frozen=True)
+class DemoTiming:
+    """
+    Durations of the demo phases in simulated time [s].
+
+    Attributes
+    ----------
+    settle : float
+        Hold at the low force before the step.
+    step : float
+        Record after the set-point step.
+    sine_periods : float
+        Sine periods run (the amplitude is read over the last one).
+    ramp : float
+        Ramp with the configured gains (e_ss averaged over the last second).
+    ramp_designed : float
+        Ramp after the designed gains are applied.
+    """
+
+    settle: float = 1.5
+    step: float = 2.5
+    sine_periods: float = 2.5
+    ramp: float = 3.5
+    ramp_designed: float = 3.0
+
+    @classmethod
+    def quick(cls):
+        """Shorter phases (tests): about 9 s of simulated time."""
+        return cls(settle=0.8, step=2.0, sine_periods=1.0, ramp=2.5, ramp_designed=2.0)
+
+
+def demo_domain_id(pid=None):
+    """
+    Return the private ROS domain of a demo run: ``FORCECTL_DEMO_DOMAIN`` or from the pid.
+
+    The ids 1..100 are inside the range every RMW accepts and avoid the default 0.
+    """
+    override = os.environ.get('FORCECTL_DEMO_DOMAIN')
+    if override:
+        return int(override)
+    return 1 + (os.getpid() if pid is None else pid) % 100
+
+
+def _executable(name):
+    here = os.path.join(os.path.dirname(sys.executable), name)
+    if os.path.isfile(here) and os.access(here, os.X_OK):
+        return here
+    found = shutil.which(name)
+    if not found:
+        raise DemoError(f'{name}: executable not found next to {sys.executable} nor on PATH '
+                        '(run `make venv` or `pip install -e .`)')
+    return found
+
+
+@dataclass
+class NodeProcess:
+    """
+    One node executable run in its own process group, output in a log file.
+
+    Attributes
+    ----------
+    name : str
+    command : list of str
+    log_path : str
+    process : subprocess.Popen or None
+    """
+
+    name: str
+    command: list
+    log_path: str
+    process: object = None
+    _log: object = field(default=None, repr=False)
+
+    def start(self, env):
+        """Start the process (new session: its own process group)."""
+        self._log = open(self.log_path, 'w', encoding='utf-8')  # noqa: SIM115 - kept open
+        self.process = subprocess.Popen(self.command, stdout=self._log,
+                                        stderr=subprocess.STDOUT, env=env,
+                                        start_new_session=True)
+
+    def alive(self):
+        """Return True while the process runs."""
+        return self.process is not None and self.process.poll() is None
+
+    def tail(self, lines=6):
+        """Return the last ``lines`` lines of its log."""
+        try:
+            with open(self.log_path, encoding='utf-8', errors='replace') as stream:
+                text = stream.read().splitlines()
+        except OSError:
+            return []
+        return [line for line in text if line.strip()][-lines:]
+
+    def failure(self):
+        """Describe the exit of a dead process, with its last log lines."""
+        code = self.process.returncode if self.process is not None else None
+        tail = '\n    '.join(self.tail()) or '(no output)'
+        return f'{self.name} exited with status {code}; last lines of {self.log_path}:\n' \
+               f'    {tail}'
+
+    def stop(self, timeout=3.0):
+        """Stop the process group: SIGINT, then SIGTERM, then SIGKILL."""
+        process = self.process
+        if process is None:
+            return
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0),
+                          (signal.SIGKILL, 2.0)):
+            if process.poll() is not None:
+                break
+            try:
+                os.killpg(process.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                process.wait(wait)
+            except subprocess.TimeoutExpired:
+                continue
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+
+class _Recorder:
+    """The demo's rclpy client: records ``~/truth`` and ``~/state``, calls services."""
+
+    def __init__(self, context, processes):
+        from geometry_msgs.msg import Vector3Stamped
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from std_msgs.msg import Float64MultiArray
+        from std_srvs.srv import SetBool, Trigger
+
+        from .nodes.msgs import STATE_QOS
+
+        self.processes = processes
+        self.node = Node('forcectl_demo', context=context)
+        self.truth = []     # (time, true_force, measured_force, x, y, surface_x, recv)
+        self.state = []     # (stamp, filtered_force, error, command, recv)
+        self._lock = threading.Lock()
+        self.node.create_subscription(Float64MultiArray, '/sim_plant/truth', self._on_truth,
+                                      STATE_QOS)
+        self.node.create_subscription(Vector3Stamped, '/force_controller/state',
+                                      self._on_state, STATE_QOS)
+        self.enable = self.node.create_client(SetBool, '/force_controller/enable')
+        self.controller_params = self.node.create_client(
+            SetParameters, '/force_controller/set_parameters')
+        self.plant_params = self.node.create_client(SetParameters,
+                                                    '/sim_plant/set_parameters')
+        self.design = self.node.create_client(Trigger, '/force_design/design')
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            self.executor.spin()
+        except (ExternalShutdownException, KeyboardInterrupt):
+            pass
+
+    def _on_truth(self, msg):
+        data = msg.data
+        self.truth.append((data[0], data[1], data[2], data[3], data[4], data[5],
+                           time.monotonic()))
+
+    def _on_state(self, msg):
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        vector = msg.vector
+        self.state.append((stamp, vector.x, vector.y, vector.z, time.monotonic()))
+
+    # ------------------------------------------------------------------ helpers
+    def check_processes(self):
+        for process in self.processes:
+            if not process.alive():
+                raise DemoError(process.failure())
+
+    def wait_until(self, condition, timeout, what):
+        deadline = time.monotonic() + timeout
+        while not condition():
+            self.check_processes()
+            if time.monotonic() > deadline:
+                raise DemoError(f'timed out after {timeout:g} s waiting for {what}')
+            time.sleep(0.01)
+
+    def wait_for_services(self, timeout):
+        for client in (self.enable, self.controller_params, self.plant_params, self.design):
+            self.wait_until(client.service_is_ready, timeout, f'service {client.srv_name}')
+
+    def call(self, client, request, timeout, what):
+        future = client.call_async(request)
+        self.wait_until(future.done, timeout, what)
+        if future.exception() is not None:
+            raise DemoError(f'{what} failed: {future.exception()}')
+        return future.result()
+
+    def set_parameters(self, client, values, timeout=5.0):
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        request = SetParameters.Request()
+        request.parameters = [Parameter(name, value=value).to_parameter_msg()
+                              for name, value in values.items()]
+        target = client.srv_name.rsplit('/', 1)[0]
+        response = self.call(client, request, timeout, f'setting {", ".join(values)} on '
+                                                       f'{target}')
+        for name, result in zip(values, response.results):
+            if not result.successful:
+                raise DemoError(f'{target} refused {name}={values[name]!r}: {result.reason}')
+
+    def sim_time(self):
+        return self.truth[-1][0] if self.truth else 0.0
+
+    def latest(self):
+        return self.truth[-1] if self.truth else None
+
+    def wait_sim(self, duration, what):
+        start = self.sim_time()
+        # Real time or lockstep: simulated time advances at its own pace; allow a slow loop.
+        self.wait_until(lambda: self.sim_time() >= start + duration,
+                        max(10.0, 6.0 * duration), what)
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=1.0)
+        self._thread.join(timeout=2.0)
+        self.node.destroy_node()
+
+
+def _arrays(recorder):
+    truth = np.array(recorder.truth, dtype=float).reshape(-1, 7)
+    state = np.array(recorder.state, dtype=float).reshape(-1, 5)
+    return truth, state
+
+
+def _state_time(truth, state):
+    """Map controller stamps onto the plant's simulated time (receive-time alignment)."""
+    if len(truth) < 2 or len(state) == 0:
+        return state[:, 0] - (state[0, 0] if len(state) else 0.0)
+    sim_at_receive = np.interp(state[:, 4], truth[:, 6], truth[:, 0])
+    offset = float(np.median(state[:, 0] - sim_at_receive))
+    return state[:, 0] - offset
+
+
+def _predictions(params, gains_designed, omega, amplitude, low_force):
+    from .cli import analysis_summary
+    from .disturbance import (
+        ramp_steady_state_error,
+        sine_force_error_amplitude,
+        sine_force_error_amplitude_paper,
+    )
+    from .model import gains_from_params, plant_from_params
+    from .plant import Surface
+    from .simulation import Scenario, simulate
+    from .stepmetrics import step_metrics
+
+    plant = plant_from_params(params)
+    gains = gains_from_params(params)
+    analysis = analysis_summary(params)
+    f_d = params['force_setpoint']
+    rate = params['surface.slope'] * params['task.tangential_velocity']
+    twin = Scenario(name='ramp', duration=3.0, setpoint=f_d, initial_force=low_force,
+                    surface=Surface('flat'), tangential_velocity=0.0, y0=0.0, onset=0.0,
+                    period=math.nan)
+    offline = simulate(params, twin)
+    metrics = step_metrics(offline.t, offline.filtered_force - low_force,
+                           final=f_d - low_force)
+    predicted = {
+        'step_overshoot_percent': analysis['step']['overshoot_percent'],
+        'step_settling_time': analysis['step']['settling_time'],
+        'step_overshoot_percent_offline': metrics.overshoot_percent,
+        'step_settling_time_offline': metrics.settling_time,
+        'sine_amplitude': sine_force_error_amplitude(plant, gains, omega, amplitude),
+        'sine_amplitude_paper': sine_force_error_amplitude_paper(plant, gains, omega,
+                                                                 amplitude),
+        'ramp_steady_state_error': ramp_steady_state_error(gains, rate),
+    }
+    if gains_designed is not None:
+        predicted['ramp_steady_state_error_designed'] = ramp_steady_state_error(
+            gains_designed, rate)
+    return predicted
+
+
+def _table(rows):
+    lines = [f'{"quantity":<40} {"measured":>10} {"predicted":>10} {"offline":>10}  note']
+    for name, measured, predicted, offline, note in rows:
+        def fmt(value):
+            if value is None:
+                return '-'
+            return 'nan' if math.isnan(value) else f'{value:.4g}'
+        lines.append(f'{name:<40} {fmt(measured):>10} {fmt(predicted):>10} '
+                     f'{fmt(offline):>10}  {note}')
+    return '\n'.join(lines)
+
+
+def _say(text):
+    sys.stdout.write(text + '\n')
+    sys.stdout.flush()
+
+
+def _scenario(recorder, params, timing, marks):
+    """Drive the nodes through the phases; return the run's facts (times, design reply)."""
+    from std_srvs.srv import SetBool, Trigger
+
+    facts = {}
+    f_d = params['force_setpoint']
+    v_y = params['task.tangential_velocity']
+    recorder.wait_until(lambda: len(recorder.truth) > 0, 20.0, 'the first ~/truth sample')
+
+    _say('demo: enable the controller (approach from a 2 mm gap)')
+    marks.append(('approach', recorder.sim_time()))
+    response = recorder.call(recorder.enable, SetBool.Request(data=True), 5.0,
+                             '/force_controller/enable')
+    if not response.success:
+        raise DemoError(f'/force_controller/enable refused: {response.message}')
+    recorder.wait_until(lambda: recorder.latest()[1] > 0.5 * _LOW_FORCE, 15.0,
+                        'contact (true force above half the low set-point)')
+    marks.append((f'hold {_LOW_FORCE:g} N', recorder.sim_time()))
+    recorder.wait_sim(timing.settle, 'the low-force hold')
+
+    _say(f'demo: step the set-point {_LOW_FORCE:g} -> {f_d:g} N (parameter service)')
+    marks.append((f'step to {f_d:g} N', recorder.sim_time()))
+    facts['step_request_wall'] = time.monotonic()
+    recorder.set_parameters(recorder.controller_params, {'force_setpoint': float(f_d)})
+    recorder.wait_sim(timing.step, 'the step response')
+
+    amplitude = params['surface.amplitude']
+    wavelength = v_y * _SINE_PERIOD
+    start = recorder.latest()[4] + 0.002
+    _say(f'demo: sinusoidal surface A = {amplitude:g} m, lambda = {wavelength:g} m '
+         f'(omega = {2 * math.pi / _SINE_PERIOD:.3g} rad/s at v_y = {v_y:g} m/s)')
+    recorder.set_parameters(recorder.plant_params, {
+        'surface.amplitude': float(amplitude), 'surface.wavelength': float(wavelength),
+        'surface.start': float(start), 'surface.profile': 'sine'})
+    recorder.wait_until(lambda: recorder.latest()[4] >= start, 10.0,
+                        'the tool reaching the sine')
+    marks.append(('sine', recorder.sim_time()))
+    facts['sine_start_time'] = recorder.sim_time()
+    periods = max(1, math.ceil(timing.sine_periods))
+    zero = start + periods * wavelength   # a zero of the sine, rising
+    recorder.wait_until(lambda: recorder.latest()[4] >= zero,
+                        max(20.0, 6.0 * periods * _SINE_PERIOD), 'the end of the sine')
+    facts['sine_end_time'] = recorder.sim_time()
+
+    slope = params['surface.slope']
+    _say(f'demo: ramp surface slope {slope:g} (M = {slope * v_y:.3g} m/s)')
+    recorder.set_parameters(recorder.plant_params, {
+        'surface.slope': float(slope), 'surface.start': float(zero),
+        'surface.profile': 'ramp'})
+    marks.append(('ramp', recorder.sim_time()))
+    recorder.wait_sim(timing.ramp, 'the ramp')
+    facts['ramp_end_time'] = recorder.sim_time()
+
+    _say('demo: ask force_design for gains (apply_to force_controller)')
+    reply = recorder.call(recorder.design, Trigger.Request(), 60.0, '/force_design/design')
+    if not reply.success:
+        raise DemoError(f'/force_design/design failed: {reply.message}')
+    try:
+        design = json.loads(reply.message)
+    except ValueError:
+        raise DemoError(f'/force_design/design answered no JSON: {reply.message[:200]}') \
+            from None
+    applied = design.get('applied') or {}
+    if applied and not applied.get('successful', False):
+        raise DemoError(f'the designed gains were not applied: {applied.get("reason")}')
+    facts['design'] = design
+    facts['design_time'] = recorder.sim_time()
+    marks.append(('designed gains', recorder.sim_time()))
+    _say('demo: designed gains kp={kp:.5g} kd={kd:.5g} ki={ki:.5g} applied'.format(
+        **design['gains']))
+    recorder.wait_sim(timing.ramp_designed, 'the ramp with the designed gains')
+    facts['end_time'] = recorder.sim_time()
+    facts['sine_wavelength'] = wavelength
+    facts['sine_amplitude'] = amplitude
+    recorder.call(recorder.enable, SetBool.Request(data=False), 5.0,
+                  '/force_controller/enable (off)')
+    return facts
+
+
+def _measure(truth, state_t, state, facts, f_d, low_force, v_y, step_window):
+    from .stepmetrics import step_metrics
+
+    measured = {}
+    # Step: the first controller sample whose error jumps above half the step.
+    step_size = f_d - low_force
+    jump = np.nonzero(state[:, 2] > 0.5 * step_size)[0]
+    if jump.size:
+        i0 = jump[0]
+        t = state_t[i0:] - state_t[i0]
+        y = state[i0:, 1] - low_force
+        window = t <= step_window
+        if np.count_nonzero(window) > 10:
+            metrics = step_metrics(t[window], y[window], final=step_size)
+            measured['step_overshoot_percent'] = metrics.overshoot_percent
+            measured['step_settling_time'] = metrics.settling_time
+    time_axis = truth[:, 0]
+    error = f_d - truth[:, 1]
+    period = facts['sine_wavelength'] / v_y
+    sine = (time_axis > facts['sine_end_time'] - period) & (time_axis <= facts['sine_end_time'])
+    if np.count_nonzero(sine) > 10:
+        measured['sine_amplitude'] = float(np.ptp(error[sine]) / 2.0)
+    ramp = (time_axis > facts['ramp_end_time'] - 1.0) & (time_axis <= facts['ramp_end_time'])
+    if np.count_nonzero(ramp) > 10:
+        measured['ramp_steady_state_error'] = float(-np.mean(error[ramp]))
+    end = (time_axis > facts['end_time'] - 1.0) & (time_axis <= facts['end_time'])
+    if np.count_nonzero(end) > 10:
+        measured['ramp_steady_state_error_designed'] = float(-np.mean(error[end]))
+    return measured
+
+
+def _plot(path, truth, state_t, state, marks, end_time):
+    from . import plots
+
+    t = truth[:, 0]
+    series = [('true contact force (sim_plant ~/truth)', truth[:, 1])]
+    phases = []
+    for index, (label, start) in enumerate(marks):
+        stop = marks[index + 1][1] if index + 1 < len(marks) else end_time
+        phases.append((label, start, stop))
+    filtered = np.interp(t, state_t, state[:, 1]) if len(state) else np.full_like(t, np.nan)
+    setpoint = np.interp(t, state_t, state[:, 1] + state[:, 2]) if len(state) else None
+    series.append(('filtered force (force_controller ~/state)', filtered))
+    if setpoint is not None:
+        series.append(('set-point f_d', setpoint))
+    figure = plots.force_trace_figure(t, series, phases=phases,
+                                      title='forcectl demo: force over DDS (three nodes)')
+    plots.save_figure(figure, path)
+
+
+def _ros_run(args, params, params_file, out_dir, timing):
+    import rclpy
+    from rclpy.context import Context
+
+    domain = demo_domain_id()
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.setdefault('ROS_LOG_DIR', os.path.join(out_dir, 'logs', 'ros'))
+    env['PYTHONUNBUFFERED'] = '1'
+    logs = os.path.join(out_dir, 'logs')
+    os.makedirs(logs, exist_ok=True)
+    lockstep = 'true' if args.lockstep else 'false'
+    overrides = {
+        'sim_plant': [f'lockstep:={lockstep}', 'surface.profile:=flat',
+                      f'plant.initial_penetration:={-_GAP}'],
+        'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false'],
+        'design_service': ['design.apply_to:=force_controller'],
+    }
+    processes = []
+    for name in _NODES:
+        command = [_executable(name), '--ros-args', '--params-file', params_file]
+        for item in overrides[name]:
+            command += ['-p', item]
+        processes.append(NodeProcess(name, command, os.path.join(logs, f'{name}.log')))
+    saved = {key: os.environ.get(key) for key in ('ROS_DOMAIN_ID',
+                                                  'ROS_AUTOMATIC_DISCOVERY_RANGE')}
+    context = None
+    recorder = None
+    marks = []
+    try:
+        _say(f'demo: ROS_DOMAIN_ID={domain} (localhost only), '
+             f'{"lockstep" if args.lockstep else "real time"}, logs in {logs}')
+        for process in processes:
+            process.start(env)
+            _say(f'demo: started {process.name} (pid {process.process.pid})')
+        os.environ['ROS_DOMAIN_ID'] = str(domain)
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        context = Context()
+        rclpy.init(context=context, domain_id=domain)
+        recorder = _Recorder(context, processes)
+        recorder.wait_for_services(30.0)
+        facts = _scenario(recorder, params, timing, marks)
+    finally:
+        if recorder is not None:
+            recorder.close()
+        if context is not None:
+            rclpy.try_shutdown(context=context)
+        for process in reversed(processes):
+            process.stop()
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    truth, state = _arrays(recorder)
+    return facts, truth, state, marks
+
+
+def run_demo(args):
+    """
+    Run the demo (``forcectl demo``); return the exit status.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``params``, ``out``, ``quick``, ``no_report``, ``lockstep``.
+
+    Returns
+    -------
+    int
+        0 when the scenario ran; 1 when a step failed (the reason is printed).
+
+    Raises
+    ------
+    ForceCtlError
+        For bad parameters (exit status 2 from the CLI).
+    """
+    from .cli import load_parameters
+    from .model import PidGains
+    from .params import default_params_path
+
+    params_file = os.path.abspath(args.params or default_params_path())
+    params = load_parameters(params_file)
+    out_dir = os.path.abspath(args.out)
+    os.makedirs(out_dir, exist_ok=True)
+    timing = DemoTiming.quick() if args.quick else DemoTiming()
+    started = time.monotonic()
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term) \
+        if threading.current_thread() is threading.main_thread() else None
+    try:
+        try:
+            facts, truth, state, marks = _ros_run(args, params, params_file, out_dir, timing)
+        except DemoError as error:
+            sys.stderr.write(f'forcectl: error: demo: {error}\n')
+            return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    f_d = params['force_setpoint']
+    v_y = params['task.tangential_velocity']
+    state_t = _state_time(truth, state)
+    design = facts['design']
+    designed = PidGains(**design['gains'])
+    omega = 2.0 * math.pi * v_y / facts['sine_wavelength']
+    predicted = _predictions(params, designed, omega, facts['sine_amplitude'], _LOW_FORCE)
+    measured = _measure(truth, state_t, state, facts, f_d, _LOW_FORCE, v_y, timing.step)
+    rows = [
+        ('step overshoot [%] (filtered force)', measured.get('step_overshoot_percent'),
+         predicted['step_overshoot_percent'], predicted['step_overshoot_percent_offline'],
+         'predicted: linear model; offline: same law, 1 ms'),
+        ('step settling time [s] (2 %)', measured.get('step_settling_time'),
+         predicted['step_settling_time'], predicted['step_settling_time_offline'], ''),
+        (f'sine error amplitude [N] (w {omega:.3g} rad/s)', measured.get('sine_amplitude'),
+         predicted['sine_amplitude'], predicted['sine_amplitude_paper'],
+         'offline column: Eq. (6)'),
+        ('ramp e_ss [N], configured gains', measured.get('ramp_steady_state_error'),
+         predicted['ramp_steady_state_error'], None, 'M/Kp'),
+        ('ramp e_ss [N], designed gains', measured.get('ramp_steady_state_error_designed'),
+         predicted.get('ramp_steady_state_error_designed'), None,
+         f"kp {designed.kp:.4g}, v_max {design.get('v_max', float('nan')):.3g} m/s"),
+    ]
+    _say('')
+    _say(_table(rows))
+    force_png = os.path.join(out_dir, 'force.png')
+    _plot(force_png, truth, state_t, state, marks, facts['end_time'])
+    document = {'measured': measured, 'predicted': predicted, 'design': design,
+                'samples': {'truth': int(len(truth)), 'state': int(len(state))},
+                'lockstep': bool(args.lockstep), 'phases': marks,
+                'elapsed': time.monotonic() - started}
+    from .jsonio import to_json
+
+    with open(os.path.join(out_dir, 'demo.json'), 'w', encoding='utf-8') as stream:
+        stream.write(to_json(document, indent=2) + '\n')
+    _say(f'\ndemo: force plot {force_png}')
+    if not (args.quick or args.no_report):
+        from .report import build_report
+
+        index = build_report(params, out_dir, params_file=params_file)
+        _say(f'demo: report {index}')
+    _say(f'demo: done in {time.monotonic() - started:.1f} s')
+    return 0
