@@ -144,6 +144,7 @@ class ForceControllerNode(Node):
                                    frame_id=p['command.frame_id'])
         self._clock = self.get_clock()
         self._stamp_epoch_ns = None
+        self._have_sample = False
         self._state_msg = Vector3Stamped()
         self._state_msg.header.frame_id = p['sensor.frame_id']
         self._last_state = None
@@ -232,6 +233,7 @@ class ForceControllerNode(Node):
     def _on_wrench(self, msg):
         start = time.perf_counter_ns()
         receive = time.monotonic()
+        self._have_sample = True
         self._window_samples += 1
         header = msg.header
         if self._frame_id and header.frame_id != self._frame_id:
@@ -267,6 +269,8 @@ class ForceControllerNode(Node):
                     command = supervisor.current_command()
                 self._publish(command, header_stamp)
                 return
+        if not self._have_sample:
+            return  # before the first sample nothing is published (the robot holds still)
         command = supervisor.on_tick(now)
         if command is None and self._timer_mode and supervisor.enabled:
             command = supervisor.current_command()  # a steady stream at control.rate
