@@ -536,7 +536,7 @@ def _cmd_report(args):
     from .report import build_report
 
     params = load_parameters(args.params, args.set)
-    index = build_report(params, args.out, params_file=args.params)
+    index = build_report(params, args.out, params_file=args.params, tuning=not args.no_tuning)
     if args.json:
         sys.stdout.write(_json_text({'index': index, 'out': os.path.abspath(args.out)}) + '\n')
     else:
@@ -651,6 +651,8 @@ def build_parser(argv=()):
     _common(p)
     p.add_argument('--out', metavar='DIR', default='build/report',
                    help='output directory (default: build/report)')
+    p.add_argument('--no-tuning', action='store_true',
+                   help='skip tuning P, PD and PID to the Table 1 specs (saves seconds)')
     p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser('demo', help="the three ROS 2 nodes running the paper's scenario",

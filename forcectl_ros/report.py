@@ -384,15 +384,14 @@ def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
     critical = target.critical_gain
     top = 1.5 * critical if math.isfinite(critical) else 20.0
     k_values = np.concatenate([[0.0], np.geomspace(1e-3, top, 600)])
-    branches = root_locus(plant, pd, k_values, pade_order=2)
+    locus = root_locus(plant, pd, 2, k_values)
     marks = [(f'k = {target.gain:.3g} (damping 0.7)', target.poles)]
     if math.isfinite(critical):
-        marks.append((f'critical k = {critical:.3g}',
-                      root_locus(plant, pd, [critical], pade_order=2)[0]))
+        marks.append((f'critical k = {critical:.3g}', locus.poles_at(critical)))
     k_013 = 0.013 / pd.kp
-    marks.append((f'k = {k_013:.3g} (Kp = 0.013)', root_locus(plant, pd, [k_013], 2)[0]))
+    marks.append((f'k = {k_013:.3g} (Kp = 0.013)', locus.poles_at(k_013)))
     save('fig15_root_locus.png', plots.root_locus_figure(
-        branches, k_values, marks=marks, zoom=(-40.0, 5.0, 40.0),
+        locus.poles, locus.gains, marks=marks, zoom=(-40.0, 5.0, 40.0),
         title='Root locus of 1 + k L(s), PD of Table 1, Pade 2 (Fig. 15)'))
     save('fig16_sine_amplitudes.png', plots.sine_design_figure(
         plant, pid, [(f'A = {a:g} m', _PAPER_OMEGA, a) for a in _PAPER_AMPLITUDES],
@@ -409,7 +408,7 @@ def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
     return written
 
 
-def build_report(params, out_dir, *, params_file=None):
+def build_report(params, out_dir, *, params_file=None, tuning=True):
     """
     Write the figures and ``index.html`` of the report into ``out_dir``.
 
@@ -421,6 +420,9 @@ def build_report(params, out_dir, *, params_file=None):
         Output folder (created).
     params_file : str, optional
         Shown in the report's header.
+    tuning : bool
+        Tune P, PD and PID to the Table 1 specs (a few seconds); ``False`` leaves the
+        section with a note.
 
     Returns
     -------
@@ -454,7 +456,12 @@ def build_report(params, out_dir, *, params_file=None):
                                  _design_section(design_summary(params))))
     except ForceCtlError as error:
         sections.append(_section('Design', _error_block(f'infeasible: {error}')))
-    sections.append(_section('Tuning of Table 1', _tuning_section(plant)))
+    if tuning:
+        sections.append(_section('Tuning of Table 1', _tuning_section(plant)))
+    else:
+        sections.append(_section('Tuning of Table 1', '<p class="note">Skipped '
+                                 '(<code>--no-tuning</code>); run <code>forcectl tune '
+                                 '--structure PD</code>.</p>'))
     body = _simulation_section(params, analysis, sim_results)
     body += ''.join(_error_block(text) for text in sim_errors)
     sections.append(_section('Simulation checks', body))

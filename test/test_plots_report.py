@@ -1,0 +1,144 @@
+"""Figures draw the core's numbers (checked on the plotted data); the report links them."""
+
+import html
+import os
+import re
+
+import numpy as np
+import pytest
+
+from forcectl_ros import plots
+from forcectl_ros.cli import load_parameters
+from forcectl_ros.disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
+from forcectl_ros.margins import stability_margins
+from forcectl_ros.model import PidGains, Plant, loop_response
+from forcectl_ros.report import FIGURES, build_report, markdown_to_html
+from forcectl_ros.rootlocus import damping_gain, root_locus
+
+PLANT = Plant(0.05, 0.008, 3000.0, 0.05)
+PD = PidGains(0.004211, 0.001111)
+PID = PidGains(0.0053947, 0.0005154, 0.01411)
+PNG = b'\x89PNG\r\n\x1a\n'
+
+
+def _line(ax, label):
+    for line in ax.lines:
+        if line.get_label() == label:
+            return line
+    raise AssertionError(f'no line {label!r} in {[line.get_label() for line in ax.lines]}')
+
+
+def test_ramp_curves_are_m_over_kp_with_the_bound_and_region(tmp_path):
+    rates = [0.00314, 4 * 0.00314]
+    bound = 3.581 * PD.kp
+    figure = plots.ramp_design_figure(PD, rates, e_max=3.0, kp_bounds=[('GM bound', bound)],
+                                      kp_selected=0.005, rate_labels=['M', '4M'])
+    ax = figure.axes[0]
+    for label, rate in zip(['M', '4M'], rates):
+        line = _line(ax, label)
+        kp = np.asarray(line.get_xdata())
+        np.testing.assert_allclose(line.get_ydata(), rate / kp, rtol=1e-12)
+    bound_line = _line(ax, f'GM bound = {bound:.4g}')
+    assert bound_line.get_xdata()[0] == pytest.approx(bound)
+    assert _line(ax, 'e_max = 3 N').get_ydata()[0] == pytest.approx(3.0)
+    assert 'Kp' in ax.get_xlabel() and '[N]' in ax.get_ylabel()
+    path = plots.save_figure(figure, str(tmp_path / 'sub' / 'ramp.png'))
+    assert open(path, 'rb').read(8) == PNG
+
+
+def test_sine_curves_are_the_exact_and_eq6_errors():
+    figure = plots.sine_design_figure(PLANT, PID, [('w = 0.628', 0.628, 0.01)],
+                                      k_gm=np.array([0.5, 1.0, 2.0]), k_gm_max=6.285,
+                                      e_max=3.0, k_gm_selected=1.5)
+    ax = figure.axes[0]
+    assert ax.get_yscale() == 'log'
+    exact = _line(ax, 'w = 0.628')
+    np.testing.assert_allclose(exact.get_xdata(), [0.5, 1.0, 2.0])
+    expected = [sine_force_error_amplitude(PLANT, PID.scaled(k), 0.628, 0.01)
+                for k in (0.5, 1.0, 2.0)]
+    np.testing.assert_allclose(exact.get_ydata(), expected, rtol=1e-12)
+    # Fig. 17: about 0.25 N at K_GM = 1 for A = 0.01 m (PID of Table 1).
+    assert exact.get_ydata()[1] == pytest.approx(0.28, abs=0.05)
+    dashed = [line for line in ax.lines if line.get_linestyle() == '--'
+              and len(line.get_xdata()) == 3][0]
+    paper = [sine_force_error_amplitude_paper(PLANT, PID.scaled(k), 0.628, 0.01)
+             for k in (0.5, 1.0, 2.0)]
+    np.testing.assert_allclose(dashed.get_ydata(), paper, rtol=1e-12)
+
+
+def test_bode_draws_the_loop_and_the_gain_margin_arrow():
+    margins = stability_margins(PLANT, PD)
+    figure = plots.bode_figure([('PD', PLANT, PD, margins)])
+    ax_mag, ax_phase = figure.axes[:2]
+    line = ax_mag.lines[0]
+    omega = np.asarray(line.get_xdata())
+    np.testing.assert_allclose(line.get_ydata(),
+                               20 * np.log10(np.abs(loop_response(PLANT, PD, omega))))
+    assert ax_mag.get_xscale() == 'log'
+    assert 'GM 11.1 dB (3.58)' in line.get_label()
+    arrows = [child for child in ax_mag.texts if hasattr(child, 'xy')]
+    assert arrows and arrows[0].xy[0] == pytest.approx(margins.phase_crossover_frequency)
+    assert arrows[0].xyann[1] == pytest.approx(-margins.gain_margin_db, abs=1e-6)
+    # Phase plotted continuously, -180 deg crossed at the phase crossover.
+    phase = np.interp(margins.phase_crossover_frequency, omega, ax_phase.lines[0].get_ydata())
+    assert phase == pytest.approx(-180.0, abs=0.5)
+
+
+def test_root_locus_marks_the_damping_gain():
+    target = damping_gain(PLANT, PD, zeta=0.7, pade_order=2)
+    locus = root_locus(PLANT, PD, 2, np.concatenate([[0.0], np.geomspace(1e-3, 5.0, 50)]))
+    figure = plots.root_locus_figure(locus.poles, locus.gains,
+                                     marks=[('zeta 0.7', target.poles)],
+                                     zoom=(-40.0, 5.0, 40.0))
+    assert len(figure.axes) == 2
+    marked = _line(figure.axes[0], 'zeta 0.7')
+    np.testing.assert_allclose(marked.get_xdata(), np.asarray(target.poles).real)
+    # The paper reads about 0.23 for damping 0.7 with its PD.
+    assert target.gain == pytest.approx(0.231, abs=0.02)
+
+
+def test_step_and_trace_figures_draw_their_inputs():
+    t = np.linspace(0.0, 1.0, 11)
+    figure = plots.step_responses_figure([('PD', t, 50 * (1 - np.exp(-5 * t)))],
+                                         setpoint=50.0, table=['PD OS 0 %'])
+    np.testing.assert_allclose(_line(figure.axes[0], 'PD').get_ydata(),
+                               50 * (1 - np.exp(-5 * t)))
+    figure = plots.force_trace_figure(t, [('force', t * 2)], phases=[('a', 0.0, 0.5)])
+    np.testing.assert_allclose(_line(figure.axes[0], 'force').get_ydata(), t * 2)
+
+
+def test_markdown_tables_and_escaping():
+    text = '# Title\n\n| a | b |\n|---|:-:|\n| `x<y` | **1** |\n\n- item\n'
+    out = markdown_to_html(text)
+    assert '<h3>Title</h3>' in out
+    assert '<th>a</th>' in out and '<td><code>x&lt;y</code></td>' in out
+    assert '<b>1</b>' in out and '<li>item</li>' in out
+    assert '---' not in out
+
+
+@pytest.fixture(scope='module')
+def report_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp('report')
+    index = build_report(load_parameters(), str(out), tuning=False)
+    return out, index
+
+
+def test_report_writes_every_figure_and_links_it(report_dir):
+    out, index = report_dir
+    page = open(index, encoding='utf-8').read()
+    linked = set(re.findall(r'<img src="([^"]+\.png)"', page))
+    assert linked == {name for name, _ in FIGURES}
+    for name in linked:
+        with open(os.path.join(out, name), 'rb') as stream:
+            assert stream.read(8) == PNG, name
+        assert os.path.getsize(os.path.join(out, name)) > 10_000, name
+
+
+def test_report_shows_the_numbers(report_dir):
+    _, index = report_dir
+    page = html.unescape(open(index, encoding='utf-8').read())
+    for text in ('Analysis of the configured loop', 'Design', 'Simulation checks',
+                 'Reproduction of the paper', 'Tuning of Table 1'):
+        assert text in page, text
+    # GM of the PD (3.581, 11.08 dB) and e_ss = 0.00314/0.004211 = 0.7457 N.
+    assert '3.581' in page and '11.08' in page and '0.7457' in page
