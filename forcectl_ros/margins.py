@@ -380,15 +380,15 @@ def _sampled_controller(plant, gains, period, derivative_filter):
     """
     Return ``(num, den, integrators)`` in ``z`` of the control law: filter then PID.
 
-    As :mod:`forcectl_ros.control_law` runs it: filter
-    ``y[k] = beta y[k-1] + (1 - beta) f[k-1]`` (``beta = e^(-Ts/tau_LP)``, exact for the
-    held previous sample), ``u[k] = Kp e[k] + I[k-1] + Kd rate[k]`` with
+    As :mod:`forcectl_ros.control_law` runs it: filter on the newest sample
+    ``y[k] = y[k-1] + alpha (f[k] - y[k-1])`` (``alpha = 1 - e^(-Ts/tau_LP)``),
+    ``u[k] = Kp e[k] + I[k-1] + Kd rate[k]`` with
     ``rate[k] = (T_f rate[k-1] + e[k] - e[k-1])/(T_f + Ts)`` (backward difference for
     ``T_f = 0``) and ``I[k] = I[k-1] + Ki Ts e[k]`` (forward Euler).  The transfer
     function is ``num(z)/(den(z) (z - 1)^integrators)``.
     """
     beta = math.exp(-period / plant.filter_time_constant)
-    f_num, f_den = np.array([1.0 - beta]), np.array([1.0, -beta])
+    f_num, f_den = np.array([1.0 - beta, 0.0]), np.array([1.0, -beta])
     t_f = derivative_filter
     # Kd (z - 1)/((T_f + Ts) z - T_f)
     d_den = np.array([t_f + period, -t_f])
@@ -478,13 +478,14 @@ def discrete_margins(plant, gains, rate_hz=1000.0, derivative_on='error', *, rob
     zero-order hold (exact discretisation; or the simulator's forward-Euler robot),
     the contact force sampled ``T`` late (modified z-transform for a fractional
     number of samples), then :mod:`forcectl_ros.control_law` exactly as it runs:
-    the filter on the previous sample ``y[k] = beta y[k-1] + (1 - beta) f[k-1]``,
+    the filter on the newest sample ``y[k] = y[k-1] + (1 - e^(-Ts/tau_LP)) (f[k] - y[k-1])``,
     ``Kp e[k]``, the backward-difference derivative and the forward-Euler integral.
 
-    Each of the hold, the filter (on the held previous sample) and the backward
-    difference costs about half a sample of phase, so the PD of Table 1 goes from
-    GM 3.58 (continuous) to 3.03 at 1 kHz (the textbook hold-only approximation
-    ``e^(-j w Ts/2)`` gives 3.38, see :func:`hold_approximation_margins`).
+    The hold and the backward difference each cost about half a sample of phase and
+    the filter on the newest sample gives about half a sample back, so the PD of
+    Table 1 goes from GM 3.58 (continuous) to 3.38 at 1 kHz, as the textbook
+    hold approximation ``e^(-j w Ts/2)`` predicts (:func:`hold_approximation_margins`).
+    The simulator's forward-Euler robot lags one more sample: 3.18.
 
     Parameters
     ----------
@@ -521,9 +522,9 @@ def hold_approximation_margins(plant, gains, rate_hz=1000.0, extra_samples=0.5):
     Return the continuous margins with the sampling approximated by a delay.
 
     ``L(j w) e^(-j w extra_samples Ts)``: the textbook zero-order-hold approximation
-    (``extra_samples = 0.5``) keeps the controller continuous; 1.5 approximates the
-    control law's hold, filter on the previous sample and backward difference.  A
-    cross-check of :func:`discrete_margins`.
+    (``extra_samples = 0.5``) keeps the controller continuous; add 1 for a filter on
+    the previous sample or for the simulator's forward-Euler robot.  A cross-check of
+    :func:`discrete_margins`.
 
     Parameters
     ----------
