@@ -1,0 +1,596 @@
+"""
+Spec-based tuning: PID gains from a settling time and an overshoot (the paper's Table 1).
+
+The paper tuned its three controllers with MATLAB's ``pidTuner`` to a 2 % settling time
+of about 0.8 s and an overshoot of about 15 % of the *measured* force step response
+(after the filter and the delay).  :func:`tune` does the same job on the continuous
+exact-delay model of :mod:`forcectl_ros.stepmetrics` (ideal derivative on the error,
+zero-order hold on the error over a 0.1 ms fine step, delay as a sample buffer).
+
+Algorithm
+---------
+Both targets are measured in tolerance units, ``r_os = (OS - OS*)/overshoot_tolerance``
+and ``r_ts = (ts - ts*)/(settling_tolerance ts*)``; ``max |r| <= 1`` means met.
+
+``P`` (one gain, two targets)
+    Least squares: ``r_os^2 + r_ts^2`` over ``log Kp`` on a grid around the rule
+    ``Kp0 = 4/(K ts*)`` (the 2 % settling time of the integrating loop ``K Kp/s``), then
+    :func:`scipy.optimize.minimize_scalar` (bounded) in the best grid cell.
+``PD``, ``PI`` (two gains, two targets)
+    The 2 % settling time is only *piecewise* continuous in the gains: it jumps by about
+    half an oscillation period when another peak leaves the band, so a gradient solver
+    in the gain plane stalls on the jumps.  The overshoot, in contrast, is continuous and
+    grows with the loop gain.  The problem is therefore reduced to one dimension: for a
+    controller *shape* (``Kd/Kp`` [s] or ``Ki/Kp`` [1/s]) the ``Kp`` that gives the target
+    overshoot is found with :func:`scipy.optimize.brentq`; the settling time along that
+    curve is scanned over a geometric grid of shapes and each sign change of
+    ``ts - ts*`` is refined with ``brentq`` (a jump is recognised because the refined
+    point misses the target).  There are usually two solutions (for the paper's
+    plant: a small and a large ``Kd``); the secondary objective takes the one with the
+    **largest Kp**, i.e. the smallest ramp error ``M/Kp`` (the paper's Sec. 3.1) -
+    this is the branch of Table 1.
+``PID`` (three gains, two targets)
+    A one-parameter family of solutions; a third condition makes the answer unique.  The
+    default (``pid_objective='max_kp'``) places the two zeros of ``Gc`` together,
+    ``Gc = Kd (s + z)^2/s`` (``Kp = 2 Kd z``, ``Ki = Kd z^2``), the shape of the paper's
+    Table 1 PID (its zeros are ``5.2 +- 0.05j`` rad/s), and runs the same shape search over
+    ``z``; among the solutions it takes the **largest Kp** like ``PD``.
+    ``pid_objective='max_gain_margin'`` then frees the three gains and maximises the gain
+    margin (the paper's robustness measure, ``K_max = K GM``) with SLSQP subject to
+    ``|r_os|, |r_ts| <= 0.5``, starting from that solution (a local maximum; every
+    candidate visited inside the band is kept and the best returned).
+
+Unstable candidates (growing or unsettled responses) never match; the result is
+checked with :func:`forcectl_ros.margins.stability_margins` and its metrics are
+recomputed with :func:`forcectl_ros.stepmetrics.closed_loop_step`.  The search runs on
+:func:`measured_step` - the same discrete recursion as
+:func:`~forcectl_ros.stepmetrics.loop_simulation`, written as a closed-loop transfer
+function in ``z^-1`` through :func:`scipy.signal.lfilter` (about ten times faster; a test
+locks the agreement).  Fixed grids and starts make every result repeatable.
+"""
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import optimize, signal
+from scipy.linalg import expm
+
+from .errors import InfeasibleDesignError, ParameterError, ParameterTypeError
+from .margins import Margins, stability_margins
+from .model import PidGains, Plant, delay_free_polynomials
+from .stepmetrics import StepMetrics, closed_loop_step, step_metrics
+
+__all__ = ['STRUCTURES', 'TuningResult', 'tune', 'measured_step']
+
+STRUCTURES = ('P', 'PI', 'PD', 'PID')
+"""Controller structures :func:`tune` accepts."""
+
+_STEP = 1e-4              # fine step of the model [s], as stepmetrics' default
+_PENALTY = 1.0e3          # residual of an unsettled candidate [tolerance units]
+_PID_BAND = 0.5           # PID: targets held to half the tolerance while maximising GM
+
+
+@dataclass(frozen=True)
+class TuningResult:
+    """
+    Gains tuned to a settling time and an overshoot, with what they achieve.
+
+    Attributes
+    ----------
+    structure : str
+        ``'P'``, ``'PI'``, ``'PD'`` or ``'PID'``.
+    gains : PidGains
+        The tuned gains (``kd = 0`` without D, ``ki = 0`` without I).
+    step : StepMetrics
+        Achieved metrics of the measured-force step response (``overshoot_percent`` [%],
+        ``settling_time`` [s], 2 % band), from
+        :func:`~forcectl_ros.stepmetrics.closed_loop_step`.
+    target_settling_time : float
+        Requested 2 % settling time [s].
+    target_overshoot_percent : float
+        Requested overshoot [%].
+    margins : Margins
+        Continuous exact-delay margins of the tuned loop.
+    gain_margin, gain_margin_db, phase_margin_deg : float
+        Copies of the ``margins`` fields [-], [dB], [deg].
+    converged : bool
+        Both targets met within the tolerances (always true for a returned result).
+    cost : float
+        ``r_os^2 + r_ts^2`` in tolerance units at the result [-].
+    secondary_objective : str
+        How the solution was chosen among several: ``'least_squares'`` (P),
+        ``'max_kp'`` (PD, PI, PID double zero), ``'max_gain_margin'`` (PID on request).
+    evaluations : int
+        Step responses computed by the search.
+    """
+
+    structure: str
+    gains: PidGains
+    step: StepMetrics
+    target_settling_time: float
+    target_overshoot_percent: float
+    margins: Margins
+    gain_margin: float
+    gain_margin_db: float
+    phase_margin_deg: float
+    converged: bool
+    cost: float
+    secondary_objective: str
+    evaluations: int
+
+    def to_dict(self):
+        """
+        Return the JSON-ready summary (``inf`` stays a float; the CLI encoder writes "inf").
+
+        Returns
+        -------
+        dict
+            ``structure``, ``gains {kp, kd, ki}``, ``step {overshoot_percent,
+            settling_time}``, ``target {settling_time, overshoot_percent}``, the margin
+            fields, ``converged``, ``cost``, ``secondary_objective``, ``evaluations``.
+        """
+        m = self.margins
+        return {
+            'structure': self.structure,
+            'gains': {'kp': self.gains.kp, 'kd': self.gains.kd, 'ki': self.gains.ki},
+            'step': {'overshoot_percent': float(self.step.overshoot_percent),
+                     'settling_time': float(self.step.settling_time)},
+            'target': {'settling_time': self.target_settling_time,
+                       'overshoot_percent': self.target_overshoot_percent},
+            'gain_margin': m.gain_margin,
+            'gain_margin_db': m.gain_margin_db,
+            'phase_crossover_frequency': m.phase_crossover_frequency,
+            'phase_margin_deg': m.phase_margin_deg,
+            'gain_crossover_frequency': m.gain_crossover_frequency,
+            'stiffness_max': m.stiffness_max,
+            'converged': self.converged,
+            'cost': self.cost,
+            'secondary_objective': self.secondary_objective,
+            'evaluations': self.evaluations,
+        }
+
+
+def measured_step(plant, gains, duration, *, step=_STEP):
+    """
+    Return the unit step response of the measured force, vectorised.
+
+    The loop of :func:`forcectl_ros.stepmetrics.loop_simulation` (zero-order hold on the
+    error over the fine step ``h``, the delay ``T`` a buffer of ``T/h`` samples) is
+    linear and time invariant, so it is the closed-loop transfer function
+    ``z^-n P(z) / (1 + z^-n P(z))`` with ``P`` the ZOH discretisation of
+    ``K Gc G G_LP`` and ``n = T/h``, run through :func:`scipy.signal.lfilter`.
+
+    Parameters
+    ----------
+    plant : Plant
+    gains : PidGains
+    duration : float
+        Simulated time [s], > 0.
+    step : float
+        Target fine step [s]; shortened so that ``T`` is a whole number of steps.
+
+    Returns
+    -------
+    tuple of ndarray
+        ``(t, y)``: time [s] and measured force per newton of set-point step [-].
+    """
+    if not (math.isfinite(step) and step > 0.0):
+        raise ParameterError('step', f'must be > 0 (got {step!r})')
+    if not (math.isfinite(duration) and duration > 0.0):
+        raise ParameterError('duration', f'must be > 0 (got {duration!r})')
+    lag = max(1, math.ceil(plant.delay / step - 1e-9)) if plant.delay > 0.0 else 0
+    h = plant.delay / lag if lag else step
+    num, den = delay_free_polynomials(plant, gains)
+    phi, gamma = _zoh_core(tuple(float(c) for c in den), h)
+    order = len(den) - 1
+    out = np.zeros(order)
+    out[order - len(num):] = np.asarray(num, dtype=float) / den[0]
+    b_open, a_open = signal.ss2tf(phi, gamma, out[np.newaxis, :], np.zeros((1, 1)))
+    b_open = np.atleast_1d(np.squeeze(b_open))
+    a_open = np.atleast_1d(np.asarray(a_open, dtype=float))
+    size = max(len(a_open), lag + len(b_open))
+    b = np.zeros(size)
+    b[lag:lag + len(b_open)] = b_open
+    a = np.zeros(size)
+    a[:len(a_open)] = a_open
+    count = int(math.ceil(duration / h - 1e-9)) + 1
+    with np.errstate(over='ignore', invalid='ignore'):
+        y = signal.lfilter(b, a + b, np.ones(count))
+    return np.arange(count) * h, y
+
+
+@functools.lru_cache(maxsize=64)
+def _zoh_core(den, h):
+    """
+    Return ``(Phi, Gamma)``: the ZOH discretisation over ``h`` of ``1/den(s)``'s realisation.
+
+    In the controllable canonical form the state matrix and the input vector depend on the
+    denominator only (the plant and the structure), the numerator (the gains) only sets
+    the output row; one matrix exponential per plant and step serves every candidate.
+    """
+    a, b, _, _ = signal.tf2ss([1.0], list(den))
+    n = a.shape[0]
+    block = np.zeros((n + 1, n + 1))
+    block[:n, :n] = a * h
+    block[:n, n:] = b * h
+    exponential = expm(block)
+    return exponential[:n, :n], exponential[:n, n:]
+
+
+@dataclass(frozen=True)
+class _Point:
+    """One evaluated candidate (metrics from the vectorised model)."""
+
+    gains: PidGains
+    overshoot: float
+    settling: float
+    residuals: tuple
+
+    @property
+    def cost(self):
+        return float(self.residuals[0] ** 2 + self.residuals[1] ** 2)
+
+    @property
+    def worst(self):
+        return float(max(abs(self.residuals[0]), abs(self.residuals[1])))
+
+
+class _Problem:
+    """Targets, tolerances and a cache of evaluated gains."""
+
+    def __init__(self, plant, settling_time, overshoot, overshoot_tolerance,
+                 settling_tolerance):
+        self.plant = plant
+        self.settling_time = settling_time
+        self.overshoot = overshoot
+        self.overshoot_tolerance = overshoot_tolerance
+        self.settling_tolerance = settling_tolerance
+        self.duration = 2.5 * settling_time + 0.5
+        self.cache = {}
+        self.margin_cache = {}
+
+    def evaluate(self, gains):
+        key = (gains.kp, gains.kd, gains.ki)
+        point = self.cache.get(key)
+        if point is None:
+            point = self._evaluate(gains)
+            self.cache[key] = point
+        return point
+
+    def margins(self, gains):
+        key = (gains.kp, gains.kd, gains.ki)
+        if key not in self.margin_cache:
+            self.margin_cache[key] = stability_margins(self.plant, gains)
+        return self.margin_cache[key]
+
+    def _evaluate(self, gains):
+        t, y = measured_step(self.plant, gains, self.duration)
+        if not (np.all(np.isfinite(y)) and np.max(np.abs(y)) < 10.0):
+            return _Point(gains, math.inf, math.inf, (_PENALTY, _PENALTY))
+        metrics = step_metrics(t, y, final=1.0)
+        overshoot = float(metrics.overshoot_percent)
+        settling = float(metrics.settling_time)
+        if not settling < 0.9 * self.duration:
+            return _Point(gains, overshoot, math.inf,
+                          ((overshoot - self.overshoot) / self.overshoot_tolerance, _PENALTY))
+        return _Point(gains, overshoot, settling, self.residuals(overshoot, settling))
+
+    def residuals(self, overshoot, settling):
+        return ((overshoot - self.overshoot) / self.overshoot_tolerance,
+                (settling - self.settling_time) / (self.settling_tolerance
+                                                   * self.settling_time))
+
+
+def _check_inputs(plant, structure, settling_time, overshoot_percent, overshoot_tolerance,
+                  settling_tolerance):
+    if not isinstance(plant, Plant):
+        raise ParameterTypeError('plant', 'must be a forcectl_ros.model.Plant '
+                                 f'(got {type(plant).__name__})')
+    if not isinstance(structure, str) or structure.strip().upper() not in STRUCTURES:
+        raise ParameterError('design.structure',
+                             f'must be one of {", ".join(STRUCTURES)} (got {structure!r})')
+    values = {}
+    for key, value, rule in (
+            ('tune.settling_time', settling_time, 'positive'),
+            ('tune.overshoot', overshoot_percent, 'percent'),
+            ('overshoot_tolerance', overshoot_tolerance, 'positive'),
+            ('settling_tolerance', settling_tolerance, 'fraction')):
+        if isinstance(value, bool):
+            raise ParameterTypeError(key, f'must be a number (got {value!r})')
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise ParameterTypeError(key, f'must be a number (got {value!r})') from None
+        if rule == 'positive' and not (number > 0.0 and math.isfinite(number)):
+            raise ParameterError(key, f'must be a finite number > 0 (got {value!r})')
+        if rule == 'percent' and not 0.0 <= number < 100.0:
+            raise ParameterError(key, f'must be >= 0 and < 100 [%] (got {value!r})')
+        if rule == 'fraction' and not 0.0 < number < 1.0:
+            raise ParameterError(key, f'must be > 0 and < 1 (got {value!r})')
+        values[key] = number
+    return (structure.strip().upper(), values['tune.settling_time'],
+            values['tune.overshoot'], values['overshoot_tolerance'],
+            values['settling_tolerance'])
+
+
+# --- P: least squares over one gain ------------------------------------------------------
+
+def _solve_p(problem, kp0):
+    def cost(u):
+        return problem.evaluate(PidGains(kp0 * math.exp(u))).cost
+
+    grid = np.linspace(-2.5, 2.5, 26)
+    costs = [cost(u) for u in grid]
+    best = int(np.argmin(costs))
+    low, high = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
+    found = optimize.minimize_scalar(cost, bounds=(low, high), method='bounded',
+                                     options={'xatol': 1e-5})
+    candidates = [problem.evaluate(PidGains(kp0 * math.exp(u))) for u in (found.x, grid[best])]
+    return min(candidates, key=lambda p: p.cost)
+
+
+# --- PD, PI: overshoot curve, then settling-time roots along it ---------------------------
+
+class _ShapeSearch:
+    """``Kp`` for the target overshoot at a given shape, and the settling time there."""
+
+    def __init__(self, problem, structure, kp0):
+        self.problem = problem
+        self.structure = structure
+        self.kp_guess = kp0
+        target = problem.overshoot
+        # a 0 % target has no sign change: aim at a quarter of the tolerance instead
+        self.overshoot_goal = max(target, 0.25 * problem.overshoot_tolerance)
+
+    def gains(self, shape, kp):
+        if self.structure == 'PD':
+            return PidGains(kp, shape * kp)
+        if self.structure == 'PI':
+            return PidGains(kp, 0.0, shape * kp)
+        # PID with a double real zero at s = -shape: Kd (s + z)^2 / s
+        return PidGains(kp, kp / (2.0 * shape), kp * shape / 2.0)
+
+    def _excess(self, shape, log_kp):
+        point = self.problem.evaluate(self.gains(shape, math.exp(log_kp)))
+        if not math.isfinite(point.overshoot):
+            return 1.0e3
+        return point.overshoot - self.overshoot_goal
+
+    def first_crossing(self, shape):
+        """
+        Scan ``Kp`` upward from ``Kp0/30`` to the first rise of the overshoot through the goal.
+
+        With an integral term the overshoot is large at a very small gain (a sluggish,
+        integral-dominated response), falls, then grows again towards instability; the
+        rising crossing is the usual solution.
+        """
+        step = math.log(1.6)
+        low = math.log(self.kp_guess / 30.0)
+        f_low = self._excess(shape, low)
+        for _ in range(30):
+            high = low + step
+            f_high = self._excess(shape, high)
+            if f_low < 0.0 < f_high:
+                return self._root(shape, low, high)
+            low, f_low = high, f_high
+        return None
+
+    def solve(self, shape):
+        """Return the point on the overshoot curve at ``shape`` (None if none is found)."""
+        step = math.log(1.6)
+        low = math.log(self.kp_guess)
+        f_low = self._excess(shape, low)
+        high, f_high = low, f_low
+        for _ in range(20):
+            if f_low < 0.0 < f_high:
+                break
+            if f_low >= 0.0:
+                high, f_high = low, f_low
+                low -= step
+                f_low = self._excess(shape, low)
+            else:
+                low, f_low = high, f_high
+                high += step
+                f_high = self._excess(shape, high)
+        else:
+            return None
+        return self._root(shape, low, high)
+
+    def _root(self, shape, low, high):
+        log_kp = optimize.brentq(lambda u: self._excess(shape, u), low, high, xtol=2e-5)
+        point = self.problem.evaluate(self.gains(shape, math.exp(log_kp)))
+        self.kp_guess = point.gains.kp
+        return point
+
+
+def _solve_shape(problem, structure, kp0, shapes):
+    """Scan shapes, refine settling-time roots; return (matched points, best fallback)."""
+    search = _ShapeSearch(problem, structure, kp0)
+    scanned = []
+    for shape in shapes:
+        point = search.solve(shape) if scanned else search.first_crossing(shape)
+        if point is not None:
+            scanned.append((math.log(shape), point))
+    matched = [p for _, p in scanned if p.worst <= 1.0]
+    for (ls0, p0), (ls1, p1) in zip(scanned[:-1], scanned[1:]):
+        g0 = p0.settling - problem.settling_time
+        g1 = p1.settling - problem.settling_time
+        if not (math.isfinite(g0) and math.isfinite(g1)) or g0 * g1 > 0.0:
+            continue
+        search.kp_guess = p0.gains.kp
+
+        sign = math.copysign(1.0, g1)
+
+        def gap(log_shape, sign=sign):
+            point = search.solve(math.exp(log_shape))
+            if point is None or not math.isfinite(point.settling):
+                return sign * 1.0e3
+            return point.settling - problem.settling_time
+
+        try:
+            root = optimize.brentq(gap, ls0, ls1, xtol=1e-4)
+        except ValueError:  # the overshoot curve has another branch at an end: skip
+            continue
+        point = search.solve(math.exp(root))
+        if point is not None and point.worst <= 1.0:
+            matched.append(point)
+    fallback = min((p for _, p in scanned), key=lambda p: p.cost, default=None)
+    return matched, fallback
+
+
+# --- PID: restore the targets, then maximise the gain margin -----------------------------
+
+def _solve_pid(problem, start):
+    reference = np.array([start.kp, max(start.kd, 1e-3 * start.kp),
+                          max(start.ki, 0.2 * start.kp / problem.settling_time)])
+
+    def gains(u):
+        u = np.clip(np.asarray(u, dtype=float), -6.0, 6.0)
+        kp, kd, ki = reference * np.exp(u)
+        return PidGains(float(kp), float(kd), float(ki))
+
+    def residuals(u):
+        return np.array(problem.evaluate(gains(u)).residuals)
+
+    fit = optimize.least_squares(residuals, np.zeros(3), method='trf', diff_step=2e-3,
+                                 xtol=1e-8, ftol=1e-10, max_nfev=60)
+    kept = {}
+
+    def keep(u):
+        point = problem.evaluate(gains(u))
+        if point.worst <= _PID_BAND:
+            kept[(point.gains.kp, point.gains.kd, point.gains.ki)] = point
+        return point
+
+    def objective(u):
+        point = keep(u)
+        margin = problem.margins(point.gains).gain_margin if point.worst < _PENALTY else 0.0
+        return -math.log(min(max(margin, 1e-6), 1e6))
+
+    def band(u):
+        r_os, r_ts = keep(u).residuals
+        return np.array([_PID_BAND - r_os, _PID_BAND + r_os, _PID_BAND - r_ts,
+                         _PID_BAND + r_ts])
+
+    keep(fit.x)
+    optimize.minimize(objective, fit.x, method='SLSQP',
+                      constraints=[{'type': 'ineq', 'fun': band}],
+                      bounds=[(-6.0, 6.0)] * 3,
+                      options={'maxiter': 25, 'ftol': 1e-6, 'eps': 2e-3})
+    stable = [p for p in kept.values() if problem.margins(p.gains).stable]
+    if stable:
+        return max(stable, key=lambda p: (problem.margins(p.gains).gain_margin, -p.cost))
+    return problem.evaluate(gains(fit.x))
+
+
+def tune(plant, structure, settling_time, overshoot_percent, *, overshoot_tolerance=0.5,
+         settling_tolerance=0.03, pid_objective='max_kp'):
+    """
+    Tune gains so the measured-force step meets a settling time and an overshoot.
+
+    Parameters
+    ----------
+    plant : Plant
+        Robot, contact and sensor chain.
+    structure : str
+        ``'P'``, ``'PI'``, ``'PD'`` or ``'PID'`` (key ``design.structure``).
+    settling_time : float
+        Target 2 % settling time of the measured force [s], > 0 (key
+        ``tune.settling_time``).
+    overshoot_percent : float
+        Target overshoot of the measured force [%], in ``[0, 100)`` (key
+        ``tune.overshoot``).
+    overshoot_tolerance : float, optional
+        Accepted deviation of the overshoot [percentage points] (default 0.5).
+    settling_tolerance : float, optional
+        Accepted relative deviation of the settling time [-] (default 0.03).
+    pid_objective : {'max_kp', 'max_gain_margin'}
+        ``PID`` only: the double-zero solution with the largest ``Kp`` (default), or that
+        solution refined to a larger gain margin with three free gains.
+
+    Returns
+    -------
+    TuningResult
+        Gains, achieved step metrics and margins.
+
+    Raises
+    ------
+    ParameterError, ParameterTypeError
+        For a bad input, naming its key.
+    InfeasibleDesignError
+        If no stable gains of the structure meet both targets within the tolerances.
+
+    Notes
+    -----
+    The step is that of the set-point ``f_d`` with the measured force as output,
+    ``L/(1 + L)`` with ``L = K Gc G G_LP e^(-Ts)``; its height does not matter (linear
+    model).  See the module docstring for the algorithm and the secondary objectives.
+
+    Examples
+    --------
+    >>> from forcectl_ros.model import Plant
+    >>> result = tune(Plant(0.05, 0.008, 3000.0, 0.05), 'PD', 0.71, 14.4)
+    >>> round(result.gains.kp, 4), round(result.gains.kd, 4)
+    (0.0042, 0.0011)
+    """
+    structure, settling_time, overshoot, overshoot_tolerance, settling_tolerance = (
+        _check_inputs(plant, structure, settling_time, overshoot_percent,
+                      overshoot_tolerance, settling_tolerance))
+    if pid_objective not in ('max_kp', 'max_gain_margin'):
+        raise ParameterError('pid_objective', "must be 'max_kp' or 'max_gain_margin' "
+                             f'(got {pid_objective!r})')
+    problem = _Problem(plant, settling_time, overshoot, overshoot_tolerance,
+                       settling_tolerance)
+    kp0 = 4.0 / (plant.stiffness * settling_time)
+    tau = plant.robot_time_constant
+    if structure == 'P':
+        point, secondary = _solve_p(problem, kp0), 'least_squares'
+    else:
+        pd_shapes = tau * np.geomspace(0.05, 20.0, 13)
+        if structure == 'PI':
+            matched, fallback = _solve_shape(problem, 'PI', kp0,
+                                             np.geomspace(0.002, 20.0, 13) / settling_time)
+        elif structure == 'PID':
+            matched, fallback = _solve_shape(problem, 'PID', kp0,
+                                             np.geomspace(0.3, 30.0, 13) / settling_time)
+        else:
+            matched, fallback = _solve_shape(problem, 'PD', kp0, pd_shapes)
+        point = max(matched, key=lambda p: p.gains.kp) if matched else fallback
+        secondary = 'max_kp'
+        if (structure == 'PID' and pid_objective == 'max_gain_margin'
+                and point is not None and point.worst <= 1.0):
+            point, secondary = _solve_pid(problem, point.gains), 'max_gain_margin'
+    if point is None or point.worst > 1.0:
+        raise InfeasibleDesignError(_infeasible_reason(structure, settling_time, overshoot,
+                                                       point))
+    margins = problem.margins(point.gains)
+    t, y = closed_loop_step(plant, point.gains, 1.0, 3.0 * settling_time + 0.5,
+                            signal='measured')
+    metrics = step_metrics(t, y, final=1.0)
+    residuals = problem.residuals(metrics.overshoot_percent, metrics.settling_time)
+    worst = max(abs(residuals[0]), abs(residuals[1]))
+    if not margins.stable or not worst <= 1.0:
+        raise InfeasibleDesignError(_infeasible_reason(
+            structure, settling_time, overshoot,
+            _Point(point.gains, metrics.overshoot_percent, metrics.settling_time, residuals)))
+    return TuningResult(
+        structure=structure, gains=point.gains, step=metrics,
+        target_settling_time=settling_time, target_overshoot_percent=overshoot,
+        margins=margins, gain_margin=margins.gain_margin,
+        gain_margin_db=margins.gain_margin_db, phase_margin_deg=margins.phase_margin_deg,
+        converged=True, cost=float(residuals[0] ** 2 + residuals[1] ** 2),
+        secondary_objective=secondary, evaluations=len(problem.cache))
+
+
+def _infeasible_reason(structure, settling_time, overshoot, point):
+    target = f'a settling time of {settling_time:g} s with {overshoot:g} % overshoot'
+    if point is None or not math.isfinite(point.overshoot):
+        return f'tune.settling_time: no stable {structure} gains reach {target}'
+    settling = (f'{point.settling:.3g} s' if math.isfinite(point.settling)
+                else 'no settling')
+    achieved = f'closest: {settling}, {point.overshoot:.3g} %'
+    key = ('tune.settling_time' if abs(point.residuals[1]) >= abs(point.residuals[0])
+           else 'tune.overshoot')
+    return f'{key}: no stable {structure} gains reach {target} ({achieved})'
