@@ -8,16 +8,18 @@ simulation and a run over DDS compute identical commands.
 
 Discretisation (per sample, with the actual ``dt`` of that sample)
 ------------------------------------------------------------------
-Low-pass filter ``G_LP = 1/(tau_LP s + 1)``, exact for a zero-order-held input::
+Low-pass filter ``G_LP = 1/(tau_LP s + 1)`` with the exact pole and the
+current sample (no added sample of lag)::
 
-    beta = exp(-dt / tau_LP)
-    f_filtered[k] = beta * f_filtered[k-1] + (1 - beta) * f[k-1]
+    alpha = 1 - exp(-dt / tau_LP)
+    f_filtered[k] = f_filtered[k-1] + alpha * (f[k] - f_filtered[k-1])
 
-The filter output at sample ``k`` is the continuous filter's output at that
-instant when the sample ``f[k-1]`` was held since the previous one, so a step
-from rest matches the continuous filter exactly at every sample (and the
-gain is 1 at any ``dt``).  The filter starts at 0 like the paper's Simulink
-model (``reset(filtered_force)`` starts it elsewhere).
+Its step response from rest, ``1 - exp(-(k + 1) dt / tau_LP)``, is the
+continuous filter's at every sample one period later, and its gain is 1 at
+any ``dt``.  (The zero-order-hold form that uses ``f[k-1]`` adds a sample of
+lag: at 1 kHz it lowers the PD gain margin of the sampled loop from 3.18 to
+2.88; the paper's continuous value is 3.58.)  The filter starts at 0 like the
+paper's Simulink model (``reset(filtered_force)`` starts it elsewhere).
 
 PID on ``e = f_d - f_filtered`` (control_toolbox vocabulary)::
 
@@ -186,7 +188,7 @@ class ForceControlLaw:
     Examples
     --------
     >>> law = ForceControlLaw(ControlLawSettings(kp=0.004211, kd=0.0))
-    >>> law.update(0.0, 0.001)          # filter at 0: e = 50 N, Kp e = 0.21 m/s
+    >>> law.update(0.0, 0.001)          # e = 50 N: Kp e = 0.21 m/s, rate-limited to 5 mm/s
     0.005
     >>> round(law.error, 6)
     50.0
@@ -210,7 +212,7 @@ class ForceControlLaw:
         self._aw = settings.antiwindup_strategy
         self._tt = settings.tracking_time_constant
         self._dt_cache = None
-        self._beta = 0.0
+        self._alpha = 0.0
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -222,12 +224,10 @@ class ForceControlLaw:
         ----------
         filtered_force : float
             Filter state [N] (0: the paper's start; ``f_d`` for steady contact).
-            The previous input sample is taken equal to it, the previous error
-            is 0, integral, derivative and command are 0.
+            The previous error is 0; integral, derivative and command are 0.
         """
         f = float(filtered_force) if _finite(filtered_force) else 0.0
         self._yf = f
-        self._u_prev = f
         self._e = self._setpoint - f
         self._s_prev = 0.0 if self._on_error else -f
         self._rate = 0.0
@@ -366,9 +366,8 @@ class ForceControlLaw:
             return min(limit, max(-limit, prev))
         if dt != self._dt_cache:
             self._dt_cache = dt
-            self._beta = math.exp(-dt / self._tau)
-        beta = self._beta
-        yf = beta * self._yf + (1.0 - beta) * self._u_prev
+            self._alpha = -math.expm1(-dt / self._tau)
+        yf = self._yf + self._alpha * (force - self._yf)
         e = self._setpoint - yf
         s = e if self._on_error else -yf
         tf = self._tf
@@ -399,7 +398,6 @@ class ForceControlLaw:
         if not all(math.isfinite(v) for v in values):
             return min(limit, max(-limit, prev))
         self._yf = yf
-        self._u_prev = float(force)
         self._e = e
         self._s_prev = s
         self._rate = rate

@@ -52,6 +52,8 @@ __all__ = [
     'simulate',
     'simulate_linear',
     'summarize',
+    'loop_polynomials',
+    'closed_loop_poles',
 ]
 
 SCENARIOS = ('step', 'ramp', 'sine', 'surface')
@@ -190,9 +192,10 @@ class SimulationSummary:
         Largest ``|f_d - f|`` over the whole run [N].
     stable : bool
         The oscillation decays: the half peak-to-peak of the error about its
-        trend in the last fifth of the run is below 1.05 times that in the
-        fifth before (or below 1 mN), contact is kept after the onset, every
-        value is finite.
+        straight-line trend in the last window (the last disturbance period,
+        else the last fifth of the run) is below 1.05 times that in the window
+        before (or below 1 mN), contact is kept after the onset, every value
+        is finite.
     diverged : bool
         ``not stable``.
     lost_contact : bool
@@ -428,7 +431,8 @@ def summarize(scenario, t, setpoint, true_force, filtered_force):
     window = e[n - last:]
     amplitude = float(np.max(window) - np.min(window)) / 2.0
     lost = bool(after < n and np.any(f[after:] <= 0.0))
-    stable = finite and not lost and _decays(e, n)
+    stable = finite and not lost and _decays(e, n, last if math.isfinite(scenario.period)
+                                              else n // 5)
     return SimulationSummary(
         overshoot_percent=float(overshoot), settling_time=float(settling),
         steady_state_error=float(np.mean(e[n - tail:])), peak_error=peak,
@@ -436,9 +440,9 @@ def summarize(scenario, t, setpoint, true_force, filtered_force):
         stable=bool(stable), diverged=not stable, lost_contact=lost)
 
 
-def _decays(e, n):
-    fifth = n // 5
-    if fifth < 4:
+def _decays(e, n, window):
+    window = min(window, n // 2)
+    if window < 4:
         return True
 
     def swing(segment):
@@ -448,8 +452,8 @@ def _decays(e, n):
         residual = segment - np.polyval(coeffs, k)
         return float(np.max(residual) - np.min(residual)) / 2.0
 
-    late = swing(e[n - fifth:])
-    early = swing(e[n - 2 * fifth:n - fifth])
+    late = swing(e[n - window:])
+    early = swing(e[n - 2 * window:n - window])
     return late < 1e-3 or late < 1.05 * early
 
 
@@ -489,33 +493,51 @@ def _poly_add(a, b):
     return out
 
 
+def _loop_constants(plant, gains, rate, derivative_filter_time_constant):
+    tau = float(plant.robot_time_constant)
+    tau_lp = float(plant.filter_time_constant)
+    dt = 1.0 / float(rate)
+    kp, kd, ki = (float(g) for g in gains)
+    return dict(dt=dt, a=dt / tau, beta=math.exp(-dt / tau_lp), alpha=-math.expm1(-dt / tau_lp),
+                stiffness=float(plant.stiffness), delay=int(round(float(plant.delay) / dt)),
+                kp=kp, kd=kd, ki=ki, tf=float(derivative_filter_time_constant))
+
+
 def loop_polynomials(plant, gains, rate, derivative_on='error',
                      derivative_filter_time_constant=0.0):
     """
     Polynomials in ``z^-1`` (ascending powers) of the discrete loop of :func:`simulate`.
 
+    Parameters
+    ----------
+    plant : Plant
+        ``robot_time_constant``, ``delay``, ``stiffness``, ``filter_time_constant``.
+    gains : (kp, kd, ki)
+    rate : float
+        Sample rate [Hz].
+    derivative_on : str
+        ``'error'`` or ``'measurement'``.
+    derivative_filter_time_constant : float
+        [s], 0 = backward difference.
+
     Returns
     -------
     dict
-        ``robot`` (num, den) ``X/U``; ``filter`` (num, den) ``F_filt/F_meas``;
-        ``controller_reference`` and ``controller_feedback`` (num, common den)
-        with ``U = C1 F_d - C2 F_filt``; ``delay`` (samples); ``characteristic``
-        the closed-loop denominator ``dP dC dF + K nP nC2 nF z^-n``.
+        ``robot`` (num, den) of ``X/U``; ``filter`` (num, den) of
+        ``F_filt/F_meas``; ``controller_reference`` and ``controller_feedback``
+        (num, common den) with ``U = C1 F_d - C2 F_filt``; ``delay`` [samples];
+        ``characteristic`` ``dP dC dF + K nP nC2 nF z^-n`` (its expanded
+        coefficients are ill-conditioned near ``z = 1``: use
+        :func:`closed_loop_poles` for the poles).
     """
-    tau = float(plant.robot_time_constant)
-    tau_lp = float(plant.filter_time_constant)
-    stiffness = float(plant.stiffness)
-    dt = 1.0 / float(rate)
-    n = int(round(float(plant.delay) / dt))
-    kp, kd, ki = gains
-    a = dt / tau
+    c = _loop_constants(plant, gains, rate, derivative_filter_time_constant)
+    dt, a, beta, tf = c['dt'], c['a'], c['beta'], c['tf']
+    kp, kd, ki = c['kp'], c['kd'], c['ki']
     n_p = np.array([0.0, 0.0, a * dt])
     d_p = np.convolve([1.0, -1.0], [1.0, -(1.0 - a)])
-    beta = math.exp(-dt / tau_lp)
-    n_f = np.array([0.0, 1.0 - beta])
+    n_f = np.array([1.0 - beta])
     d_f = np.array([1.0, -beta])
-    tf = float(derivative_filter_time_constant)
-    dd = np.array([tf + dt, -tf])
+    dd = np.array([tf + dt, -tf]) if tf > 0.0 else np.array([dt])
     if ki > 0.0:
         d_c = np.convolve([1.0, -1.0], dd)
         c_p = kp * d_c
@@ -529,12 +551,121 @@ def loop_polynomials(plant, gains, rate, derivative_on='error',
     c_pi = _poly_add(c_p, c_i)
     c2 = _poly_add(c_pi, c_d)
     c1 = c2 if derivative_on == 'error' else c_pi
-    open_num = stiffness * np.convolve(np.convolve(n_p, c2), n_f)
-    open_num = np.concatenate([np.zeros(n), open_num])
+    open_num = c['stiffness'] * np.convolve(np.convolve(n_p, c2), n_f)
+    open_num = np.concatenate([np.zeros(c['delay']), open_num])
     char = _poly_add(np.convolve(np.convolve(d_p, d_c), d_f), open_num)
     return {'robot': (n_p, d_p), 'filter': (n_f, d_f), 'controller_reference': (c1, d_c),
-            'controller_feedback': (c2, d_c), 'delay': n, 'characteristic': char,
-            'stiffness': stiffness}
+            'controller_feedback': (c2, d_c), 'delay': c['delay'], 'characteristic': char,
+            'stiffness': c['stiffness'], 'derivative_denominator': dd}
+
+
+def _state_matrix(c):
+    """Closed-loop state transition matrix of the sample loop (inputs zero)."""
+    n = c['delay']
+    has_rate = c['tf'] > 0.0
+    has_i = c['ki'] > 0.0
+    size = 3 + n + int(has_rate) + int(has_i)
+    i_rate = 3 + n
+    i_int = 3 + n + int(has_rate)
+    dt, a, alpha, tf = c['dt'], c['a'], c['alpha'], c['tf']
+
+    def advance(state):
+        x, v = state[0], state[1]
+        f = c['stiffness'] * x
+        m = state[1 + n] if n else f
+        yf_prev = state[2 + n]
+        yf = yf_prev + alpha * (m - yf_prev)
+        e = -yf
+        rate_prev = state[i_rate] if has_rate else 0.0
+        rate = (tf * rate_prev + (e + yf_prev)) / (tf + dt)
+        integral = state[i_int] if has_i else 0.0
+        u = c['kp'] * e + c['kd'] * rate + integral
+        out = np.zeros(size)
+        out[0] = x + dt * v
+        out[1] = v + a * (u - v)
+        if n:
+            out[2] = f
+            out[3:2 + n] = state[2:1 + n]
+        out[2 + n] = yf
+        if has_rate:
+            out[i_rate] = rate
+        if has_i:
+            out[i_int] = integral + c['ki'] * dt * e
+        return out
+
+    return np.column_stack([advance(column) for column in np.eye(size)])
+
+
+def closed_loop_poles(plant, gains, rate, derivative_filter_time_constant=0.0):
+    """
+    Poles (in ``z``) of the discrete closed loop of :func:`simulate`, in contact.
+
+    Eigenvalues of the loop's state transition matrix (well conditioned,
+    unlike the roots of the expanded characteristic polynomial).  The loop is
+    stable when every ``|pole| < 1``; the derivative placement does not move
+    the poles.
+
+    Parameters
+    ----------
+    plant : Plant
+    gains : PidGains or (kp, kd, ki)
+    rate : float
+        Sample rate [Hz].
+    derivative_filter_time_constant : float
+        [s].
+
+    Returns
+    -------
+    ndarray of complex
+    """
+    kp, kd, ki = _gains_tuple(gains, None)
+    c = _loop_constants(plant, (kp, kd, ki), rate, derivative_filter_time_constant)
+    return np.linalg.eigvals(_state_matrix(c))
+
+
+def _lead_and_roots(poly):
+    """Split ``poly(w) = lead w^d prod(1 - r w)`` -> (lead, d, roots)."""
+    poly = np.trim_zeros(np.asarray(poly, dtype=float), 'b')
+    nonzero = np.nonzero(poly)[0]
+    if nonzero.size == 0:
+        return 0.0, 0, np.zeros(0)
+    d = int(nonzero[0])
+    rest = poly[d:]
+    roots = np.roots(rest) if len(rest) > 1 else np.zeros(0)
+    return float(rest[0]), d, roots
+
+
+def _factored_sos(factors, poles, den_lead):
+    """
+    Return ``(sos, d)`` of ``prod(factors)(w) / (den_lead prod(1 - p w))``, ``w = z^-1``.
+
+    The filter is ``w^d`` times the biproper sections ``sos``.
+    """
+    from scipy.signal import zpk2sos
+
+    gain = 1.0 / den_lead
+    zeros = []
+    delay = 0
+    for factor in factors:
+        lead, d, roots = _lead_and_roots(factor)
+        gain *= lead
+        delay += d
+        zeros.extend(roots)
+    if len(zeros) + delay > len(poles):
+        raise ValueError('improper closed-loop transfer function')
+    zeros = np.concatenate([np.asarray(zeros, dtype=complex),
+                            np.zeros(len(poles) - len(zeros))])
+    return zpk2sos(zeros, poles, gain, pairing='nearest'), delay
+
+
+def _run_sos(sos_delay, x):
+    from scipy.signal import sosfilt
+
+    sos, delay = sos_delay
+    y = sosfilt(sos, x)
+    if delay:
+        y = np.concatenate([np.zeros(delay), y[:len(y) - delay]])
+    return y
 
 
 def simulate_linear(plant, gains, duration=None, *, rate=1000.0, setpoint=50.0,
@@ -544,9 +675,13 @@ def simulate_linear(plant, gains, duration=None, *, rate=1000.0, setpoint=50.0,
     Run the discrete loop of :func:`simulate` as a linear filter (in contact, unsaturated).
 
     The closed-loop transfer functions ``F/F_d = K nP nC1 dF / D`` and
-    ``F/X_d = K dP dC dF / D`` (``D`` from :func:`loop_polynomials`) are run
-    through ``scipy.signal.lfilter`` from the equilibrium at ``initial_force``
-    (law at rest, tool pressed ``initial_force/K`` in).
+    ``F/X_d = K dP dC dF / D`` (:func:`loop_polynomials`) run from the
+    equilibrium at ``initial_force`` (law at rest, tool pressed
+    ``initial_force/K`` in).  ``D`` is formed from the poles of
+    :func:`closed_loop_poles` and the numerators from their known factors, as
+    second-order sections through ``scipy.signal.sosfilt`` (a cascade of
+    ``lfilter`` sections); the expanded polynomial would lose about 1e-7 of
+    relative accuracy near ``z = 1`` with an integral term.
 
     Parameters
     ----------
@@ -580,19 +715,22 @@ def simulate_linear(plant, gains, duration=None, *, rate=1000.0, setpoint=50.0,
     if derivative_on not in ('error', 'measurement'):
         raise ParameterError('pid.derivative_on', f'must be error or measurement '
                              f'(got {derivative_on!r})')
-    kp, kd, ki = _gains_tuple(gains, None) if gains is not None else (None, None, None)
-    if kp is None:
+    if gains is None:
         raise ParameterError('pid.kp', 'gains are required')
-    lengths = [len(np.atleast_1d(v)) for v in (setpoint, disturbance)
-               if v is not None and np.ndim(v) > 0]
+    kp, kd, ki = _gains_tuple(gains, None)
+    lengths = [len(v) for v in (np.atleast_1d(setpoint),
+                                np.atleast_1d(disturbance if disturbance is not None else 0.0))
+               if len(v) > 1]
     if duration is not None:
         n = int(round(duration * rate)) + 1
     elif lengths:
         n = max(lengths)
     else:
         n = int(round(_STEP_DURATION * rate)) + 1
-    r = np.broadcast_to(np.asarray(setpoint, dtype=float), (n,)) if np.ndim(setpoint) == 0 \
-        else np.asarray(setpoint, dtype=float)[:n]
+    if np.ndim(setpoint) == 0:
+        r = np.full(n, float(setpoint))
+    else:
+        r = np.asarray(setpoint, dtype=float)[:n]
     h = np.zeros(n) if disturbance is None else np.asarray(disturbance, dtype=float)[:n]
     if len(r) < n or len(h) < n:
         raise ValueError('setpoint and disturbance arrays must cover the duration')
@@ -602,13 +740,18 @@ def simulate_linear(plant, gains, duration=None, *, rate=1000.0, setpoint=50.0,
     n_f, d_f = poly['filter']
     c1, d_c = poly['controller_reference']
     c2, _ = poly['controller_feedback']
-    char = poly['characteristic']
+    dd = poly['derivative_denominator']
     stiffness = poly['stiffness']
     delay = poly['delay']
+    poles = closed_loop_poles(plant, (kp, kd, ki), rate, derivative_filter_time_constant)
+    den_lead = float(poly['characteristic'][0])
+    integrator = [np.array([1.0, -1.0])] if ki > 0.0 else []
+    robot_den = [np.array([1.0, -1.0]), np.array([1.0, d_p[1] + 1.0])]
+    sos_h = _factored_sos([stiffness * robot_den[0], robot_den[1], *integrator, dd, d_f],
+                          poles, den_lead)
+    sos_r = _factored_sos([stiffness * n_p, c1, d_f], poles, den_lead)
     dr = r - initial_force
-    f_from_r = stiffness * np.convolve(np.convolve(n_p, c1), d_f)
-    f_from_h = stiffness * np.convolve(np.convolve(d_p, d_c), d_f)
-    df = lfilter(f_from_r, char, dr) + lfilter(f_from_h, char, h)
+    df = _run_sos(sos_r, dr) + _run_sos(sos_h, h)
     f = initial_force + df
     dm = np.concatenate([np.zeros(delay), df[:n - delay]]) if delay else df
     dyf = lfilter(n_f, d_f, dm)

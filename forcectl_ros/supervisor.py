@@ -1,0 +1,795 @@
+"""
+Safety supervisor around the force control law: a pure state machine, no clock.
+
+States ``'disabled' | 'approach' | 'contact' | 'fault'``; faults
+``'sensor_timeout' | 'bad_samples' | 'over_force' | 'oscillation' |
+'frame_mismatch'``.  Every time is passed in as float seconds: the header
+stamp of a sample (``dt`` is the difference of stamps) and the receive time
+(the node's clock, for the stale-sensor watchdog and the retract).
+
+Behaviour
+---------
+- Disabled (the start) or before the first sample: only zero commands.
+- Stale sensor: no accepted sample for ``safety.wrench_timeout`` (receive
+  time, checked in :meth:`Supervisor.on_tick`) -> fault ``sensor_timeout``,
+  zero command; cleared by the next fresh sample, or only by :meth:`reset`
+  when ``safety.latch_sensor_timeout``.
+- Non-finite samples or ``|f| > safety.sensor_range``: dropped and counted;
+  ``safety.max_bad_samples`` in a row -> fault ``bad_samples`` (latched).
+- Stamps not after the last accepted one (out of order, duplicate): dropped and
+  counted; so ``dt > 0`` always reaches the law.  The first sample's ``dt`` is
+  the nominal ``1/control.rate``.
+- Over-force: filtered force above the limit (``safety.force_limit``, 0 =
+  2 * f_d) -> fault ``over_force`` (latched), zero command, optionally a
+  bounded retract at ``-safety.retract_velocity`` for ``safety.retract_time``
+  (reached at ``command.max_acceleration`` on the receive clock).
+  :meth:`reset` refuses while the filtered force is still above the limit.
+- Contact: after enable (and after a reset) the state is ``approach``
+  (tangential 0, integral frozen, ``|v| <= safety.approach_velocity``) until
+  the filtered force exceeds ``contact_threshold + contact_hysteresis``;
+  in ``contact`` the tangential velocity is ``task.tangential_velocity``; the
+  filtered force below ``contact_threshold`` for ``contact_timeout`` (stamps)
+  -> ``approach``.
+- Oscillation: in contact, the peak ``|e|`` of consecutive windows of
+  ``safety.oscillation_window`` (stamps) is tracked with the number of sign
+  changes of ``e`` (hysteresis ``0.2 * oscillation_threshold``).  The fault
+  ``oscillation`` (latched) trips when a window's peak exceeds
+  ``safety.oscillation_threshold``, is at least 15 % above the previous
+  window's, and both windows oscillate (>= 2 and >= 1 sign changes): a
+  growing oscillation.  A decaying step response or a steady offset never trips.
+
+Command bounds (what the property tests check)
+----------------------------------------------
+Every command is finite with ``|normal|, |tangential| <= command.max_velocity``
+(``<= safety.approach_velocity`` in approach, 0 when disabled, before the
+first sample and in fault except the optional retract, ``-retract_velocity <=
+normal <= 0``).  Between two consecutive commands of :meth:`on_sample` a
+change is either within ``command.max_acceleration * dt`` (``dt`` the stamp
+difference) or a slow-down: the same sign (or zero) and a smaller magnitude.
+A stop or a tightened bound is immediate because standing still is always safe
+(a stale sensor cannot wait for samples to ramp down).
+"""
+
+import math
+from dataclasses import dataclass, field
+
+from .errors import ParameterError
+
+__all__ = [
+    'STATES',
+    'FAULTS',
+    'SafetySettings',
+    'Command',
+    'Transition',
+    'SupervisorStatus',
+    'OscillationDetector',
+    'Supervisor',
+]
+
+STATES = ('disabled', 'approach', 'contact', 'fault')
+"""Supervisor states."""
+
+FAULTS = ('sensor_timeout', 'bad_samples', 'over_force', 'oscillation', 'frame_mismatch')
+"""Fault names."""
+
+_GROWTH = 1.15
+_HYSTERESIS = 0.2
+
+
+def _finite(value):
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    """
+    Settings of the :class:`Supervisor` (from the ``safety.*`` parameters and a few others).
+
+    Attributes
+    ----------
+    wrench_timeout : float
+        Stale-sensor time [s], > 0.
+    latch_sensor_timeout : bool
+        Keep ``sensor_timeout`` until :meth:`Supervisor.reset`.
+    sensor_range : float
+        Samples with ``|f|`` above it are dropped [N], > 0.
+    max_bad_samples : int
+        Consecutive dropped samples that raise ``bad_samples``, >= 1.
+    force_limit : float
+        Over-force limit [N]; 0 = 2 * the law's current set-point.
+    retract_velocity, retract_time : float
+        Bounded retract after over-force [m/s], [s]; 0 = off.
+    contact_threshold, contact_timeout, contact_hysteresis : float
+        Contact-loss detection [N], [s], [N].
+    approach_velocity : float
+        Normal speed bound in approach [m/s], > 0.
+    oscillation_window, oscillation_threshold : float
+        Oscillation detector window [s] and envelope threshold [N], > 0.
+    tangential_velocity : float
+        Tangential speed in contact [m/s], >= 0.
+    max_velocity, max_acceleration : float
+        Command saturation [m/s] and rate limit [m/s^2], > 0.
+    sample_period : float
+        Nominal sample period ``1/control.rate`` (``dt`` of the first sample) [s].
+    tare_samples : int
+        Samples averaged by a tare, >= 1.
+    """
+
+    wrench_timeout: float = 0.05
+    latch_sensor_timeout: bool = False
+    sensor_range: float = 2000.0
+    max_bad_samples: int = 10
+    force_limit: float = 0.0
+    retract_velocity: float = 0.0
+    retract_time: float = 0.0
+    contact_threshold: float = 2.0
+    contact_timeout: float = 0.05
+    contact_hysteresis: float = 2.0
+    approach_velocity: float = 0.01
+    oscillation_window: float = 0.5
+    oscillation_threshold: float = 5.0
+    tangential_velocity: float = 0.01
+    max_velocity: float = 0.25
+    max_acceleration: float = 5.0
+    sample_period: float = 0.001
+    tare_samples: int = 100
+
+    def __post_init__(self):
+        """Check every field (NaN-safe)."""
+        positive = ('wrench_timeout', 'sensor_range', 'contact_timeout', 'approach_velocity',
+                    'oscillation_window', 'oscillation_threshold', 'max_velocity',
+                    'max_acceleration', 'sample_period')
+        nonnegative = ('force_limit', 'retract_velocity', 'retract_time', 'contact_threshold',
+                       'contact_hysteresis', 'tangential_velocity')
+        for name in positive:
+            value = getattr(self, name)
+            if not (_finite(value) and value > 0.0):
+                raise ParameterError(self._key(name), f'must be > 0 (got {value!r})')
+        for name in nonnegative:
+            value = getattr(self, name)
+            if not (_finite(value) and value >= 0.0):
+                raise ParameterError(self._key(name), f'must be >= 0 (got {value!r})')
+        for name in ('max_bad_samples', 'tare_samples'):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ParameterError(self._key(name), f'must be an integer >= 1 (got {value!r})')
+        for name in ('approach_velocity', 'retract_velocity', 'tangential_velocity'):
+            if getattr(self, name) > self.max_velocity:
+                raise ParameterError(self._key(name), 'must be <= command.max_velocity '
+                                     f'(got {getattr(self, name)!r})')
+
+    @staticmethod
+    def _key(name):
+        if name == 'tangential_velocity':
+            return 'task.tangential_velocity'
+        if name in ('max_velocity', 'max_acceleration'):
+            return f'command.{name}'
+        if name == 'sample_period':
+            return 'control.rate'
+        if name == 'tare_samples':
+            return 'sensor.tare_samples'
+        return f'safety.{name}'
+
+    @classmethod
+    def from_params(cls, params, **overrides):
+        """
+        Build from a parameter mapping.
+
+        Reads ``safety.*``, ``task.tangential_velocity``,
+        ``command.max_velocity/max_acceleration``, ``control.rate`` and
+        ``sensor.tare_samples``; ``overrides`` replace fields.
+        """
+        values = {name: params[f'safety.{name}'] for name in (
+            'wrench_timeout', 'latch_sensor_timeout', 'sensor_range', 'max_bad_samples',
+            'force_limit', 'retract_velocity', 'retract_time', 'contact_threshold',
+            'contact_timeout', 'contact_hysteresis', 'approach_velocity',
+            'oscillation_window', 'oscillation_threshold')}
+        values['latch_sensor_timeout'] = bool(values['latch_sensor_timeout'])
+        values['max_bad_samples'] = int(values['max_bad_samples'])
+        values['tangential_velocity'] = float(params['task.tangential_velocity'])
+        values['max_velocity'] = float(params['command.max_velocity'])
+        values['max_acceleration'] = float(params['command.max_acceleration'])
+        values['sample_period'] = 1.0 / float(params['control.rate'])
+        values['tare_samples'] = int(params.get('sensor.tare_samples', 100))
+        values.update(overrides)
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class Command:
+    """
+    One velocity command to publish.
+
+    Attributes
+    ----------
+    normal : float
+        Normal velocity [m/s], positive into the surface.
+    tangential : float
+        Tangential velocity [m/s].
+    state : str
+        Supervisor state after this sample.
+    fault : str
+        Active fault, ``''`` if none.
+    """
+
+    normal: float
+    tangential: float
+    state: str
+    fault: str
+
+
+@dataclass(frozen=True)
+class Transition:
+    """
+    One state change (log it once, by ``index``).
+
+    Attributes
+    ----------
+    index : int
+        1, 2, ... in order.
+    time : float
+        Time of the call that caused it [s] (receive time or ``now``).
+    from_state, to_state : str
+        States before and after.
+    fault : str
+        Fault after the change (``''`` if none).
+    reason : str
+        Human-readable cause.
+    """
+
+    index: int
+    time: float
+    from_state: str
+    to_state: str
+    fault: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class SupervisorStatus:
+    """
+    Snapshot for diagnostics.
+
+    Attributes
+    ----------
+    state, fault, reason : str
+        Current state, fault (``''`` if none) and the reason text.
+    enabled : bool
+    samples, dropped_bad, dropped_stamp, timeouts : int
+        Samples received, dropped as non-finite/absurd, dropped for their stamp,
+        sensor timeouts raised.
+    consecutive_bad : int
+        Dropped samples in a row now.
+    error_rms, error_peak : float
+        RMS and peak of ``e`` over the last completed oscillation window in
+        contact [N] (``nan`` before one completes).
+    filtered_force, force_limit : float
+        Law's filtered force and the effective over-force limit [N].
+    normal, tangential : float
+        Last command [m/s].
+    bias : float
+        Tare bias subtracted from samples [N].
+    tare_pending : int
+        Samples still to average for a tare in progress.
+    transitions : int
+        Number of transitions so far.
+    last_transition : Transition or None
+    """
+
+    state: str
+    fault: str
+    reason: str
+    enabled: bool
+    samples: int
+    dropped_bad: int
+    dropped_stamp: int
+    timeouts: int
+    consecutive_bad: int
+    error_rms: float
+    error_peak: float
+    filtered_force: float
+    force_limit: float
+    normal: float
+    tangential: float
+    bias: float
+    tare_pending: int
+    transitions: int
+    last_transition: Transition = field(default=None)
+
+
+class OscillationDetector:
+    """
+    Growing-oscillation detector on the force error (windows of fixed length).
+
+    Parameters
+    ----------
+    window : float
+        Window length [s] (``safety.oscillation_window``).
+    threshold : float
+        Envelope amplitude [N] (``safety.oscillation_threshold``).
+
+    Notes
+    -----
+    Trips at the end of a window whose peak ``|e|`` exceeds ``threshold`` and
+    ``1.15`` times the previous window's peak, when that window has >= 2 and
+    the previous >= 1 sign changes of ``e`` (hysteresis ``0.2 threshold``).
+    """
+
+    def __init__(self, window, threshold):
+        self.window = float(window)
+        self.threshold = float(threshold)
+        self.hysteresis = _HYSTERESIS * self.threshold
+        self.reset()
+
+    def reset(self):
+        """Forget every window."""
+        self._start = None
+        self._peak = 0.0
+        self._sumsq = 0.0
+        self._count = 0
+        self._crossings = 0
+        self._sign = 0
+        self._previous = None
+        self.rms = math.nan
+        self.peak = math.nan
+
+    def feed(self, error, time):
+        """Add one error sample [N] at ``time`` [s]; return True when it trips."""
+        tripped = False
+        if self._start is None:
+            self._start = time
+        elif time - self._start >= self.window:
+            tripped = self._close()
+            self._start = time
+        magnitude = abs(error)
+        if magnitude > self._peak:
+            self._peak = magnitude
+        self._sumsq += error * error
+        self._count += 1
+        h = self.hysteresis
+        if error > h and self._sign <= 0:
+            if self._sign < 0:
+                self._crossings += 1
+            self._sign = 1
+        elif error < -h and self._sign >= 0:
+            if self._sign > 0:
+                self._crossings += 1
+            self._sign = -1
+        return tripped
+
+    def _close(self):
+        peak, crossings = self._peak, self._crossings
+        self.peak = peak
+        self.rms = math.sqrt(self._sumsq / self._count) if self._count else math.nan
+        previous = self._previous
+        self._previous = (peak, crossings)
+        self._peak = 0.0
+        self._sumsq = 0.0
+        self._count = 0
+        self._crossings = 0
+        if previous is None:
+            return False
+        return (peak > self.threshold and crossings >= 2 and previous[1] >= 1
+                and peak > _GROWTH * previous[0])
+
+
+class Supervisor:
+    """
+    The safety state machine around a :class:`~forcectl_ros.control_law.ForceControlLaw`.
+
+    Parameters
+    ----------
+    law : ForceControlLaw
+        The law it drives (its set-point and gains stay the caller's business).
+    settings : SafetySettings
+
+    Notes
+    -----
+    Call :meth:`on_sample` for each force sample (it returns the command to
+    publish, or ``None`` for a dropped sample: the previous command stands)
+    and :meth:`on_tick` from a timer (watchdog).  Read :meth:`status` for
+    diagnostics and :meth:`drain_transitions` to log each change once.
+    """
+
+    def __init__(self, law, settings):
+        self._law = law
+        self._s = settings
+        self._detector = OscillationDetector(settings.oscillation_window,
+                                             settings.oscillation_threshold)
+        self._enabled = False
+        self._state = 'disabled'
+        self._fault = ''
+        self._reason = 'disabled'
+        self._samples = 0
+        self._dropped_bad = 0
+        self._dropped_stamp = 0
+        self._timeouts = 0
+        self._consecutive_bad = 0
+        self._last_stamp = None
+        self._last_receive = None
+        self._below_since = None
+        self._fault_time = None
+        self._normal = 0.0
+        self._tangential = 0.0
+        self._bias = 0.0
+        self._tare_target = 0
+        self._tare_sum = 0.0
+        self._tare_count = 0
+        self._transitions = []
+        self._transition_count = 0
+        self._last_transition = None
+
+    # ------------------------------------------------------------ read-only
+    @property
+    def law(self):
+        """The driven :class:`ForceControlLaw`."""
+        return self._law
+
+    @property
+    def settings(self):
+        """The :class:`SafetySettings`."""
+        return self._s
+
+    @property
+    def state(self):
+        """``'disabled'``, ``'approach'``, ``'contact'`` or ``'fault'``."""
+        return self._state
+
+    @property
+    def fault_name(self):
+        """Active fault, ``''`` if none."""
+        return self._fault
+
+    @property
+    def enabled(self):
+        """True between ``enable(True)`` and ``enable(False)``."""
+        return self._enabled
+
+    @property
+    def bias(self):
+        """Tare bias subtracted from every sample [N]."""
+        return self._bias
+
+    @property
+    def tare_active(self):
+        """True while a tare is averaging samples."""
+        return self._tare_target > 0
+
+    @property
+    def force_limit(self):
+        """Effective over-force limit [N]."""
+        limit = self._s.force_limit
+        return limit if limit > 0.0 else 2.0 * self._law.setpoint
+
+    def current_command(self):
+        """Return the last command as a :class:`Command` (zero after a stop)."""
+        return Command(self._normal, self._tangential, self._state, self._fault)
+
+    # ---------------------------------------------------------- transitions
+    def _go(self, state, reason, time, fault=None):
+        if fault is not None:
+            self._fault = fault
+        old = self._state
+        self._state = state
+        self._reason = reason
+        self._transition_count += 1
+        record = Transition(self._transition_count, float(time) if _finite(time) else math.nan,
+                            old, state, self._fault, reason)
+        self._last_transition = record
+        self._transitions.append(record)
+        if len(self._transitions) > 100:
+            del self._transitions[:-100]
+
+    def drain_transitions(self):
+        """Return the transitions since the last call (oldest first) and forget them."""
+        out = self._transitions
+        self._transitions = []
+        return out
+
+    def _stop(self):
+        self._normal = 0.0
+        self._tangential = 0.0
+        self._law.track(0.0)
+
+    def _trip(self, fault, reason, time):
+        if fault not in FAULTS:
+            raise ValueError(f'unknown fault {fault!r}; one of {", ".join(FAULTS)}')
+        self._fault_time = time if _finite(time) else None
+        self._below_since = None
+        self._detector.reset()
+        self._stop()
+        self._go('fault', reason, time, fault=fault)
+
+    def fault(self, name, reason='', time=None):
+        """
+        Raise a fault from outside (the node: ``'frame_mismatch'``); zero command.
+
+        The first fault wins: while one is active another is not recorded.
+
+        Parameters
+        ----------
+        name : str
+            One of :data:`FAULTS`.
+        reason : str
+            Text for the logs and diagnostics.
+        time : float, optional
+            Node time [s] for the transition record.
+
+        Returns
+        -------
+        Command
+            The zero command to publish.
+        """
+        if name not in FAULTS:
+            raise ValueError(f'unknown fault {name!r}; one of {", ".join(FAULTS)}')
+        if not self._fault:
+            self._trip(name, reason or name, time)
+        return self.current_command()
+
+    def _idle_state(self):
+        return 'approach' if self._enabled else 'disabled'
+
+    def enable(self, on, time=None):
+        """
+        Enable or disable the controller.
+
+        Enabling starts in ``approach`` with the integral cleared (the filter
+        keeps its state); it is refused in fault (reset first).  Disabling
+        stops at once (zero command).
+
+        Returns
+        -------
+        (bool, str)
+            Success and a message.
+        """
+        if on:
+            if self._fault:
+                return False, f'in fault {self._fault}: call reset first'
+            if self._enabled:
+                return True, f'already enabled ({self._state})'
+            self._enabled = True
+            self._law.reset(filtered_force=self._law.filtered_force)
+            self._detector.reset()
+            self._below_since = None
+            self._stop()
+            self._go('approach', 'enabled: approach until the force exceeds '
+                     f'{self._s.contact_threshold + self._s.contact_hysteresis:g} N', time)
+            return True, 'enabled'
+        if not self._enabled:
+            return True, 'already disabled'
+        self._enabled = False
+        self._stop()
+        if not self._fault:
+            self._go('disabled', 'disabled', time)
+        return True, 'disabled'
+
+    def reset(self, now=None):
+        """
+        Clear the fault if its cause is gone.
+
+        Parameters
+        ----------
+        now : float, optional
+            Node time [s]; with it a ``sensor_timeout`` reset is refused while
+            the sensor is still stale.
+
+        Returns
+        -------
+        (bool, str)
+            Success and the reason.
+        """
+        fault = self._fault
+        if not fault:
+            return True, 'no fault'
+        if fault == 'over_force':
+            force, limit = self._law.filtered_force, self.force_limit
+            if not force <= limit:
+                return False, (f'filtered force {force:.1f} N still above the limit '
+                               f'{limit:.1f} N')
+        if fault == 'sensor_timeout' and now is not None:
+            last = self._last_receive
+            if last is None or not now - last <= self._s.wrench_timeout:
+                return False, 'force samples are still stale'
+        self._fault = ''
+        self._consecutive_bad = 0
+        self._fault_time = None
+        self._law.reset(filtered_force=self._law.filtered_force)
+        self._detector.reset()
+        self._below_since = None
+        self._stop()
+        state = self._idle_state()
+        self._go(state, f'reset from {fault}', now)
+        return True, f'{fault} cleared; state {state}'
+
+    # ----------------------------------------------------------------- tare
+    def tare_start(self, count=None):
+        """
+        Average the next ``count`` accepted raw samples (default ``sensor.tare_samples``) as bias.
+
+        Refused in contact: taring under load would hide the contact force.
+
+        Returns
+        -------
+        (bool, str)
+        """
+        if self._state == 'contact':
+            return False, 'cannot tare in contact'
+        count = self._s.tare_samples if count is None else count
+        if not (isinstance(count, int) and count >= 1):
+            return False, f'tare needs a sample count >= 1 (got {count!r})'
+        self._tare_target = count
+        self._tare_sum = 0.0
+        self._tare_count = 0
+        return True, f'taring over the next {count} samples'
+
+    def tare_clear(self):
+        """Forget the bias (and any tare in progress)."""
+        self._bias = 0.0
+        self._tare_target = 0
+
+    def _tare_feed(self, force):
+        self._tare_sum += force
+        self._tare_count += 1
+        if self._tare_count >= self._tare_target:
+            self._bias = self._tare_sum / self._tare_count
+            self._tare_target = 0
+
+    # -------------------------------------------------------------- samples
+    def on_sample(self, force, stamp, receive_time):
+        """
+        Process one force sample.
+
+        Parameters
+        ----------
+        force : float
+            Pressing force from the sensor (sign already applied) [N].
+        stamp : float or None
+            Header stamp [s]; ``None``: the receive time is used.
+        receive_time : float
+            Node time of reception [s].
+
+        Returns
+        -------
+        Command or None
+            The command to publish; ``None`` for a dropped sample (the previous
+            command stands) unless the drop raised a fault.
+        """
+        self._samples += 1
+        if stamp is None:
+            stamp = receive_time
+        if not _finite(force) or abs(force) > self._s.sensor_range:
+            self._dropped_bad += 1
+            self._consecutive_bad += 1
+            if self._consecutive_bad >= self._s.max_bad_samples and not self._fault:
+                self._trip('bad_samples', f'{self._consecutive_bad} bad force samples in a '
+                           f'row (last {force!r})', receive_time)
+                return self.current_command()
+            return None
+        if not _finite(stamp) or (self._last_stamp is not None and stamp <= self._last_stamp):
+            self._dropped_stamp += 1
+            return None
+        self._consecutive_bad = 0
+        s = self._s
+        law = self._law
+        dt = stamp - self._last_stamp if self._last_stamp is not None else s.sample_period
+        self._last_stamp = stamp
+        if _finite(receive_time):
+            self._last_receive = receive_time
+        if self._tare_target:
+            self._tare_feed(force)
+        force -= self._bias
+        if self._fault == 'sensor_timeout' and not s.latch_sensor_timeout:
+            self._fault = ''
+            self._fault_time = None
+            law.reset(filtered_force=law.filtered_force)
+            self._detector.reset()
+            self._below_since = None
+            self._go(self._idle_state(), 'fresh force samples again', receive_time)
+        state = self._state
+        if state == 'contact':
+            u = law.update(force, dt)
+        elif state == 'approach':
+            u = law.update(force, dt, max_velocity=s.approach_velocity, hold_integral=True)
+        else:
+            u = law.update(force, dt, max_velocity=0.0, hold_integral=True)
+        filtered = law.filtered_force
+        if self._enabled and not self._fault:
+            limit = self.force_limit
+            if filtered > limit:
+                self._trip('over_force', f'filtered force {filtered:.1f} N above the limit '
+                           f'{limit:.1f} N', receive_time)
+            elif state == 'approach':
+                if filtered > s.contact_threshold + s.contact_hysteresis:
+                    self._detector.reset()
+                    self._below_since = None
+                    self._go('contact', f'contact: filtered force {filtered:.1f} N',
+                             receive_time)
+            elif state == 'contact':
+                if filtered < s.contact_threshold:
+                    if self._below_since is None:
+                        self._below_since = stamp
+                    if stamp - self._below_since >= s.contact_timeout:
+                        self._below_since = None
+                        self._go('approach', f'contact lost: filtered force {filtered:.1f} N '
+                                 f'for {s.contact_timeout:g} s', receive_time)
+                else:
+                    self._below_since = None
+                if self._state == 'contact' and self._detector.feed(law.error, stamp):
+                    self._trip('oscillation', 'growing force oscillation: error peak '
+                               f'{self._detector.peak:.1f} N', receive_time)
+        state = self._state
+        if state == 'contact':
+            normal = u
+            target = s.tangential_velocity
+        elif state == 'approach':
+            bound = s.approach_velocity
+            normal = min(bound, max(-bound, u))
+            target = 0.0
+        elif state == 'fault':
+            normal = self._retract(receive_time)
+            target = 0.0
+        else:
+            normal = 0.0
+            target = 0.0
+        previous = self._tangential
+        if abs(target) > abs(previous) or target * previous < 0.0:
+            step = s.max_acceleration * dt
+            target = min(previous + step, max(previous - step, target))
+        if normal != u:
+            law.track(normal)
+        self._normal = normal
+        self._tangential = target
+        return Command(normal, target, state, self._fault)
+
+    def _retract(self, now):
+        s = self._s
+        if (self._fault != 'over_force' or not self._enabled or s.retract_velocity <= 0.0
+                or s.retract_time <= 0.0 or self._fault_time is None or not _finite(now)):
+            return 0.0
+        elapsed = now - self._fault_time
+        if not 0.0 <= elapsed < s.retract_time:
+            return 0.0
+        return -min(s.retract_velocity, s.max_acceleration * elapsed)
+
+    def on_tick(self, now):
+        """
+        Watchdog: call from a timer with the node time ``now`` [s].
+
+        Returns
+        -------
+        Command or None
+            A command to publish when the watchdog owns the output: enabled and
+            waiting for the first sample (zero), a fault (zero, or the retract),
+            a stale sensor that it just detected (zero).  ``None`` when
+            disabled or while fresh samples drive the output.
+        """
+        if not _finite(now) or not self._enabled:
+            return None
+        if self._fault:
+            normal = self._retract(now)
+            self._normal = normal
+            self._tangential = 0.0
+            if normal == 0.0:
+                self._law.track(0.0)
+            return self.current_command()
+        if self._last_receive is None:
+            return self.current_command()
+        if now - self._last_receive > self._s.wrench_timeout:
+            self._timeouts += 1
+            self._trip('sensor_timeout', f'no force sample for {now - self._last_receive:.3f} s '
+                       f'(timeout {self._s.wrench_timeout:g} s)', now)
+            return self.current_command()
+        return None
+
+    # --------------------------------------------------------------- status
+    def status(self):
+        """Return a :class:`SupervisorStatus` snapshot."""
+        return SupervisorStatus(
+            state=self._state, fault=self._fault, reason=self._reason, enabled=self._enabled,
+            samples=self._samples, dropped_bad=self._dropped_bad,
+            dropped_stamp=self._dropped_stamp, timeouts=self._timeouts,
+            consecutive_bad=self._consecutive_bad, error_rms=self._detector.rms,
+            error_peak=self._detector.peak, filtered_force=self._law.filtered_force,
+            force_limit=self.force_limit, normal=self._normal, tangential=self._tangential,
+            bias=self._bias, tare_pending=max(0, self._tare_target - self._tare_count),
+            transitions=self._transition_count, last_transition=self._last_transition)
