@@ -482,6 +482,7 @@ def _plot(path, truth, state_t, state, marks, end_time):
 def _ros_run(args, params, params_file, out_dir, timing):
     import rclpy
     from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
 
     domain = demo_domain_id()
     env = dict(os.environ)
@@ -518,7 +519,8 @@ def _ros_run(args, params, params_file, out_dir, timing):
         os.environ['ROS_DOMAIN_ID'] = str(domain)
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         context = Context()
-        rclpy.init(context=context, domain_id=domain)
+        rclpy.init(context=context, domain_id=domain,
+                   signal_handler_options=SignalHandlerOptions.NO)
         recorder = _Recorder(context, processes)
         recorder.wait_for_services(30.0)
         facts = _scenario(recorder, params, timing, marks)
