@@ -278,8 +278,9 @@ class ForceControllerNode(Node):
             self._publish(command, None)
 
     def _publish(self, command, stamp):
-        now_ns = self._clock.now().nanoseconds
-        self._cmd_pub.publish(self._writer.fill(command.normal, command.tangential, now_ns))
+        writer = self._writer
+        now_ns = self._clock.now().nanoseconds if writer.stamped or stamp is None else None
+        self._cmd_pub.publish(writer.fill(command.normal, command.tangential, now_ns))
         self.commands_published += 1
         law = self.law
         error = law.error

@@ -12,10 +12,10 @@ Clock
 -----
 Real time (default): a timer at ``sensor.rate`` advances the plant in fixed
 steps of ``1/sensor.rate`` until it has caught up with the steady clock and
-publishes the newest sample, stamped ``t0 + n/sensor.rate`` (ROS time of the
-start plus the simulated time).  A command older than ``command.timeout``
-(receive time) counts as zero velocity, so a dead controller leaves the
-plant holding still.
+publishes each new sample (the last :data:`PUBLISH_BURST` of a late tick),
+stamped ``t0 + n/sensor.rate`` (ROS time of the start plus the simulated
+time).  A command older than ``command.timeout`` (receive time) counts as zero
+velocity, so a dead controller leaves the plant holding still.
 
 Lockstep (``lockstep: true``): sample ``k`` is published, the plant waits for
 the next command, steps once with it and publishes sample ``k+1``; the run is
@@ -40,7 +40,7 @@ from .ros_params import NodeParameters
 from .runner import run
 
 __all__ = ['SimPlantNode', 'main', 'NODE_NAME', 'TRUTH_FIELDS', 'READ_ONLY',
-           'LOCKSTEP_RESEND', 'MAX_CATCH_UP_STEPS']
+           'LOCKSTEP_RESEND', 'MAX_CATCH_UP_STEPS', 'PUBLISH_BURST']
 
 NODE_NAME = 'sim_plant'
 
@@ -60,6 +60,10 @@ LOCKSTEP_RESEND = 0.5
 
 MAX_CATCH_UP_STEPS = 1000
 """Real time: most steps taken in one tick; after a longer stall the clock is re-based."""
+
+PUBLISH_BURST = 5
+"""Real time: a late tick publishes the samples of its last this-many steps (a sensor
+delivers every sample; older ones of a long stall would only be stale)."""
 
 
 class SimPlantNode(Node):
@@ -187,11 +191,12 @@ class SimPlantNode(Node):
         else:
             v_normal, v_tangential = self._v_normal, self._v_tangential
         step = self.plant.step
-        for _ in range(behind):
+        for remaining in range(behind - 1, -1, -1):
             step(v_normal, v_tangential)
-        self.steps += behind
+            self.steps += 1
+            if remaining < PUBLISH_BURST:
+                self._publish()
         self._started = True
-        self._publish()
 
     def _publish(self):
         plant = self.plant

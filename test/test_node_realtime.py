@@ -1,0 +1,103 @@
+"""
+Real time at 1 kHz: sim_plant and force_controller processes, a set-point step.
+
+Both nodes run as the installed console scripts; the step goes through the controller's
+parameter service.
+
+The tool starts pressed in at 10 N with f_d = 10 N (in contact, above the contact
+threshold), then ``force_setpoint`` goes to 50 N: a 40 N step of the linear loop.  The
+overshoot of the filtered force (the signal the paper's Table 1 reports) must be within 3
+points of the linear prediction for the Table 1 P controller (no derivative kick, so the
+saturation and the rate limit stay out of the way), and the force must settle at 50 N.
+"""
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Vector3Stamped
+from node_harness import PAPER_YAML, Processes, RosHarness
+
+from forcectl_ros.model import PidGains, Plant
+from forcectl_ros.nodes.msgs import STATE_QOS
+from forcectl_ros.stepmetrics import closed_loop_step, step_metrics
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+KP = 0.002229           # Table 1, P row
+START, FINAL = 10.0, 50.0
+RECORD = 2.5            # s after the step
+STIFFNESS = 3000.0
+
+
+class StateRecorder:
+    def __init__(self, node):
+        self.samples = []  # (stamp [s], filtered force, error, command)
+        self.diagnostics = {}
+        node.create_subscription(Vector3Stamped, '/force_controller/state', self._on_state,
+                                 STATE_QOS)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
+
+    def _on_state(self, msg):
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        self.samples.append((stamp, msg.vector.x, msg.vector.y, msg.vector.z))
+
+    def _on_diagnostics(self, msg):
+        for status in msg.status:
+            self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+
+    def settled_at(self, value, span=0.3, tolerance=0.2):
+        if not self.samples:
+            return False
+        last = self.samples[-1][0]
+        window = [s[1] for s in self.samples if s[0] >= last - span]
+        return (len(window) > 100 and self.samples[0][0] < last - span
+                and max(abs(f - value) for f in window) < tolerance)
+
+
+def test_step_at_1khz_settles_with_the_predicted_overshoot():
+    common = ['--params-file', PAPER_YAML, '-p', f'force_setpoint:={START}',
+              '-p', f'pid.kp:={KP}', '-p', 'pid.kd:=0.0', '-p', 'pid.ki:=0.0',
+              '-p', 'surface.profile:=flat']
+    procs = Processes()
+    ros = RosHarness()
+    try:
+        plant = procs.start('sim_plant', *common,
+                            '-p', f'plant.initial_penetration:={START / STIFFNESS!r}')
+        controller = procs.start('force_controller', *common, '-p', 'autostart:=true')
+        recorder = StateRecorder(ros.client_node)
+
+        def ready():
+            assert plant.poll() is None, procs.output(plant)
+            assert controller.poll() is None, procs.output(controller)
+            return recorder.settled_at(START)
+
+        ros.spin_until(ready, 40.0, f'the preloaded loop settled at {START} N')
+        (result,) = ros.set_parameters('force_controller', {'force_setpoint': FINAL})
+        assert result.successful, result.reason
+        step_stamp = recorder.samples[-1][0]
+        ros.spin_until(lambda: recorder.samples[-1][0] > step_stamp + RECORD, 40.0,
+                       f'{RECORD} s of the step')
+        ros.spin_until(lambda: 'force_controller: force control' in recorder.diagnostics,
+                       10.0, 'controller diagnostics')
+        diagnostics = recorder.diagnostics['force_controller: force control']
+    finally:
+        ros.close()
+        procs.close()
+    data = np.array(recorder.samples)
+    after = data[data[:, 0] > step_stamp]
+    t = after[:, 0] - step_stamp
+    force = after[:, 1]
+    peak = float(np.max(force))
+    final = float(np.mean(force[t > RECORD - 0.3]))
+    overshoot = (peak - FINAL) / (FINAL - START) * 100.0
+    tl, yl = closed_loop_step(Plant(0.05, 0.008, STIFFNESS, 0.05), PidGains(KP), FINAL - START,
+                              3.0, signal='measured')
+    predicted = step_metrics(tl, yl).overshoot_percent
+    print(f'real time 1 kHz: overshoot {overshoot:.2f} % (linear {predicted:.2f} %), '
+          f'final {final:.3f} N, samples {len(after)}, input rate '
+          f'{diagnostics["input_rate_hz"]} Hz, latency {diagnostics["latency_mean_us"]} us')
+    assert abs(final - FINAL) <= 0.5
+    assert abs(overshoot - predicted) <= 3.0
+    assert diagnostics['state'] == 'contact' and diagnostics['fault'] == ''
+    # The loop really ran at the sensor rate (stamps 1 ms apart, none lost in the shell).
+    assert len(after) >= 0.8 * RECORD * 1000.0
