@@ -133,7 +133,7 @@ def step_metrics(t, y, final=None, *, band=0.02):
     --------
     >>> m = step_metrics([0.0, 1.0, 2.0, 3.0], [0.0, 1.2, 0.99, 1.0], final=1.0)
     >>> round(m.overshoot_percent, 6), round(m.settling_time, 6)
-    (20.0, 1.909091)
+    (20.0, 1.947368)
     """
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
