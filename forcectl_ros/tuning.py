@@ -383,7 +383,7 @@ class _ShapeSearch:
         low = math.log(self.kp_guess)
         f_low = self._excess(shape, low)
         high, f_high = low, f_low
-        for _ in range(20):
+        for _ in range(10):
             if f_low < 0.0 < f_high:
                 break
             if f_low >= 0.0:
@@ -401,31 +401,38 @@ class _ShapeSearch:
     def _root(self, shape, low, high):
         log_kp = optimize.brentq(lambda u: self._excess(shape, u), low, high, xtol=2e-5)
         point = self.problem.evaluate(self.gains(shape, math.exp(log_kp)))
+        if not math.isfinite(point.settling):
+            return None  # a sluggish or unsettled response: not a solution
         self.kp_guess = point.gains.kp
         return point
 
 
 def _solve_shape(problem, structure, kp0, shapes):
-    """Scan shapes, refine settling-time roots; return (matched points, best fallback)."""
+    """
+    Scan shapes, refine the settling-time roots, return ``(best, fallback)``.
+
+    ``best`` is the matching point with the largest ``Kp`` (``None`` if none matches),
+    polished towards the exact settling time when it sits next to a jump; ``fallback``
+    is the scanned point of least cost (for the infeasibility message).
+    """
     search = _ShapeSearch(problem, structure, kp0)
     scanned = []
     for shape in shapes:
         point = search.solve(shape) if scanned else search.first_crossing(shape)
         if point is not None:
             scanned.append((math.log(shape), point))
-    matched = [p for _, p in scanned if p.worst <= 1.0]
+    matched = [(ls, p) for ls, p in scanned if p.worst <= 1.0]
     for (ls0, p0), (ls1, p1) in zip(scanned[:-1], scanned[1:]):
         g0 = p0.settling - problem.settling_time
         g1 = p1.settling - problem.settling_time
-        if not (math.isfinite(g0) and math.isfinite(g1)) or g0 * g1 > 0.0:
+        if g0 * g1 > 0.0:
             continue
         search.kp_guess = p0.gains.kp
-
         sign = math.copysign(1.0, g1)
 
         def gap(log_shape, sign=sign):
             point = search.solve(math.exp(log_shape))
-            if point is None or not math.isfinite(point.settling):
+            if point is None:
                 return sign * 1.0e3
             return point.settling - problem.settling_time
 
@@ -435,9 +442,32 @@ def _solve_shape(problem, structure, kp0, shapes):
             continue
         point = search.solve(math.exp(root))
         if point is not None and point.worst <= 1.0:
-            matched.append(point)
+            matched.append((root, point))
     fallback = min((p for _, p in scanned), key=lambda p: p.cost, default=None)
-    return matched, fallback
+    if not matched:
+        return None, fallback
+    log_shape, best = max(matched, key=lambda item: item[1].gains.kp)
+    if best.worst > 0.2:
+        best = _polish(search, log_shape, best, np.diff(np.log(shapes)).mean())
+    return best, fallback
+
+
+def _polish(search, log_shape, point, spacing):
+    """Minimise the cost over the shape within half a grid cell (next to a jump or an end)."""
+    search.kp_guess = point.gains.kp
+    found = {}
+
+    def cost(u):
+        candidate = search.solve(math.exp(u))
+        if candidate is None:
+            return 2.0 * _PENALTY ** 2
+        found[u] = candidate
+        return candidate.cost
+
+    optimize.minimize_scalar(cost, bounds=(log_shape - 0.5 * spacing,
+                                           log_shape + 0.5 * spacing),
+                             method='bounded', options={'xatol': 1e-4, 'maxiter': 20})
+    return min([point, *found.values()], key=lambda p: p.cost)
 
 
 # --- PID: restore the targets, then maximise the gain margin -----------------------------
@@ -550,14 +580,14 @@ def tune(plant, structure, settling_time, overshoot_percent, *, overshoot_tolera
     else:
         pd_shapes = tau * np.geomspace(0.05, 20.0, 13)
         if structure == 'PI':
-            matched, fallback = _solve_shape(problem, 'PI', kp0,
+            best, fallback = _solve_shape(problem, 'PI', kp0,
                                              np.geomspace(0.002, 20.0, 13) / settling_time)
         elif structure == 'PID':
-            matched, fallback = _solve_shape(problem, 'PID', kp0,
+            best, fallback = _solve_shape(problem, 'PID', kp0,
                                              np.geomspace(0.3, 30.0, 13) / settling_time)
         else:
-            matched, fallback = _solve_shape(problem, 'PD', kp0, pd_shapes)
-        point = max(matched, key=lambda p: p.gains.kp) if matched else fallback
+            best, fallback = _solve_shape(problem, 'PD', kp0, pd_shapes)
+        point = best if best is not None else fallback
         secondary = 'max_kp'
         if (structure == 'PID' and pid_objective == 'max_gain_margin'
                 and point is not None and point.worst <= 1.0):
