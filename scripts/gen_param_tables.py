@@ -63,6 +63,8 @@ def table(scope):
         rule = spec.rule_text()
         if name == 'force_sign':
             rule = '+1 or -1'
+        elif rule.startswith('a '):
+            rule = 'any ' + rule[2:]
         lines.append(f'| `{name}` | {spec.type.__name__} | {_value(spec.default)} | '
                      f'{_cell(rule)} | {change} | {_cell(spec.description)} |')
     return '\n'.join(lines)

@@ -6,9 +6,11 @@ parameter services (rcl_interfaces/srv/SetParameters), as ``ros2 param set`` wou
 """
 
 import math
+import os
+import subprocess
 
 import pytest
-from node_harness import RosHarness, parameter, run_to_exit
+from node_harness import REPO, VENV_BIN, RosHarness, parameter, run_to_exit
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters
 
@@ -178,3 +180,14 @@ def test_invalid_start_parameters_exit_with_one_clear_line(executable, args, mes
     lines = [line for line in output.splitlines() if line.strip()]
     assert len(lines) == 1, output
     assert lines[0].startswith(message), output
+
+
+def test_docs_parameter_tables_match_the_schema():
+    script = os.path.join(REPO, 'scripts', 'gen_param_tables.py')
+    check = subprocess.run([os.path.join(VENV_BIN, 'python'), script, '--check'],
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+    text = open(os.path.join(REPO, 'docs', 'nodes.md'), encoding='utf-8').read()
+    for scope in (CONTROLLER, PLANT, DESIGN):
+        for name in specs_for(scope):
+            assert f'| `{name}` |' in text
