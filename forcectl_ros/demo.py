@@ -334,7 +334,7 @@ def _predictions(params, gains_designed, omega, amplitude, low_force):
 
 
 def _table(rows):
-    lines = [f'{"quantity":<40} {"measured":>10} {"predicted":>10} {"offline":>10}  note']
+    lines = [f'{"quantity":<40} {"ROS":>10} {"model":>10} {"offline":>10}  note']
     for name, measured, predicted, offline, note in rows:
         def fmt(value):
             if value is None:
@@ -350,11 +350,10 @@ def _say(text):
     sys.stdout.flush()
 
 
-def _scenario(recorder, params, timing, marks):
-    """Drive the nodes through the phases; return the run's facts (times, design reply)."""
+def _scenario(recorder, params, timing, marks, facts):
+    """Drive the nodes through the phases, filling ``facts`` (times, design reply) as it goes."""
     from std_srvs.srv import SetBool, Trigger
 
-    facts = {}
     f_d = params['force_setpoint']
     v_y = params['task.tangential_velocity']
     recorder.wait_until(lambda: len(recorder.truth) > 0, 20.0, 'the first ~/truth sample')
@@ -378,6 +377,8 @@ def _scenario(recorder, params, timing, marks):
 
     amplitude = params['surface.amplitude']
     wavelength = v_y * _SINE_PERIOD
+    facts['sine_wavelength'] = wavelength
+    facts['sine_amplitude'] = amplitude
     start = recorder.latest()[4] + 0.002
     _say(f'demo: sinusoidal surface A = {amplitude:g} m, lambda = {wavelength:g} m '
          f'(omega = {2 * math.pi / _SINE_PERIOD:.3g} rad/s at v_y = {v_y:g} m/s)')
@@ -422,11 +423,8 @@ def _scenario(recorder, params, timing, marks):
         **design['gains']))
     recorder.wait_sim(timing.ramp_designed, 'the ramp with the designed gains')
     facts['end_time'] = recorder.sim_time()
-    facts['sine_wavelength'] = wavelength
-    facts['sine_amplitude'] = amplitude
     recorder.call(recorder.enable, SetBool.Request(data=False), 5.0,
                   '/force_controller/enable (off)')
-    return facts
 
 
 def _measure(truth, state_t, state, facts, f_d, low_force, v_y, step_window):
@@ -440,29 +438,37 @@ def _measure(truth, state_t, state, facts, f_d, low_force, v_y, step_window):
         i0 = jump[0]
         t = state_t[i0:] - state_t[i0]
         y = state[i0:, 1] - low_force
-        window = t <= step_window
-        if np.count_nonzero(window) > 10:
-            metrics = step_metrics(t[window], y[window], final=step_size)
+        inside = t <= step_window
+        if np.count_nonzero(inside) > 10:
+            metrics = step_metrics(t[inside], y[inside], final=step_size)
             measured['step_overshoot_percent'] = metrics.overshoot_percent
             measured['step_settling_time'] = metrics.settling_time
+    if len(truth) == 0:
+        return measured
     time_axis = truth[:, 0]
     error = f_d - truth[:, 1]
-    period = facts['sine_wavelength'] / v_y
-    sine = (time_axis > facts['sine_end_time'] - period) & (time_axis <= facts['sine_end_time'])
-    if np.count_nonzero(sine) > 10:
-        measured['sine_amplitude'] = float(np.ptp(error[sine]) / 2.0)
-    ramp = (time_axis > facts['ramp_end_time'] - 1.0) & (time_axis <= facts['ramp_end_time'])
-    if np.count_nonzero(ramp) > 10:
-        measured['ramp_steady_state_error'] = float(-np.mean(error[ramp]))
-    end = (time_axis > facts['end_time'] - 1.0) & (time_axis <= facts['end_time'])
-    if np.count_nonzero(end) > 10:
-        measured['ramp_steady_state_error_designed'] = float(-np.mean(error[end]))
+
+    def window(end, length):
+        return (time_axis > end - length) & (time_axis <= end)
+
+    if 'sine_end_time' in facts:
+        sine = window(facts['sine_end_time'], facts['sine_wavelength'] / v_y)
+        if np.count_nonzero(sine) > 10:
+            measured['sine_amplitude'] = float(np.ptp(error[sine]) / 2.0)
+    for key, name in (('ramp_end_time', 'ramp_steady_state_error'),
+                      ('end_time', 'ramp_steady_state_error_designed')):
+        if key in facts:
+            ramp = window(facts[key], 1.0)
+            if np.count_nonzero(ramp) > 10:
+                measured[name] = float(-np.mean(error[ramp]))
     return measured
 
 
 def _plot(path, truth, state_t, state, marks, end_time):
     from . import plots
 
+    begin = max(0.0, marks[0][1] - 0.5) if marks else truth[0, 0]
+    truth = truth[truth[:, 0] >= begin]
     t = truth[:, 0]
     series = [('true contact force (sim_plant ~/truth)', truth[:, 1])]
     phases = []
@@ -476,6 +482,7 @@ def _plot(path, truth, state_t, state, marks, end_time):
         series.append(('set-point f_d', setpoint))
     figure = plots.force_trace_figure(t, series, phases=phases,
                                       title='forcectl demo: force over DDS (three nodes)')
+    figure.axes[0].set_xlabel('simulated time of sim_plant [s]')
     plots.save_figure(figure, path)
 
 
@@ -510,6 +517,8 @@ def _ros_run(args, params, params_file, out_dir, timing):
     context = None
     recorder = None
     marks = []
+    facts = {}
+    failure = None
     try:
         _say(f'demo: ROS_DOMAIN_ID={domain} (localhost only), '
              f'{"lockstep" if args.lockstep else "real time"}, logs in {logs}')
@@ -523,7 +532,9 @@ def _ros_run(args, params, params_file, out_dir, timing):
                    signal_handler_options=SignalHandlerOptions.NO)
         recorder = _Recorder(context, processes)
         recorder.wait_for_services(30.0)
-        facts = _scenario(recorder, params, timing, marks)
+        _scenario(recorder, params, timing, marks, facts)
+    except DemoError as error:
+        failure = error
     finally:
         if recorder is not None:
             recorder.close()
@@ -536,8 +547,9 @@ def _ros_run(args, params, params_file, out_dir, timing):
                 os.environ.pop(key, None)
             else:
                 os.environ[key] = value
-    truth, state = _arrays(recorder)
-    return facts, truth, state, marks
+    truth, state = _arrays(recorder) if recorder is not None else (np.zeros((0, 7)),
+                                                                    np.zeros((0, 5)))
+    return facts, truth, state, marks, failure
 
 
 def run_demo(args):
@@ -576,42 +588,45 @@ def run_demo(args):
     previous = signal.signal(signal.SIGTERM, on_term) \
         if threading.current_thread() is threading.main_thread() else None
     try:
-        try:
-            facts, truth, state, marks = _ros_run(args, params, params_file, out_dir, timing)
-        except DemoError as error:
-            sys.stderr.write(f'forcectl: error: demo: {error}\n')
-            return 1
+        facts, truth, state, marks, failure = _ros_run(args, params, params_file, out_dir,
+                                                       timing)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     f_d = params['force_setpoint']
     v_y = params['task.tangential_velocity']
     state_t = _state_time(truth, state)
-    design = facts['design']
-    designed = PidGains(**design['gains'])
-    omega = 2.0 * math.pi * v_y / facts['sine_wavelength']
-    predicted = _predictions(params, designed, omega, facts['sine_amplitude'], _LOW_FORCE)
+    design = facts.get('design', {})
+    designed = PidGains(**design['gains']) if 'gains' in design else None
+    wavelength = facts.get('sine_wavelength', v_y * _SINE_PERIOD)
+    omega = 2.0 * math.pi * v_y / wavelength
+    predicted = _predictions(params, designed, omega,
+                             facts.get('sine_amplitude', params['surface.amplitude']),
+                             _LOW_FORCE)
     measured = _measure(truth, state_t, state, facts, f_d, _LOW_FORCE, v_y, timing.step)
+    design_note = (f"kp {designed.kp:.4g}, v_max {design.get('v_max', float('nan')):.3g} m/s"
+                   if designed is not None else 'no design')
     rows = [
         ('step overshoot [%] (filtered force)', measured.get('step_overshoot_percent'),
          predicted['step_overshoot_percent'], predicted['step_overshoot_percent_offline'],
-         'predicted: linear model; offline: same law, 1 ms'),
+         'model: continuous linear loop (Table 1); offline: same discrete law'),
         ('step settling time [s] (2 %)', measured.get('step_settling_time'),
          predicted['step_settling_time'], predicted['step_settling_time_offline'], ''),
         (f'sine error amplitude [N] (w {omega:.3g} rad/s)', measured.get('sine_amplitude'),
          predicted['sine_amplitude'], predicted['sine_amplitude_paper'],
-         'offline column: Eq. (6)'),
+         'model: exact |K/(1+L)| A; offline column: Eq. (6)'),
         ('ramp e_ss [N], configured gains', measured.get('ramp_steady_state_error'),
          predicted['ramp_steady_state_error'], None, 'M/Kp'),
         ('ramp e_ss [N], designed gains', measured.get('ramp_steady_state_error_designed'),
-         predicted.get('ramp_steady_state_error_designed'), None,
-         f"kp {designed.kp:.4g}, v_max {design.get('v_max', float('nan')):.3g} m/s"),
+         predicted.get('ramp_steady_state_error_designed'), None, design_note),
     ]
     _say('')
     _say(_table(rows))
     force_png = os.path.join(out_dir, 'force.png')
-    _plot(force_png, truth, state_t, state, marks, facts['end_time'])
+    if len(truth) > 1:
+        _plot(force_png, truth, state_t, state, marks, facts.get('end_time', truth[-1, 0]))
     document = {'measured': measured, 'predicted': predicted, 'design': design,
+                'failure': str(failure) if failure is not None else None,
                 'samples': {'truth': int(len(truth)), 'state': int(len(state))},
                 'lockstep': bool(args.lockstep), 'phases': marks,
                 'elapsed': time.monotonic() - started}
@@ -620,6 +635,9 @@ def run_demo(args):
     with open(os.path.join(out_dir, 'demo.json'), 'w', encoding='utf-8') as stream:
         stream.write(to_json(document, indent=2) + '\n')
     _say(f'\ndemo: force plot {force_png}')
+    if failure is not None:
+        sys.stderr.write(f'forcectl: error: demo: {failure}\n')
+        return 1
     if not (args.quick or args.no_report):
         from .report import build_report
 

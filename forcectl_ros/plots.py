@@ -301,7 +301,8 @@ def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None)
     Parameters
     ----------
     branches : ndarray of complex, shape (n_gains, n_poles)
-        Closed-loop poles for each gain of ``gain_values`` (from the core).
+        Closed-loop poles for each gain of ``gain_values``, one continuous branch per
+        column (:func:`forcectl_ros.rootlocus.root_locus`).
     gain_values : ndarray of float
         The multipliers ``k`` of the whole loop [-].
     marks : sequence of (str, ndarray of complex)
@@ -320,8 +321,10 @@ def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None)
     markers = ('s', 'D', '^', 'v', 'P')
     for panel in range(panels):
         ax = axes[panel, 0]
-        ax.plot(branches.real.ravel(), branches.imag.ravel(), '.', color='tab:blue',
-                markersize=1.5, label='closed-loop poles, k from 0 up')
+        for column in range(branches.shape[1]):
+            ax.plot(branches[:, column].real, branches[:, column].imag, '-',
+                    color='tab:blue', linewidth=1.2,
+                    label='closed-loop poles, k from 0 up' if column == 0 else None)
         ax.plot(branches[0].real, branches[0].imag, 'x', color='black', markersize=8,
                 label=f'open-loop poles (k = {gain_values[0]:g})')
         for index, (label, poles) in enumerate(marks):
@@ -444,15 +447,16 @@ def force_trace_figure(t, series, *, phases=(), title=None, ylabel='normal force
     ax = axes[0, 0]
     for index, (label, start, end) in enumerate(phases):
         ax.axvspan(start, end, color=_COLORS[index % len(_COLORS)], alpha=0.08)
-        ax.text((start + end) / 2.0, 1.0, label, transform=ax.get_xaxis_transform(),
-                ha='center', va='bottom', fontsize='small')
+        ax.text((start + end) / 2.0, 1.005 + 0.045 * (index % 2), label,
+                transform=ax.get_xaxis_transform(), ha='center', va='bottom',
+                fontsize='small')
     styles = ('-', '-', '--', ':')
     for index, (label, values) in enumerate(series):
         ax.plot(t, values, linestyle=styles[index % len(styles)],
                 linewidth=1.0 if index else 1.3, label=label)
     ax.set_xlabel('time [s]')
     ax.set_ylabel(ylabel)
-    ax.set_title(title or 'Force vs time', pad=16)
+    ax.set_title(title or 'Force vs time', pad=26)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize='small', loc='lower right')
     return figure
