@@ -76,7 +76,8 @@ def test_installed_force_controller_starts_and_stops_on_sigint(workspace):
     # The interpreter of the installed script imports the installed copy, not the source tree.
     where = subprocess.run([os.path.join(VENV_BIN, 'python'), '-c',
                             'import forcectl_ros; print(forcectl_ros.__file__)'],
-                           env=env, capture_output=True, text=True, check=True).stdout
+                           env=env, cwd=workspace, capture_output=True, text=True,
+                           check=True).stdout
     assert where.strip().startswith(str(site))
     procs = Processes()
     ros = RosHarness()
