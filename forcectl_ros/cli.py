@@ -526,10 +526,16 @@ def _cmd_simulate(args):
         save_figure(simulation_figure(result, title=f'{args.scenario} scenario'), args.plot)
     doc = simulation_summary(params, result)
     doc['scenario'] = args.scenario
-    rows = [(key.replace('_', ' '), value, '') for key, value in doc.items()
+    doc['supervised'] = bool(args.supervised)
+    rows = [(key.replace('_', ' '), value, _SIM_UNITS.get(key, '')) for key, value in doc.items()
             if isinstance(value, (int, float, str, bool))]
     _emit(args, doc, rows, f'forcectl simulate --scenario {args.scenario}')
     return EXIT_OK
+
+
+_SIM_UNITS = {'duration': 's', 'step_size': 's', 'overshoot_percent': '%', 'settling_time': 's',
+              'steady_state_error': 'N', 'peak_error': 'N', 'error_amplitude': 'N',
+              'max_abs_force_error': 'N'}
 
 
 def _cmd_report(args):
