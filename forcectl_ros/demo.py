@@ -513,7 +513,8 @@ def _ros_run(args, params, params_file, out_dir, timing):
             command += ['-p', item]
         processes.append(NodeProcess(name, command, os.path.join(logs, f'{name}.log')))
     saved = {key: os.environ.get(key) for key in ('ROS_DOMAIN_ID',
-                                                  'ROS_AUTOMATIC_DISCOVERY_RANGE')}
+                                                  'ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                                  'ROS_LOG_DIR')}
     context = None
     recorder = None
     marks = []
@@ -527,6 +528,7 @@ def _ros_run(args, params, params_file, out_dir, timing):
             _say(f'demo: started {process.name} (pid {process.process.pid})')
         os.environ['ROS_DOMAIN_ID'] = str(domain)
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        os.environ['ROS_LOG_DIR'] = env['ROS_LOG_DIR']
         context = Context()
         rclpy.init(context=context, domain_id=domain,
                    signal_handler_options=SignalHandlerOptions.NO)
