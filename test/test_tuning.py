@@ -1,0 +1,175 @@
+"""Spec-based tuning against the paper's Table 1 (pidTuner) and independent step responses."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from forcectl_ros.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
+from forcectl_ros.jsonio import to_json
+from forcectl_ros.margins import stability_margins
+from forcectl_ros.model import PidGains, Plant
+from forcectl_ros.stepmetrics import closed_loop_step, step_metrics
+from forcectl_ros.tuning import measured_step, tune
+
+PAPER = Plant(robot_time_constant=0.05, delay=0.008, stiffness=3000.0,
+              filter_time_constant=0.05)
+
+# Table 1: structure, settling time [s], overshoot [%], gains (kp, kd, ki)
+TABLE1 = {
+    'P': (0.88, 14.8, (0.002229, 0.0, 0.0)),
+    'PD': (0.71, 14.4, (0.004211, 0.001111, 0.0)),
+    'PID': (0.88, 15.4, (0.0053947, 0.0005154, 0.01411)),
+}
+
+
+def _reference_metrics(gains, settling_time):
+    """Metrics of the measured-force step from stepmetrics (not from the tuner)."""
+    t, y = closed_loop_step(PAPER, gains, 50.0, 4.0 * settling_time + 1.0, signal='measured')
+    return step_metrics(t, y, final=50.0)
+
+
+@pytest.fixture(scope='module')
+def tuned():
+    return {name: tune(PAPER, name, ts, os_) for name, (ts, os_, _) in TABLE1.items()}
+
+
+@pytest.mark.parametrize('gains', [PidGains(0.002229), PidGains(0.004211, 0.001111),
+                                   PidGains(0.0053947, 0.0005154, 0.01411),
+                                   PidGains(0.002, 0.0, 0.004)])
+def test_measured_step_is_the_stepmetrics_loop(gains):
+    t_ref, y_ref = closed_loop_step(PAPER, gains, 1.0, 2.0, signal='measured')
+    t, y = measured_step(PAPER, gains, 2.0)
+    np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-12)
+    # the transfer-function form loses a few digits where Gc G has a double pole at 0
+    np.testing.assert_allclose(y, y_ref, rtol=0, atol=5e-4 if gains.ki else 1e-6)
+
+
+@pytest.mark.parametrize('structure', ['P', 'PD', 'PID'])
+def test_table1_targets_are_met(tuned, structure):
+    settling, overshoot, _ = TABLE1[structure]
+    result = tuned[structure]
+    metrics = _reference_metrics(result.gains, settling)
+    assert abs(metrics.overshoot_percent - overshoot) <= 0.5
+    assert abs(metrics.settling_time - settling) <= 0.03 * settling
+    # the result reports what the reference model gives
+    assert result.step.overshoot_percent == pytest.approx(metrics.overshoot_percent, abs=1e-6)
+    assert result.step.settling_time == pytest.approx(metrics.settling_time, abs=1e-6)
+    assert result.converged
+
+
+@pytest.mark.parametrize('structure, tolerance', [('P', 0.02), ('PD', 0.02), ('PID', 0.10)])
+def test_table1_gains_are_recovered(tuned, structure, tolerance):
+    # P and PD: the solution is (nearly) unique and pidTuner's; measured 0.01 % and 0.3 %.
+    # PID: the double-zero family comes within 2 %, 4.4 %, 0.1 % of pidTuner's gains
+    # (its zeros are a nearly double pair), so 10 % is a loose, stated bound.
+    _, _, (kp, kd, ki) = TABLE1[structure]
+    gains = tuned[structure].gains
+    assert gains.kp == pytest.approx(kp, rel=tolerance)
+    assert gains.kd == pytest.approx(kd, rel=tolerance, abs=0.0)
+    assert gains.ki == pytest.approx(ki, rel=tolerance, abs=0.0)
+
+
+def test_result_margins_are_those_of_the_gains(tuned):
+    result = tuned['PD']
+    margins = stability_margins(PAPER, result.gains)
+    assert margins.stable
+    assert result.gain_margin == pytest.approx(margins.gain_margin, rel=1e-12)
+    assert result.phase_margin_deg == pytest.approx(margins.phase_margin_deg, rel=1e-12)
+    # near Table 1's PD: GM 3.58 (11.1 dB in the paper)
+    assert result.gain_margin == pytest.approx(3.58, rel=0.02)
+
+
+def test_pd_secondary_picks_the_large_kd_branch(tuned):
+    # a second PD solution exists with a small Kd (Kd/Kp ~ 0.02 s, Kp ~ 0.0029): the
+    # secondary objective (largest Kp, smallest ramp error M/Kp) must pick Table 1's branch
+    gains = tuned['PD'].gains
+    assert tuned['PD'].secondary_objective == 'max_kp'
+    assert gains.kd / gains.kp > 0.2
+    low_branch = PidGains(0.00289, 0.0000594)
+    metrics = _reference_metrics(low_branch, 0.71)
+    assert abs(metrics.overshoot_percent - 14.4) < 0.5
+    assert abs(metrics.settling_time - 0.71) < 0.03 * 0.71
+    assert gains.kp > low_branch.kp
+
+
+def test_pi_meets_its_targets():
+    result = tune(PAPER, 'PI', 0.88, 15.4)
+    assert result.gains.ki > 0.0 and result.gains.kd == 0.0
+    metrics = _reference_metrics(result.gains, 0.88)
+    assert abs(metrics.overshoot_percent - 15.4) <= 0.5
+    assert abs(metrics.settling_time - 0.88) <= 0.03 * 0.88
+
+
+def test_pid_max_gain_margin_objective(tuned):
+    result = tune(PAPER, 'PID', 0.88, 15.4, pid_objective='max_gain_margin')
+    assert result.secondary_objective == 'max_gain_margin'
+    metrics = _reference_metrics(result.gains, 0.88)
+    assert abs(metrics.overshoot_percent - 15.4) <= 0.5
+    assert abs(metrics.settling_time - 0.88) <= 0.03 * 0.88
+    assert result.gain_margin >= tuned['PID'].gain_margin - 1e-9
+
+
+def test_zero_overshoot_target():
+    result = tune(PAPER, 'P', 0.88, 0.0)
+    metrics = _reference_metrics(result.gains, 0.88)
+    assert metrics.overshoot_percent <= 0.5
+    assert abs(metrics.settling_time - 0.88) <= 0.03 * 0.88
+    # slower than Table 1's P for the same settling time: less gain
+    assert result.gains.kp < 0.002229
+
+
+def test_tuning_is_repeatable():
+    first = tune(PAPER, 'P', 0.88, 14.8)
+    second = tune(PAPER, 'P', 0.88, 14.8)
+    assert first.gains == second.gains
+
+
+@pytest.mark.parametrize('structure, settling, overshoot, pattern', [
+    # faster than any stable PD: the closest reaches 0.285 s
+    ('PD', 0.01, 14.4, r'^tune\.settling_time: no stable PD gains reach a settling time of '
+                       r'0\.01 s with 14\.4 % overshoot \(closest: 0\.2\d+ s'),
+    # one gain cannot do both: the compromise misses both (the key names the worse one)
+    ('P', 0.3, 14.8, r'^tune\.(settling_time|overshoot): no stable P gains reach a settling '
+                     r'time of 0\.3 s'),
+])
+def test_infeasible_targets(structure, settling, overshoot, pattern):
+    with pytest.raises(InfeasibleDesignError, match=pattern):
+        tune(PAPER, structure, settling, overshoot)
+
+
+@pytest.mark.parametrize('kwargs, error, key', [
+    ({'structure': 'PIDD'}, ParameterError, 'design.structure'),
+    ({'structure': 3}, ParameterError, 'design.structure'),
+    ({'settling_time': math.nan}, ParameterError, 'tune.settling_time'),
+    ({'settling_time': -0.7}, ParameterError, 'tune.settling_time'),
+    ({'settling_time': math.inf}, ParameterError, 'tune.settling_time'),
+    ({'settling_time': 'fast'}, ParameterTypeError, 'tune.settling_time'),
+    ({'overshoot_percent': math.nan}, ParameterError, 'tune.overshoot'),
+    ({'overshoot_percent': -1.0}, ParameterError, 'tune.overshoot'),
+    ({'overshoot_percent': 100.0}, ParameterError, 'tune.overshoot'),
+    ({'overshoot_percent': True}, ParameterTypeError, 'tune.overshoot'),
+    ({'pid_objective': 'min_iae'}, ParameterError, 'pid_objective'),
+    ({'plant': {'stiffness': 3000.0}}, ParameterTypeError, 'plant'),
+])
+def test_bad_inputs_name_the_key(kwargs, error, key):
+    arguments = {'plant': PAPER, 'structure': 'PD', 'settling_time': 0.71,
+                 'overshoot_percent': 14.4}
+    arguments.update(kwargs)
+    with pytest.raises(error, match=rf'^{key}: '):
+        tune(**arguments)
+
+
+def test_structure_is_case_insensitive():
+    assert tune(PAPER, 'p', 0.88, 14.8).structure == 'P'
+
+
+def test_to_dict_is_json(tuned):
+    document = tuned['PD'].to_dict()
+    assert set(document['gains']) == {'kp', 'kd', 'ki'}
+    assert document['step']['overshoot_percent'] == pytest.approx(14.4, abs=0.5)
+    assert document['target'] == {'settling_time': 0.71, 'overshoot_percent': 14.4}
+    decoded = json.loads(to_json(document))
+    assert decoded['gains']['kp'] == pytest.approx(tuned['PD'].gains.kp)
+    assert decoded['gain_margin'] == pytest.approx(tuned['PD'].gain_margin)
