@@ -33,10 +33,12 @@ Behaviour
 - Oscillation: in contact, the peak ``|e|`` of consecutive windows of
   ``safety.oscillation_window`` (stamps) is tracked with the number of sign
   changes of ``e`` (hysteresis ``0.2 * oscillation_threshold``).  The fault
-  ``oscillation`` (latched) trips when a window's peak exceeds
-  ``safety.oscillation_threshold``, is at least 15 % above the previous
-  window's, and both windows oscillate (>= 2 and >= 1 sign changes): a
-  growing oscillation.  A decaying step response or a steady offset never trips.
+  ``oscillation`` (latched) trips when both windows oscillate (>= 2 and >= 1
+  crossings of the previous window's mean error) and either the window's peak exceeds
+  ``safety.oscillation_threshold`` and is at least 0.9 times the previous
+  window's (rising or sustained), or the command swings between the two
+  saturations (a saturated limit cycle; see :class:`OscillationDetector`).
+  A decaying step response or a steady offset never trips.
 
 Command bounds (what the property tests check)
 ----------------------------------------------
@@ -72,8 +74,8 @@ STATES = ('disabled', 'approach', 'contact', 'fault')
 FAULTS = ('sensor_timeout', 'bad_samples', 'over_force', 'oscillation', 'frame_mismatch')
 """Fault names."""
 
-_GROWTH = 1.15
-_HYSTERESIS = 0.2
+_SUSTAIN = 0.9
+_HYSTERESIS = 0.1
 
 
 def _finite(value):
@@ -310,9 +312,18 @@ class OscillationDetector:
 
     Notes
     -----
-    Trips at the end of a window whose peak ``|e|`` exceeds ``threshold`` and
-    ``1.15`` times the previous window's peak, when that window has >= 2 and
-    the previous >= 1 sign changes of ``e`` (hysteresis ``0.2 threshold``).
+    A window *oscillates* when ``e`` crosses the previous window's mean error
+    (hysteresis ``0.1 threshold``) at least twice in it and at least once in
+    the window before.  It trips at the end of an oscillating window when either
+
+    - its peak ``|e|`` exceeds ``threshold`` and is at least 0.9 times the
+      previous window's peak (rising or sustained), or
+    - the command hit the saturation with alternating signs at least twice in
+      it and once in the window before: a saturated limit cycle, which is what
+      an unstable loop becomes when the velocity limit caps its growth (the
+      filter shrinks the 10 Hz swing of the error it sees below the threshold).
+
+    A decaying response never trips.
     """
 
     def __init__(self, window, threshold):
@@ -329,12 +340,28 @@ class OscillationDetector:
         self._count = 0
         self._crossings = 0
         self._sign = 0
+        self._reversals = 0
+        self._sat_sign = 0
+        self._mean = 0.0
+        self._sum = 0.0
         self._previous = None
         self.rms = math.nan
         self.peak = math.nan
+        self.cause = ''
 
-    def feed(self, error, time):
-        """Add one error sample [N] at ``time`` [s]; return True when it trips."""
+    def feed(self, error, time, saturated=0):
+        """
+        Add one sample; return True when it trips.
+
+        Parameters
+        ----------
+        error : float
+            Force error [N].
+        time : float
+            Sample time [s].
+        saturated : int
+            +1 / -1 when the command sits at the upper / lower saturation, else 0.
+        """
         tripped = False
         if self._start is None:
             self._start = time
@@ -345,32 +372,49 @@ class OscillationDetector:
         if magnitude > self._peak:
             self._peak = magnitude
         self._sumsq += error * error
+        self._sum += error
         self._count += 1
         h = self.hysteresis
-        if error > h and self._sign <= 0:
+        deviation = error - self._mean
+        if deviation > h and self._sign <= 0:
             if self._sign < 0:
                 self._crossings += 1
             self._sign = 1
-        elif error < -h and self._sign >= 0:
+        elif deviation < -h and self._sign >= 0:
             if self._sign > 0:
                 self._crossings += 1
             self._sign = -1
+        if saturated and saturated != self._sat_sign:
+            if self._sat_sign:
+                self._reversals += 1
+            self._sat_sign = saturated
         return tripped
 
     def _close(self):
-        peak, crossings = self._peak, self._crossings
+        peak, crossings, reversals = self._peak, self._crossings, self._reversals
         self.peak = peak
         self.rms = math.sqrt(self._sumsq / self._count) if self._count else math.nan
+        if self._count:
+            self._mean = self._sum / self._count
+        self._sum = 0.0
         previous = self._previous
-        self._previous = (peak, crossings)
+        self._previous = (peak, crossings, reversals)
         self._peak = 0.0
         self._sumsq = 0.0
         self._count = 0
         self._crossings = 0
-        if previous is None:
+        self._reversals = 0
+        if previous is None or crossings < 2 or previous[1] < 1:
             return False
-        return (peak > self.threshold and crossings >= 2 and previous[1] >= 1
-                and peak > _GROWTH * previous[0])
+        if peak > self.threshold and peak >= _SUSTAIN * previous[0]:
+            self.cause = (f'growing force oscillation: error peak {peak:.1f} N '
+                          f'(previous window {previous[0]:.1f} N)')
+            return True
+        if reversals >= 2 and previous[2] >= 1:
+            self.cause = (f'saturated limit cycle: {reversals} command saturation reversals, '
+                          f'error peak {peak:.1f} N')
+            return True
+        return False
 
 
 class Supervisor:
@@ -714,9 +758,11 @@ class Supervisor:
                                  f'for {s.contact_timeout:g} s', receive_time)
                 else:
                     self._below_since = None
-                if self._state == 'contact' and self._detector.feed(law.error, stamp):
-                    self._trip('oscillation', 'growing force oscillation: error peak '
-                               f'{self._detector.peak:.1f} N', receive_time)
+                if self._state == 'contact':
+                    vmax = law.settings.max_velocity
+                    saturated = 1 if u >= vmax else (-1 if u <= -vmax else 0)
+                    if self._detector.feed(law.error, stamp, saturated):
+                        self._trip('oscillation', self._detector.cause, receive_time)
         state = self._state
         if state == 'contact':
             normal = u
