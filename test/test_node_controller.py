@@ -1,0 +1,196 @@
+"""
+force_controller over DDS: axes, signs, message types, QoS, services, watchdog, diagnostics.
+
+The test node plays the sensor (WrenchStamped, one sample at a time) and the robot (it reads
+``cmd_vel``); every command is compared with the same Supervisor + ForceControlLaw fed the
+same samples offline, so the node adds nothing to the control law but the plumbing.
+"""
+
+import math
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped, WrenchStamped
+from node_harness import RosHarness, parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_srvs.srv import SetBool, Trigger
+
+from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
+from forcectl_ros.nodes.force_controller import ForceControllerNode
+from forcectl_ros.nodes.msgs import STATE_QOS
+from forcectl_ros.params import resolve
+from forcectl_ros.supervisor import SafetySettings, Supervisor
+
+pytestmark = pytest.mark.ros
+
+EPOCH_NS = 1_797_000_000 * 1_000_000_000  # an epoch-sized stamp: 1.8e9 s
+
+
+class Loop:
+    """The test's sensor and robot around one force_controller node."""
+
+    def __init__(self, ros, overrides, *, stamped=False, reliable_sensor=False):
+        self.ros = ros
+        self.values = dict(overrides)
+        self.node = ros.add(ForceControllerNode(
+            context=ros.context,
+            parameter_overrides=[parameter(k, v) for k, v in overrides.items()]))
+        client = ros.client_node
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE if reliable_sensor
+                         else ReliabilityPolicy.BEST_EFFORT)
+        self.wrench_pub = client.create_publisher(WrenchStamped, 'wrench', qos)
+        self.commands = []
+        self.states = []
+        self.diagnostics = []
+        client.create_subscription(TwistStamped if stamped else Twist, 'cmd_vel',
+                                   self.commands.append, 10)
+        client.create_subscription(Vector3Stamped, '/force_controller/state',
+                                   self.states.append, STATE_QOS)
+        client.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append, 10)
+        ros.spin_until(lambda: self.node._wrench_sub.get_publisher_count() > 0
+                       and self.wrench_pub.get_subscription_count() > 0, 10.0, 'matching')
+        params = resolve(overrides)
+        self.law = ForceControlLaw(ControlLawSettings.from_params(params))
+        self.reference = Supervisor(self.law, SafetySettings.from_params(params))
+        if params['autostart']:
+            self.reference.enable(True, 0.0)
+        self.k = 0
+
+    def send(self, component_values, frame_id='', k=None):
+        """Publish sample ``k`` (1 ms apart) and wait for the node's command."""
+        k = self.k if k is None else k
+        msg = WrenchStamped()
+        stamp = EPOCH_NS + k * 1_000_000
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+        msg.header.frame_id = frame_id
+        for axis, value in component_values.items():
+            setattr(msg.wrench.force, axis, value)
+        count = len(self.commands)
+        self.wrench_pub.publish(msg)
+        self.ros.spin_until(lambda: len(self.commands) > count, 10.0, f'command for sample {k}')
+        self.k = k + 1
+        return self.commands[-1]
+
+    def expect(self, force, k):
+        command = self.reference.on_sample(force, k * 1_000_000 / 1e9, 0.0)
+        return command if command is not None else self.reference.current_command()
+
+
+@pytest.fixture
+def ros():
+    harness = RosHarness()
+    yield harness
+    harness.close()
+
+
+@pytest.mark.parametrize('axis, tangential, sign, stamped, reliable', [
+    ('x', 'y', 1.0, False, False),
+    ('z', 'x', -1.0, True, True),
+    ('y', 'z', 1.0, True, False),
+])
+def test_commands_equal_the_core_on_every_axis_sign_and_type(ros, axis, tangential, sign,
+                                                             stamped, reliable):
+    overrides = {'autostart': True, 'axis.normal': axis, 'axis.tangential': tangential,
+                 'force_sign': sign, 'command.stamped': stamped, 'command.frame_id': 'tool0',
+                 'safety.wrench_timeout': 10.0}
+    loop = Loop(ros, overrides, stamped=stamped, reliable_sensor=reliable)
+    others = [a for a in 'xyz' if a not in (axis, tangential)]
+    states = set()
+    for k in range(400):
+        pressing = 30.0 + 25.0 * math.sin(k / 40.0)  # through approach into contact
+        msg = loop.send({axis: sign * pressing, others[0]: 99.0})
+        expected = loop.expect(pressing, k)
+        twist = msg.twist if stamped else msg
+        assert getattr(twist.linear, axis) == sign * expected.normal
+        assert getattr(twist.linear, tangential) == expected.tangential
+        assert getattr(twist.linear, others[0]) == 0.0
+        assert (twist.angular.x, twist.angular.y, twist.angular.z) == (0.0, 0.0, 0.0)
+        if stamped:
+            assert msg.header.frame_id == 'tool0'
+        states.add(expected.state)
+    assert states == {'approach', 'contact'}
+    assert abs(loop.reference.current_command().tangential) == 0.01  # v_y in contact only
+    ros.spin_until(lambda: len(loop.states) >= 400, 10.0, '~/state')
+    last = loop.states[399]
+    assert (last.vector.x, last.vector.y) == (loop.law.filtered_force, loop.law.error)
+
+
+def test_frame_mismatch_faults_and_reset_clears_it(ros):
+    loop = Loop(ros, {'autostart': True, 'sensor.frame_id': 'ft_sensor',
+                      'safety.wrench_timeout': 10.0})
+    for _ in range(5):
+        loop.send({'x': 10.0}, frame_id='ft_sensor')
+    assert loop.node.state == 'approach'
+    cmd = loop.send({'x': 10.0}, frame_id='world')
+    assert loop.node.state == 'fault' and loop.node.supervisor.fault_name == 'frame_mismatch'
+    assert (cmd.linear.x, cmd.linear.y) == (0.0, 0.0)
+    cmd = loop.send({'x': 10.0}, frame_id='ft_sensor')
+    assert cmd.linear.x == 0.0 and loop.node.state == 'fault'
+    reply = ros.call(Trigger, '/force_controller/reset', Trigger.Request())
+    assert reply.success, reply.message
+    assert loop.node.state == 'approach'
+    assert loop.send({'x': 10.0}, frame_id='ft_sensor').linear.x > 0.0
+
+
+def test_enable_tare_and_diagnostics(ros):
+    loop = Loop(ros, {'sensor.tare_samples': 20, 'safety.wrench_timeout': 10.0,
+                      'diagnostics.rate': 20.0})
+    # Disabled: zero commands whatever the force.
+    assert loop.send({'x': 3.0}).linear.x == 0.0
+    assert loop.node.state == 'disabled'
+    reply = ros.call(Trigger, '/force_controller/tare', Trigger.Request())
+    assert reply.success and '20 samples' in reply.message
+    for _ in range(20):
+        loop.send({'x': 3.0})
+    assert loop.node.supervisor.bias == 3.0
+    reply = ros.call(SetBool, '/force_controller/enable', SetBool.Request(data=True))
+    assert reply.success and 'approach' in reply.message
+    cmd = loop.send({'x': 3.0})  # 3 N minus the 3 N bias: no force, approach speed
+    assert 0.0 < cmd.linear.x <= 0.01
+
+    def status():
+        for msg in reversed(loop.diagnostics):
+            for s in msg.status:
+                if s.name == 'force_controller: force control':
+                    return {kv.key: kv.value for kv in s.values}
+        return None
+
+    ros.spin_until(lambda: status() is not None and status()['state'] == 'approach', 10.0,
+                   'diagnostics in approach')
+    values = status()
+    for key in ('input_rate_hz', 'filtered_force', 'error_rms', 'latency_mean_us',
+                'dropped_bad_samples', 'dropped_stamp_samples', 'fault', 'tare_bias'):
+        assert key in values
+    assert float(values['tare_bias']) == 3.0
+    assert int(values['samples_received']) == 22
+
+
+def test_bad_and_duplicate_samples_hold_the_command_then_fault(ros):
+    loop = Loop(ros, {'autostart': True, 'safety.max_bad_samples': 3,
+                      'safety.wrench_timeout': 10.0})
+    for _ in range(30):
+        loop.send({'x': 10.0})
+    held = loop.commands[-1].linear.x
+    assert held > 0.0
+    assert loop.send({'x': 10.0}, k=loop.k - 1).linear.x == held       # duplicate stamp
+    assert loop.send({'x': math.nan}).linear.x == held                  # bad sample 1
+    assert loop.send({'x': 1e6}).linear.x == held                       # bad sample 2 (range)
+    assert loop.send({'x': math.inf}).linear.x == 0.0                   # 3 in a row: fault
+    assert loop.node.supervisor.fault_name == 'bad_samples'
+    status = loop.node.supervisor.status()
+    assert (status.dropped_bad, status.dropped_stamp) == (3, 1)
+
+
+def test_silent_sensor_trips_the_watchdog_on_receive_time(ros):
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 0.05})
+    for _ in range(10):
+        loop.send({'x': 10.0})
+    count = len(loop.commands)
+    ros.spin_until(lambda: loop.node.supervisor.fault_name == 'sensor_timeout', 5.0,
+                   'sensor_timeout')
+    ros.spin_until(lambda: len(loop.commands) > count, 5.0, 'the zero command')
+    assert loop.commands[count].linear.x == 0.0
+    assert all(c.linear.x == 0.0 for c in loop.commands[count:])
+    # Fresh samples resume (not latched by default).
+    loop.send({'x': 10.0})
+    assert loop.node.state == 'approach'
