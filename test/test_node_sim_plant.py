@@ -1,0 +1,106 @@
+"""
+sim_plant over DDS: the published wrench and truth, axes and signs, lockstep, command timeout.
+
+The test node plays the controller; the plant's samples are compared with a
+PlantSimulator stepped offline with the same commands.
+"""
+
+import math
+
+import pytest
+from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
+from node_harness import RosHarness, parameter
+from std_msgs.msg import Float64MultiArray
+
+from forcectl_ros.nodes.msgs import SENSOR_QOS, STATE_QOS
+from forcectl_ros.nodes.sim_plant import TRUTH_FIELDS, SimPlantNode
+from forcectl_ros.params import resolve
+from forcectl_ros.plant import PlantSimulator
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture
+def ros():
+    harness = RosHarness()
+    yield harness
+    harness.close()
+
+
+def _plant(ros, **values):
+    node = ros.add(SimPlantNode(context=ros.context, parameter_overrides=[
+        parameter(k, v) for k, v in values.items()]))
+    return node, resolve(values)
+
+
+@pytest.mark.parametrize('axis, tangential, sign, stamped', [
+    ('x', 'y', 1.0, False),
+    ('z', 'x', -1.0, True),
+])
+def test_lockstep_samples_equal_the_plant_stepped_offline(ros, axis, tangential, sign, stamped):
+    values = {'lockstep': True, 'axis.normal': axis, 'axis.tangential': tangential,
+              'force_sign': sign, 'command.stamped': stamped, 'sensor.frame_id': 'ft',
+              'plant.initial_penetration': 0.005, 'surface.profile': 'sine',
+              'surface.amplitude': 0.002, 'surface.wavelength': 0.02,
+              'sensor.noise_std': 0.5, 'sensor.seed': 3}
+    node, params = _plant(ros, **values)
+    wrenches, truths = [], []
+    client = ros.client_node
+    command_type = TwistStamped if stamped else Twist
+    pub = client.create_publisher(command_type, 'cmd_vel', 10)
+
+    def velocity(k):
+        return 0.02 * math.sin(k / 30.0), 0.05
+
+    def on_wrench(msg):
+        wrenches.append(msg)
+        v_n, v_t = velocity(len(wrenches) - 1)
+        cmd = command_type()
+        linear = cmd.twist.linear if stamped else cmd.linear
+        setattr(linear, axis, sign * v_n)
+        setattr(linear, tangential, v_t)
+        pub.publish(cmd)
+
+    client.create_subscription(WrenchStamped, 'wrench', on_wrench, SENSOR_QOS)
+    client.create_subscription(Float64MultiArray, '/sim_plant/truth', truths.append, STATE_QOS)
+    ros.spin_until(lambda: len(wrenches) >= 300 and len(truths) >= 300, 30.0, '300 samples')
+    offline = PlantSimulator.from_params(params)
+    first = wrenches[0].header.stamp
+    first_ns = first.sec * 1_000_000_000 + first.nanosec
+    assert node.lockstep
+    for k in range(300):
+        msg = wrenches[k]
+        ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        assert ns - first_ns == k * 1_000_000
+        assert msg.header.frame_id == 'ft'
+        force = msg.wrench.force
+        assert getattr(force, axis) == sign * offline.measured_force
+        assert getattr(force, tangential) == 0.0
+        truth = dict(zip(TRUTH_FIELDS, truths[k].data))
+        assert truth == {'time': k * 1_000_000 * 1e-9, 'true_force': offline.true_force,
+                         'measured_force': offline.measured_force, 'x': offline.x,
+                         'y': offline.y, 'surface_x': offline.surface_x}
+        offline.step(*velocity(k))
+    assert truths[0].layout.dim[0].label == ','.join(TRUTH_FIELDS)
+    assert truths[0].data[1] == pytest.approx(15.0)  # 0.005 m pressed in at 3000 N/m
+
+
+def test_real_time_plant_holds_still_when_commands_stop(ros):
+    node, _ = _plant(ros, **{'command.timeout': 0.05, 'plant.initial_penetration': 0.01})
+    pub = ros.client_node.create_publisher(Twist, 'cmd_vel', 10)
+    ros.spin_until(lambda: node._command_sub.get_publisher_count() > 0, 10.0, 'matching')
+    cmd = Twist()
+    cmd.linear.x = 0.02
+    start = node.steps
+    while node.steps < start + 300:
+        pub.publish(cmd)
+        ros.spin_for(0.005)
+    assert node.plant.normal_velocity > 0.01       # the robot follows the command
+    assert node.command_age() < 0.05
+    # Silence: after command.timeout the plant treats the command as zero and stops.
+    ros.spin_until(lambda: node.command_age() > 0.05 and node.plant.normal_velocity < 1e-6,
+                   10.0, 'the plant to stop')
+    x = node.plant.x
+    steps = node.steps
+    ros.spin_until(lambda: node.steps > steps + 200, 10.0, '200 more steps')
+    assert abs(node.plant.x - x) < 1e-7
