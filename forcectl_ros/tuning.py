@@ -62,7 +62,7 @@ from .margins import Margins, stability_margins
 from .model import PidGains, Plant, delay_free_polynomials
 from .stepmetrics import StepMetrics, closed_loop_step, step_metrics
 
-__all__ = ['STRUCTURES', 'TuningResult', 'tune', 'measured_step']
+__all__ = ['STRUCTURES', 'TuningResult', 'tune', 'measured_step', 'loop_filter']
 
 STRUCTURES = ('P', 'PI', 'PD', 'PID')
 """Controller structures :func:`tune` accepts."""
@@ -152,34 +152,31 @@ class TuningResult:
         }
 
 
-def measured_step(plant, gains, duration, *, step=_STEP):
+def loop_filter(plant, gains, *, step=_STEP):
     """
-    Return the unit step response of the measured force, vectorised.
+    Return the fine-step loop as ``z^-1`` polynomials: ``(h, b, a)``.
 
     The loop of :func:`forcectl_ros.stepmetrics.loop_simulation` (zero-order hold on the
     error over the fine step ``h``, the delay ``T`` a buffer of ``T/h`` samples) is
-    linear and time invariant, so it is the closed-loop transfer function
-    ``z^-n P(z) / (1 + z^-n P(z))`` with ``P`` the ZOH discretisation of
-    ``K Gc G G_LP`` and ``n = T/h``, run through :func:`scipy.signal.lfilter`.
+    linear and time invariant: with ``P(z)`` the ZOH discretisation of ``K Gc G G_LP``
+    and ``n = T/h``, ``b/a = z^-n P(z)`` is the open loop, so ``b/(a + b)`` is the
+    set-point to measured-force response and ``a/(a + b)`` the sensitivity, ready for
+    :func:`scipy.signal.lfilter`.
 
     Parameters
     ----------
     plant : Plant
     gains : PidGains
-    duration : float
-        Simulated time [s], > 0.
     step : float
         Target fine step [s]; shortened so that ``T`` is a whole number of steps.
 
     Returns
     -------
-    tuple of ndarray
-        ``(t, y)``: time [s] and measured force per newton of set-point step [-].
+    tuple
+        ``h`` [s] and the coefficient arrays ``b``, ``a`` (same length).
     """
     if not (math.isfinite(step) and step > 0.0):
         raise ParameterError('step', f'must be > 0 (got {step!r})')
-    if not (math.isfinite(duration) and duration > 0.0):
-        raise ParameterError('duration', f'must be > 0 (got {duration!r})')
     lag = max(1, math.ceil(plant.delay / step - 1e-9)) if plant.delay > 0.0 else 0
     h = plant.delay / lag if lag else step
     num, den = delay_free_polynomials(plant, gains)
@@ -195,6 +192,33 @@ def measured_step(plant, gains, duration, *, step=_STEP):
     b[lag:lag + len(b_open)] = b_open
     a = np.zeros(size)
     a[:len(a_open)] = a_open
+    return h, b, a
+
+
+def measured_step(plant, gains, duration, *, step=_STEP):
+    """
+    Return the unit step response of the measured force, vectorised.
+
+    The same loop as :func:`forcectl_ros.stepmetrics.closed_loop_step` (see
+    :func:`loop_filter`), run through :func:`scipy.signal.lfilter`.
+
+    Parameters
+    ----------
+    plant : Plant
+    gains : PidGains
+    duration : float
+        Simulated time [s], > 0.
+    step : float
+        Target fine step [s]; shortened so that ``T`` is a whole number of steps.
+
+    Returns
+    -------
+    tuple of ndarray
+        ``(t, y)``: time [s] and measured force per newton of set-point step [-].
+    """
+    if not (math.isfinite(duration) and duration > 0.0):
+        raise ParameterError('duration', f'must be > 0 (got {duration!r})')
+    h, b, a = loop_filter(plant, gains, step=step)
     count = int(math.ceil(duration / h - 1e-9)) + 1
     with np.errstate(over='ignore', invalid='ignore'):
         y = signal.lfilter(b, a + b, np.ones(count))
