@@ -129,12 +129,14 @@ def _crossings(func, grid, values):
 
 def _negative_real_crossings(loop, grid, values, *, endpoint=False):
     """
-    Return ``(omega, |L|, direction, weight)`` of each crossing of the negative real axis.
+    Return ``(omega, |L|, direction, weight, refined)`` of the negative-real-axis crossings.
 
     ``direction`` is +1 when ``Im L`` goes from negative to positive with rising ``w``
     (a clockwise pass to the left of the origin), -1 otherwise.  ``weight`` is 2 for a
     crossing at ``w > 0`` (its mirror at ``-w`` counts too) and 1 for a crossing at the
     grid's last point when ``endpoint`` is set (``z = -1`` of a sampled loop, passed once).
+    ``refined`` is False for a crossing far from setting the margin, whose frequency and
+    magnitude are left at the grid estimate (good for counting encirclements only).
     """
     imag = values.imag / np.abs(values)  # sin(phase): scale-free
 
@@ -143,25 +145,38 @@ def _negative_real_crossings(loop, grid, values, *, endpoint=False):
         return value.imag / abs(value)
 
     found = []
-    for i in _sign_changes(imag):
-        if values[i].real >= 0.0 and values[i + 1].real >= 0.0:
-            continue
-        w = brentq(func, grid[i], grid[i + 1], xtol=1e-13, rtol=1e-13)
-        value = loop(w)
-        if value.real < 0.0:
-            found.append((w, abs(value), 1 if imag[i + 1] > imag[i] else -1, 2))
+    index = np.array([i for i in _sign_changes(imag)
+                      if values[i].real < 0.0 or values[i + 1].real < 0.0], dtype=int)
+    if index.size:
+        low = np.minimum(np.abs(values[index]), np.abs(values[index + 1]))
+        high = np.maximum(np.abs(values[index]), np.abs(values[index + 1]))
+        small = high[low < 1.25]
+        best = small.max() if small.size else 0.0
+        for i, lo, hi in zip(index, low, high):
+            both_left = values[i].real < 0.0 and values[i + 1].real < 0.0
+            direction = 1 if imag[i + 1] > imag[i] else -1
+            # Only crossings that can set the margin (near the largest |L| below 1) or
+            # whose side of 1 is unclear are refined; the others only count encirclements.
+            if both_left and hi < 0.5 * best and not (lo <= 1.25 and hi >= 0.8):
+                found.append((0.5 * (grid[i] + grid[i + 1]), math.sqrt(lo * hi), direction, 2,
+                              False))
+                continue
+            w = brentq(func, grid[i], grid[i + 1], xtol=1e-13, rtol=1e-13)
+            value = loop(w)
+            if value.real < 0.0:
+                found.append((w, abs(value), direction, 2, True))
     if endpoint and values[-1].real < 0.0:
         # L(z = -1) is real; the curve passes it once going from Im(L(w-)) to -Im(L(w-)).
         below = imag[-2]
         if below != 0.0:
-            found.append((grid[-1], abs(values[-1].real), 1 if below < 0.0 else -1, 1))
+            found.append((grid[-1], abs(values[-1].real), 1 if below < 0.0 else -1, 1, True))
     return found
 
 
 def _encirclements(crossings, low_frequency_crossing, gain):
     """Clockwise encirclements of ``-1`` by ``gain * L`` (full Nyquist contour)."""
     count = 2 * low_frequency_crossing
-    for _, magnitude, direction, weight in crossings:
+    for _, magnitude, direction, weight, _ in crossings:
         if gain * magnitude > 1.0:
             count += weight * direction
     return count
@@ -170,7 +185,7 @@ def _encirclements(crossings, low_frequency_crossing, gain):
 def _gain_margin(crossings, low_frequency_crossing):
     """Return ``(gain_margin, frequency, stable)`` from the negative-real crossings."""
     stable = _encirclements(crossings, low_frequency_crossing, 1.0) == 0
-    factors = [(1.0 / magnitude, w) for w, magnitude, _, _ in crossings]
+    factors = [(1.0 / magnitude, w) for w, magnitude, _, _, refined in crossings if refined]
     if stable:
         above = [item for item in factors if item[0] > 1.0]
         if not above:
@@ -233,13 +248,21 @@ def _kp_only_margin(gains, make_loop, grid, stable, *, endpoint=False):
 
     candidates = []
     imag = ratio.imag / np.abs(ratio)
-    for i in _sign_changes(imag):
-        if ratio[i].real >= 0.0 and ratio[i + 1].real >= 0.0:
-            continue
-        w = brentq(func, grid[i], grid[i + 1], xtol=1e-13, rtol=1e-13)
-        factor = -((1.0 + loop_rest(w)) / loop_p(w)).real
-        if factor > 0.0:
-            candidates.append(factor)
+    index = np.array([i for i in _sign_changes(imag)
+                      if ratio[i].real < 0.0 or ratio[i + 1].real < 0.0], dtype=int)
+    if index.size:
+        c_low = np.minimum(-ratio[index].real, -ratio[index + 1].real)
+        c_high = np.maximum(-ratio[index].real, -ratio[index + 1].real)
+        floor = 1.0 if stable else 0.0
+        sure = c_high[c_low > floor]
+        bound = sure.min() if sure.size else math.inf
+        for i, lo in zip(index, c_low):
+            if lo > 1.25 * bound:
+                continue  # cannot be the smallest boundary factor
+            w = brentq(func, grid[i], grid[i + 1], xtol=1e-13, rtol=1e-13)
+            factor = -((1.0 + loop_rest(w)) / loop_p(w)).real
+            if factor > 0.0:
+                candidates.append(factor)
     if endpoint and -ratio[-1].real > 0.0:
         candidates.append(-ratio[-1].real)
     if stable:
@@ -340,23 +363,19 @@ def _robot_sampled(plant, period, robot):
     modified z-transform).  ``'euler'``: the simulator's forward-Euler robot with the
     delay rounded to ``round(T/Ts)`` samples, as its sample buffer does.
     """
-    from scipy.linalg import expm
-
     tau = plant.robot_time_constant
     if robot == 'euler':
         a_step = period / tau
         num = np.array([0.0, 0.0, plant.stiffness * period * a_step])
         return num, 1.0 - a_step, int(round(plant.delay / period))
-    a = np.array([[0.0, 1.0], [0.0, -1.0 / tau]])
-    b = np.array([[0.0], [1.0 / tau]])
     c = np.array([[plant.stiffness, 0.0]])
 
     def step(theta):
-        block = np.zeros((3, 3))
-        block[:2, :2] = a * theta
-        block[:2, 2:] = b * theta
-        phi = expm(block)
-        return phi[:2, :2], phi[:2, 2:]
+        # exact: states (x, v), v' = (u - v)/tau, x' = v, u held over theta
+        decay = math.exp(-theta / tau)
+        phi = np.array([[1.0, tau * (1.0 - decay)], [0.0, decay]])
+        gamma = np.array([[theta - tau * (1.0 - decay)], [1.0 - decay]])
+        return phi, gamma
 
     ad, bd = step(period)
     samples = plant.delay / period
