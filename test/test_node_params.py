@@ -126,7 +126,8 @@ def test_gain_change_is_applied_to_the_running_law_and_int_is_accepted_for_float
     assert node.params['force_setpoint'] == 40.0
     # A key outside the live set is refused while enabled, accepted once disabled.
     (result,) = ros.set_parameters('force_controller', {'filter.time_constant': 0.02})
-    assert not result.successful and 'only change while disabled' in result.reason
+    assert not result.successful
+    assert 'only change while disabled and without a fault' in result.reason
     node.supervisor.enable(False)
     (result,) = ros.set_parameters('force_controller', {'filter.time_constant': 0.02})
     assert result.successful, result.reason

@@ -132,7 +132,7 @@ class ForceControllerNode(Node):
     def __init__(self, node_name=NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
         self._schema = NodeParameters(self, CONTROLLER, read_only=READ_ONLY,
-                                          check=self._check, on_change=self._apply)
+                                      check=self._check, on_change=self._apply)
         p = self._schema.params
         self._build_core(p)
         self._timer_mode = p['control.mode'] == 'timer'
@@ -195,11 +195,12 @@ class ForceControllerNode(Node):
     def _check(self, params, changed):
         check_gain_margin(params, changed)
         rebuild = [key for key in changed if key not in LIVE_KEYS]
-        if rebuild and getattr(self, 'supervisor', None) is not None:
-            if self.supervisor.state != 'disabled':
+        supervisor = getattr(self, 'supervisor', None)
+        if rebuild and supervisor is not None:
+            if supervisor.enabled or supervisor.fault_name:
                 raise ParameterError(
-                    rebuild[0], 'can only change while disabled (call ~/enable false first); '
-                    'live keys: ' + ', '.join(LIVE_KEYS))
+                    rebuild[0], 'can only change while disabled and without a fault (call '
+                    '~/enable false, ~/reset); live keys: ' + ', '.join(LIVE_KEYS))
             # Build the new objects now so that their own checks can refuse the change.
             ForceControlLaw(ControlLawSettings.from_params(params))
             SafetySettings.from_params(params)

@@ -86,7 +86,7 @@ class SimPlantNode(Node):
     def __init__(self, node_name=NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
         self._schema = NodeParameters(self, PLANT, read_only=READ_ONLY,
-                                          check=self._check, on_change=self._apply)
+                                      check=self._check, on_change=self._apply)
         p = self._schema.params
         self.lockstep = p['lockstep']
         self._dt_ns = max(1, round(1e9 / p['sensor.rate']))
