@@ -56,7 +56,7 @@ class DesignServiceNode(Node):
         super().__init__(node_name, **kwargs)
         self._schema = NodeParameters(self, DESIGN)
         self._push_group = ReentrantCallbackGroup()
-        self._clients = {}
+        self._push_clients = {}
         self.last_latency = float('nan')
         self._service = self.create_service(
             Trigger, '~/design', self._on_design,
@@ -110,12 +110,12 @@ class DesignServiceNode(Node):
         return response
 
     def _client(self, target):
-        client = self._clients.get(target)
+        client = self._push_clients.get(target)
         if client is None:
             client = self.create_client(SetParametersAtomically,
                                         f'{target}/set_parameters_atomically',
                                         callback_group=self._push_group)
-            self._clients[target] = client
+            self._push_clients[target] = client
         return client
 
     async def _until(self, condition, timeout):

@@ -142,7 +142,7 @@ class ForceControllerNode(Node):
         self._writer = TwistWriter(stamped=p['command.stamped'], normal_axis=p['axis.normal'],
                                    tangential_axis=p['axis.tangential'], sign=p['force_sign'],
                                    frame_id=p['command.frame_id'])
-        self._clock = self.get_clock()
+        self._ros_clock = self.get_clock()
         self._stamp_epoch_ns = None
         self._have_sample = False
         self._state_msg = Vector3Stamped()
@@ -280,7 +280,7 @@ class ForceControllerNode(Node):
 
     def _publish(self, command, stamp):
         writer = self._writer
-        now_ns = self._clock.now().nanoseconds if writer.stamped or stamp is None else None
+        now_ns = self._ros_clock.now().nanoseconds if writer.stamped or stamp is None else None
         self._cmd_pub.publish(writer.fill(command.normal, command.tangential, now_ns))
         self.commands_published += 1
         law = self.law
@@ -391,7 +391,7 @@ class ForceControllerNode(Node):
     def _on_diagnostics(self):
         self._log_transitions()
         msg = DiagnosticArray()
-        msg.header.stamp = self._clock.now().to_msg()
+        msg.header.stamp = self._ros_clock.now().to_msg()
         msg.status = [self.diagnostic_status()]
         self._diag_pub.publish(msg)
 
