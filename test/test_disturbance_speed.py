@@ -220,3 +220,6 @@ def test_analyze_task_for_the_pd_is_limited_by_its_steady_state_error():
     assert result.ramp.v_max_steady_state == pytest.approx(3.0 * 0.004211 / 0.314)
     assert result.ramp.v_max == pytest.approx(min(result.ramp.v_max_steady_state,
                                                   result.ramp.v_max_peak))
+    assert result.ramp.v_max == pytest.approx(0.04021, abs=1e-4)
+    assert result.sine.omega_max == pytest.approx(1.3708, abs=1e-3)
+    assert result.sine.v_max == pytest.approx(0.02182, abs=1e-4)

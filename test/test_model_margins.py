@@ -259,6 +259,22 @@ def test_discrete_margin_of_the_pd_at_1khz_is_the_issues_3_38():
         approx.phase_crossover_frequency, rel=0.005)
 
 
+@pytest.mark.parametrize('name, reference', [('P', 4.5684), ('PID', 5.9148)])
+def test_discrete_margins_of_p_and_pid_at_1khz(name, reference):
+    assert discrete_margins(PAPER, TABLE1[name], 1000.0).gain_margin == pytest.approx(
+        reference, abs=2e-4)
+
+
+def test_a_filter_on_the_previous_sample_would_cost_one_more_sample():
+    # the ZOH-exact filter y[k] = beta y[k-1] + (1-beta) f[k-1] = the newest-sample filter
+    # behind one more sample of delay
+    later = Plant(0.05, 0.009, 3000.0, 0.05)
+    assert discrete_margins(later, TABLE1['PD'], 1000.0).gain_margin == pytest.approx(
+        3.0405, abs=2e-4)
+    assert discrete_margins(later, TABLE1['PD'], 1000.0, robot='euler').gain_margin == \
+        pytest.approx(2.8841, abs=2e-4)
+
+
 @pytest.mark.parametrize('name', list(TABLE1))
 def test_discrete_margins_tend_to_the_continuous_ones(name):
     continuous = stability_margins(PAPER, TABLE1[name]).gain_margin

@@ -90,8 +90,9 @@ def test_true_force_overshoots_more_than_the_measured_one():
         true = step_response_metrics(PAPER, TABLE1[name], signal='true')
         measured = step_response_metrics(PAPER, TABLE1[name], signal='measured')
         assert true.overshoot_percent > measured.overshoot_percent
-    assert step_response_metrics(PAPER, TABLE1['PD'], signal='true').overshoot_percent == \
-        pytest.approx(72.3, abs=0.5)
+    true_overshoot = [step_response_metrics(PAPER, TABLE1[name], signal='true')
+                      .overshoot_percent for name in ('P', 'PD', 'PID')]
+    assert_allclose(true_overshoot, [17.0, 72.3, 35.1], atol=0.1)
 
 
 def test_fine_step_is_converged():
