@@ -19,6 +19,7 @@ finite crossings above 1 where the nominal loop is stable (``inf`` if none).
 """
 
 import cmath
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -558,5 +559,4 @@ def hold_approximation_margins(plant, gains, rate_hz=1000.0, extra_samples=0.5):
     longer = Plant(plant.robot_time_constant, plant.delay + extra_samples * period,
                    plant.stiffness, plant.filter_time_constant)
     margins = stability_margins(longer, gains)
-    return Margins(**{**margins.__dict__, 'stiffness_max': plant.stiffness
-                      * margins.gain_margin})
+    return dataclasses.replace(margins, stiffness_max=plant.stiffness * margins.gain_margin)
