@@ -4,7 +4,9 @@ Stability margins of the force loop with the exact transport delay.
 The delay's phase ``-w T`` wraps fast, so ``L(j w)`` crosses the negative real
 axis many times.  Every crossing is found as a sign change of ``Im L`` on a dense
 grid (logarithmic at low frequency, linear with a step of ``0.2/T`` rad/s at high
-frequency, so no wrap is missed) and refined with :func:`scipy.optimize.brentq`.
+frequency, so no wrap is missed); the crossings that can set the margin (and any
+whose side of ``|L| = 1`` is unclear on the grid) are refined with
+:func:`scipy.optimize.brentq`, the others only enter the encirclement count.
 
 Stability is decided with the Nyquist criterion by counting those crossings
 (the open loop has no pole in the right half plane; the poles at ``s = 0`` are
