@@ -44,8 +44,9 @@ class Loop:
         self.diagnostics = []
         client.create_subscription(TwistStamped if stamped else Twist, 'cmd_vel',
                                    self.commands.append, 10)
-        client.create_subscription(Vector3Stamped, '/force_controller/state',
-                                   self.states.append, STATE_QOS)
+        self.by_stamp = {}
+        client.create_subscription(Vector3Stamped, '/force_controller/state', self._on_state,
+                                   STATE_QOS)
         client.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append, 10)
         ros.spin_until(lambda: self.node._wrench_sub.get_publisher_count() > 0
                        and self.wrench_pub.get_subscription_count() > 0, 10.0, 'matching')
@@ -57,7 +58,12 @@ class Loop:
         self.k = 0
 
     def send(self, component_values, frame_id='', k=None):
-        """Publish sample ``k`` (1 ms apart) and wait for the node's command."""
+        """
+        Publish sample ``k`` (1 ms apart); return its ``~/state`` and the newest command.
+
+        The ``~/state`` message carrying the sample's stamp identifies the node's answer to
+        this very sample (in a fault the watchdog timer also publishes zero commands).
+        """
         k = self.k if k is None else k
         msg = WrenchStamped()
         stamp = EPOCH_NS + k * 1_000_000
@@ -66,10 +72,17 @@ class Loop:
         for axis, value in component_values.items():
             setattr(msg.wrench.force, axis, value)
         count = len(self.commands)
+        self.by_stamp.pop(stamp, None)
         self.wrench_pub.publish(msg)
-        self.ros.spin_until(lambda: len(self.commands) > count, 10.0, f'command for sample {k}')
+        self.ros.spin_until(lambda: stamp in self.by_stamp and len(self.commands) > count, 10.0,
+                            f'the answer to sample {k}')
         self.k = k + 1
-        return self.commands[-1]
+        return self.by_stamp[stamp], self.commands[-1]
+
+    def _on_state(self, msg):
+        self.states.append(msg)
+        stamp = msg.header.stamp
+        self.by_stamp[stamp.sec * 1_000_000_000 + stamp.nanosec] = msg
 
     def expect(self, force, k):
         command = self.reference.on_sample(force, k * 1_000_000 / 1e9, 0.0)
@@ -98,8 +111,9 @@ def test_commands_equal_the_core_on_every_axis_sign_and_type(ros, axis, tangenti
     states = set()
     for k in range(400):
         pressing = 30.0 + 25.0 * math.sin(k / 40.0)  # through approach into contact
-        msg = loop.send({axis: sign * pressing, others[0]: 99.0})
+        state, msg = loop.send({axis: sign * pressing, others[0]: 99.0})
         expected = loop.expect(pressing, k)
+        assert state.vector.z == expected.normal
         twist = msg.twist if stamped else msg
         assert getattr(twist.linear, axis) == sign * expected.normal
         assert getattr(twist.linear, tangential) == expected.tangential
@@ -121,22 +135,24 @@ def test_frame_mismatch_faults_and_reset_clears_it(ros):
     for _ in range(5):
         loop.send({'x': 10.0}, frame_id='ft_sensor')
     assert loop.node.state == 'approach'
-    cmd = loop.send({'x': 10.0}, frame_id='world')
+    state, _ = loop.send({'x': 10.0}, frame_id='world')
     assert loop.node.state == 'fault' and loop.node.supervisor.fault_name == 'frame_mismatch'
-    assert (cmd.linear.x, cmd.linear.y) == (0.0, 0.0)
-    cmd = loop.send({'x': 10.0}, frame_id='ft_sensor')
-    assert cmd.linear.x == 0.0 and loop.node.state == 'fault'
+    assert state.vector.z == 0.0
+    assert (loop.commands[-1].linear.x, loop.commands[-1].linear.y) == (0.0, 0.0)
+    state, _ = loop.send({'x': 10.0}, frame_id='ft_sensor')
+    assert state.vector.z == 0.0 and loop.node.state == 'fault'
     reply = ros.call(Trigger, '/force_controller/reset', Trigger.Request())
     assert reply.success, reply.message
     assert loop.node.state == 'approach'
-    assert loop.send({'x': 10.0}, frame_id='ft_sensor').linear.x > 0.0
+    state, _ = loop.send({'x': 10.0}, frame_id='ft_sensor')
+    assert state.vector.z > 0.0
 
 
 def test_enable_tare_and_diagnostics(ros):
     loop = Loop(ros, {'sensor.tare_samples': 20, 'safety.wrench_timeout': 10.0,
                       'diagnostics.rate': 20.0})
     # Disabled: zero commands whatever the force.
-    assert loop.send({'x': 3.0}).linear.x == 0.0
+    assert loop.send({'x': 3.0})[0].vector.z == 0.0
     assert loop.node.state == 'disabled'
     reply = ros.call(Trigger, '/force_controller/tare', Trigger.Request())
     assert reply.success and '20 samples' in reply.message
@@ -145,8 +161,8 @@ def test_enable_tare_and_diagnostics(ros):
     assert loop.node.supervisor.bias == 3.0
     reply = ros.call(SetBool, '/force_controller/enable', SetBool.Request(data=True))
     assert reply.success and 'approach' in reply.message
-    cmd = loop.send({'x': 3.0})  # 3 N minus the 3 N bias: no force, approach speed
-    assert 0.0 < cmd.linear.x <= 0.01
+    state, cmd = loop.send({'x': 3.0})  # 3 N minus the 3 N bias: no force, approach speed
+    assert 0.0 < state.vector.z <= 0.01 and cmd.linear.x == state.vector.z
 
     def status():
         for msg in reversed(loop.diagnostics):
@@ -172,10 +188,12 @@ def test_bad_and_duplicate_samples_hold_the_command_then_fault(ros):
         loop.send({'x': 10.0})
     held = loop.commands[-1].linear.x
     assert held > 0.0
-    assert loop.send({'x': 10.0}, k=loop.k - 1).linear.x == held       # duplicate stamp
-    assert loop.send({'x': math.nan}).linear.x == held                  # bad sample 1
-    assert loop.send({'x': 1e6}).linear.x == held                       # bad sample 2 (range)
-    assert loop.send({'x': math.inf}).linear.x == 0.0                   # 3 in a row: fault
+    duplicate = loop.k - 1
+    loop.by_stamp.clear()
+    assert loop.send({'x': 10.0}, k=duplicate)[0].vector.z == held     # duplicate stamp
+    assert loop.send({'x': math.nan})[0].vector.z == held              # bad sample 1
+    assert loop.send({'x': 1e6})[0].vector.z == held                   # bad sample 2 (range)
+    assert loop.send({'x': math.inf})[0].vector.z == 0.0               # 3 in a row: fault
     assert loop.node.supervisor.fault_name == 'bad_samples'
     status = loop.node.supervisor.status()
     assert (status.dropped_bad, status.dropped_stamp) == (3, 1)
@@ -192,5 +210,5 @@ def test_silent_sensor_trips_the_watchdog_on_receive_time(ros):
     assert loop.commands[count].linear.x == 0.0
     assert all(c.linear.x == 0.0 for c in loop.commands[count:])
     # Fresh samples resume (not latched by default).
-    loop.send({'x': 10.0})
-    assert loop.node.state == 'approach'
+    state, _ = loop.send({'x': 10.0})
+    assert loop.node.state == 'approach' and state.vector.z > 0.0
