@@ -37,7 +37,7 @@ import numpy as np
 
 from .errors import ForceCtlError
 
-__all__ = ['DemoError', 'DemoTiming', 'NodeProcess', 'run_demo', 'demo_domain_id']
+__all__ = ['DemoError', 'DemoTiming', 'NodeProcess', 'stop_all', 'run_demo', 'demo_domain_id']
 
 _NODES = ('sim_plant', 'force_controller', 'design_service')
 _GAP = 0.002                  # initial gap to the surface: the approach [m]
@@ -66,6 +66,8 @@ class DemoTiming:
         Ramp with the configured gains (e_ss averaged over the last second).
     ramp_designed : float
         Ramp after the designed gains are applied.
+    average : float
+        Window of the ramp error averages, at the end of each ramp phase.
     """
 
     settle: float = 1.5
@@ -73,11 +75,13 @@ class DemoTiming:
     sine_periods: float = 2.5
     ramp: float = 3.5
     ramp_designed: float = 3.0
+    average: float = 1.0
 
     @classmethod
     def quick(cls):
-        """Shorter phases (tests): about 9 s of simulated time."""
-        return cls(settle=0.8, step=2.0, sine_periods=1.0, ramp=2.5, ramp_designed=2.0)
+        """Shorter phases (tests): about 8 s of simulated time."""
+        return cls(settle=0.5, step=1.6, sine_periods=1.0, ramp=2.0, ramp_designed=1.6,
+                   average=0.5)
 
 
 def demo_domain_id(pid=None):
@@ -149,26 +153,47 @@ class NodeProcess:
         return f'{self.name} exited with status {code}; last lines of {self.log_path}:\n' \
                f'    {tail}'
 
-    def stop(self, timeout=3.0):
-        """Stop the process group: SIGINT, then SIGTERM, then SIGKILL."""
-        process = self.process
-        if process is None:
-            return
-        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0),
-                          (signal.SIGKILL, 2.0)):
-            if process.poll() is not None:
-                break
+    def signal(self, sig):
+        """Send ``sig`` to the process group if the process still runs."""
+        if self.alive():
             try:
-                os.killpg(process.pid, sig)
+                os.killpg(self.process.pid, sig)
             except ProcessLookupError:
-                break
-            try:
-                process.wait(wait)
-            except subprocess.TimeoutExpired:
-                continue
+                pass
+
+    def close_log(self):
+        """Close the log file."""
         if self._log is not None:
             self._log.close()
             self._log = None
+
+
+def stop_all(processes, timeout=3.0):
+    """
+    Stop the processes' groups together: SIGINT, then SIGTERM, then SIGKILL.
+
+    Parameters
+    ----------
+    processes : sequence of NodeProcess
+    timeout : float
+        Wait after SIGINT [s]; 2 s more after SIGTERM and after SIGKILL.
+    """
+    for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+        running = [p for p in processes if p.alive()]
+        if not running:
+            break
+        for process in running:
+            process.signal(sig)
+        deadline = time.monotonic() + wait
+        for process in running:
+            try:
+                process.process.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    for process in processes:
+        if process.process is not None and process.process.poll() is None:
+            process.process.wait()
+        process.close_log()
 
 
 class _Recorder:
@@ -295,7 +320,6 @@ def _state_time(truth, state):
 
 
 def _predictions(params, gains_designed, omega, amplitude, low_force):
-    from .cli import analysis_summary
     from .disturbance import (
         ramp_steady_state_error,
         sine_force_error_amplitude,
@@ -304,12 +328,12 @@ def _predictions(params, gains_designed, omega, amplitude, low_force):
     from .model import gains_from_params, plant_from_params
     from .plant import Surface
     from .simulation import Scenario, simulate
-    from .stepmetrics import step_metrics
+    from .stepmetrics import step_metrics, step_response_metrics
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)
-    analysis = analysis_summary(params)
     f_d = params['force_setpoint']
+    model = step_response_metrics(plant, gains, setpoint=f_d, duration=3.0)
     rate = params['surface.slope'] * params['task.tangential_velocity']
     twin = Scenario(name='ramp', duration=3.0, setpoint=f_d, initial_force=low_force,
                     surface=Surface('flat'), tangential_velocity=0.0, y0=0.0, onset=0.0,
@@ -318,8 +342,8 @@ def _predictions(params, gains_designed, omega, amplitude, low_force):
     metrics = step_metrics(offline.t, offline.filtered_force - low_force,
                            final=f_d - low_force)
     predicted = {
-        'step_overshoot_percent': analysis['step']['overshoot_percent'],
-        'step_settling_time': analysis['step']['settling_time'],
+        'step_overshoot_percent': model.overshoot_percent,
+        'step_settling_time': model.settling_time,
         'step_overshoot_percent_offline': metrics.overshoot_percent,
         'step_settling_time_offline': metrics.settling_time,
         'sine_amplitude': sine_force_error_amplitude(plant, gains, omega, amplitude),
@@ -345,7 +369,12 @@ def _table(rows):
     return '\n'.join(lines)
 
 
+_T0 = [time.monotonic()]
+
+
 def _say(text):
+    if text.startswith('demo: '):
+        text = f'demo [{time.monotonic() - _T0[0]:5.1f} s]: {text[6:]}'
     sys.stdout.write(text + '\n')
     sys.stdout.flush()
 
@@ -427,7 +456,7 @@ def _scenario(recorder, params, timing, marks, facts):
                   '/force_controller/enable (off)')
 
 
-def _measure(truth, state_t, state, facts, f_d, low_force, v_y, step_window):
+def _measure(truth, state_t, state, facts, f_d, low_force, v_y, timing):
     from .stepmetrics import step_metrics
 
     measured = {}
@@ -438,7 +467,7 @@ def _measure(truth, state_t, state, facts, f_d, low_force, v_y, step_window):
         i0 = jump[0]
         t = state_t[i0:] - state_t[i0]
         y = state[i0:, 1] - low_force
-        inside = t <= step_window
+        inside = t <= timing.step
         if np.count_nonzero(inside) > 10:
             metrics = step_metrics(t[inside], y[inside], final=step_size)
             measured['step_overshoot_percent'] = metrics.overshoot_percent
@@ -458,7 +487,7 @@ def _measure(truth, state_t, state, facts, f_d, low_force, v_y, step_window):
     for key, name in (('ramp_end_time', 'ramp_steady_state_error'),
                       ('end_time', 'ramp_steady_state_error_designed')):
         if key in facts:
-            ramp = window(facts[key], 1.0)
+            ramp = window(facts[key], timing.average)
             if np.count_nonzero(ramp) > 10:
                 measured[name] = float(-np.mean(error[ramp]))
     return measured
@@ -542,8 +571,7 @@ def _ros_run(args, params, params_file, out_dir, timing):
             recorder.close()
         if context is not None:
             rclpy.try_shutdown(context=context)
-        for process in reversed(processes):
-            process.stop()
+        stop_all(processes)
         for key, value in saved.items():
             if value is None:
                 os.environ.pop(key, None)
@@ -583,6 +611,7 @@ def run_demo(args):
     os.makedirs(out_dir, exist_ok=True)
     timing = DemoTiming.quick() if args.quick else DemoTiming()
     started = time.monotonic()
+    _T0[0] = started
 
     def on_term(signum, frame):
         raise KeyboardInterrupt
@@ -605,7 +634,7 @@ def run_demo(args):
     predicted = _predictions(params, designed, omega,
                              facts.get('sine_amplitude', params['surface.amplitude']),
                              _LOW_FORCE)
-    measured = _measure(truth, state_t, state, facts, f_d, _LOW_FORCE, v_y, timing.step)
+    measured = _measure(truth, state_t, state, facts, f_d, _LOW_FORCE, v_y, timing)
     design_note = (f"kp {designed.kp:.4g}, v_max {design.get('v_max', float('nan')):.3g} m/s"
                    if designed is not None else 'no design')
     rows = [

@@ -203,16 +203,20 @@ def test_design_meets_its_constraints(capsys):
     assert doc['phase_margin_deg'] >= 45.0 - 1e-6
     assert isinstance(doc['binding_constraint'], str) and doc['binding_constraint']
     assert doc['check']
-    # Ramp surface, PD: v_max = e_max Kp / slope for the designed Kp (at least the paper's).
-    assert doc['v_max'] == pytest.approx(3.0 * gains['kp'] / 0.314, rel=1e-3)
-    assert doc['v_max'] >= 3.0 * 0.004211 / 0.314
+    # Ramp surface, PD: e_ss = M/Kp = e_max bounds v_max = e_max Kp / slope (the onset
+    # transient may bind a little earlier); the design beats the paper's PD.
+    assert doc['v_max'] <= 3.0 * gains['kp'] / 0.314 * (1 + 1e-9)
+    assert doc['v_max'] == pytest.approx(3.0 * gains['kp'] / 0.314, rel=0.01)
+    assert doc['v_max'] > 3.0 * 0.004211 / 0.314
 
 
 def test_infeasible_design_is_one_line_status_1(capsys):
-    status, out, err = _run(capsys, 'design', '--json', '--set', 'design.min_gain_margin=1000')
+    status, out, err = _run(capsys, 'design', '--json', '--set',
+                            'design.min_phase_margin_deg=179')
     assert status == 1
     assert out == ''
-    assert len(err.splitlines()) == 1 and err.startswith('forcectl: error: infeasible')
+    assert len(err.splitlines()) == 1
+    assert err.startswith('forcectl: error: infeasible design: design.min_phase_margin_deg')
 
 
 def test_simulate_ramp_json_csv_and_plot(tmp_path, capsys):
