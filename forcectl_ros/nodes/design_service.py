@@ -21,6 +21,7 @@ import time
 
 from rcl_interfaces.srv import SetParametersAtomically
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
@@ -158,8 +159,14 @@ class DesignServiceNode(Node):
 
 
 def main(args=None):
-    """Run the ``force_design`` node (``design_service`` executable)."""
-    return run(DesignServiceNode, args, program='design_service')
+    """
+    Run the ``force_design`` node (``design_service`` executable).
+
+    A multi-threaded executor keeps the parameter services answering while a design
+    (about a second or two of computing) is running.
+    """
+    return run(DesignServiceNode, args, program='design_service',
+               executor_factory=MultiThreadedExecutor)
 
 
 if __name__ == '__main__':
