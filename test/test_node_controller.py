@@ -212,3 +212,25 @@ def test_silent_sensor_trips_the_watchdog_on_receive_time(ros):
     # Fresh samples resume (not latched by default).
     state, _ = loop.send({'x': 10.0})
     assert loop.node.state == 'approach' and state.vector.z > 0.0
+
+
+def test_timer_mode_runs_the_law_on_the_newest_sample_at_the_control_rate(ros):
+    loop = Loop(ros, {'autostart': True, 'control.mode': 'timer', 'control.rate': 250.0,
+                      'safety.wrench_timeout': 10.0})
+    msg = WrenchStamped()
+    stamps = []
+    for k in range(40):  # a burst: several samples per control period
+        stamp = EPOCH_NS + k * 1_000_000
+        stamps.append(stamp)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+        msg.wrench.force.x = 10.0
+        loop.wrench_pub.publish(msg)
+    ros.spin_until(lambda: stamps[-1] in loop.by_stamp, 10.0, 'the newest sample used')
+    used = [s for s in stamps if s in loop.by_stamp]
+    assert 1 <= len(used) < len(stamps)          # only the newest sample of each period
+    assert loop.node.supervisor.status().samples == len(used)
+    count = len(loop.commands)
+    ros.spin_until(lambda: len(loop.commands) >= count + 5, 10.0, 'the steady command stream')
+    held = loop.node.supervisor.current_command().normal
+    assert held > 0.0
+    assert all(c.linear.x == held for c in loop.commands[count:count + 5])
