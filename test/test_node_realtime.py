@@ -9,6 +9,7 @@ threshold), then ``force_setpoint`` goes to 50 N: a 40 N step of the linear loop
 overshoot of the filtered force (the signal the paper's Table 1 reports) must be within 3
 points of the linear prediction for the Table 1 P controller (no derivative kick, so the
 saturation and the rate limit stay out of the way), and the force must settle at 50 N.
+Then the controller is killed: the plant must hold still (command.timeout).
 """
 
 import numpy as np
@@ -16,6 +17,7 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 from node_harness import PAPER_YAML, Processes, RosHarness
+from std_msgs.msg import Float64MultiArray
 
 from forcectl_ros.model import PidGains, Plant
 from forcectl_ros.nodes.msgs import STATE_QOS
@@ -85,6 +87,16 @@ def test_step_at_1khz_settles_with_the_predicted_overshoot():
         ros.spin_until(lambda: 'force_controller: force control' in recorder.diagnostics,
                        10.0, 'controller diagnostics')
         diagnostics = recorder.diagnostics['force_controller: force control']
+        # Controller death: the plant treats the silent command topic as zero velocity.
+        truth = []
+        ros.client_node.create_subscription(Float64MultiArray, '/sim_plant/truth',
+                                            lambda msg: truth.append(tuple(msg.data)), STATE_QOS)
+        ros.spin_until(lambda: len(truth) > 10, 10.0, '/sim_plant/truth')
+        controller.kill()
+        controller.wait(timeout=10)
+        killed_at = truth[-1][0]
+        ros.spin_until(lambda: truth[-1][0] > killed_at + 1.0, 20.0, '1 s of plant after the kill')
+        assert plant.poll() is None, procs.output(plant)
     finally:
         ros.close()
         procs.close()
@@ -104,6 +116,10 @@ def test_step_at_1khz_settles_with_the_predicted_overshoot():
     assert abs(final - FINAL) <= 0.5
     assert abs(overshoot - predicted) <= 3.0
     assert diagnostics['state'] == 'contact' and diagnostics['fault'] == ''
+    still = np.array([row for row in truth if row[0] > killed_at + 0.6])
+    assert len(still) > 10
+    assert np.ptp(still[:, 3]) < 1e-7             # x: holding still
+    assert abs(still[-1, 1] - FINAL) < 2.0        # still pressing at about f_d, not drifting
     # Samples on the plant's 1 kHz grid (how many arrive depends on the machine's load).
     assert len(after) > 100
     grid = (after[:, 0] - after[0, 0]) * 1000.0
