@@ -509,9 +509,11 @@ def _plot(path, truth, state_t, state, marks, end_time):
     series.append(('filtered force (force_controller ~/state)', filtered))
     if setpoint is not None:
         series.append(('set-point f_d', setpoint))
-    figure = plots.force_trace_figure(t, series, phases=phases,
-                                      title='forcectl demo: force over DDS (three nodes)')
-    figure.axes[0].set_xlabel('simulated time of sim_plant [s]')
+    error = truth[:, 1] - setpoint if setpoint is not None else None
+    figure = plots.force_trace_figure(
+        t, series, phases=phases, title='forcectl demo: force over DDS (three nodes)',
+        error=('true force - f_d', error) if error is not None else None, error_limit=6.0)
+    figure.axes[-1].set_xlabel('simulated time of sim_plant [s]')
     plots.save_figure(figure, path)
 
 
@@ -670,9 +672,15 @@ def run_demo(args):
         sys.stderr.write(f'forcectl: error: demo: {failure}\n')
         return 1
     if not (args.quick or args.no_report):
-        from .report import build_report
+        from .report import build_report, html_table
 
-        index = build_report(params, out_dir, params_file=params_file)
+        body = (html_table(('quantity', 'ROS (measured)', 'model', 'offline / Eq. (6)', 'note'),
+                           rows)
+                + '<figure style="max-width: 1000px"><img src="force.png" alt="force.png">'
+                "<figcaption>Force over DDS: sim_plant truth and the controller's filtered "
+                'force, phases shaded.</figcaption></figure>')
+        index = build_report(params, out_dir, params_file=params_file,
+                             extra_sections=[('ROS 2 demo: measured vs predicted', body)])
         _say(f'demo: report {index}')
     _say(f'demo: done in {time.monotonic() - started:.1f} s')
     return 0

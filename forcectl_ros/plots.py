@@ -424,7 +424,8 @@ def simulation_figure(result, *, title=None):
     return figure
 
 
-def force_trace_figure(t, series, *, phases=(), title=None, ylabel='normal force [N]'):
+def force_trace_figure(t, series, *, phases=(), title=None, ylabel='normal force [N]',
+                       error=None, error_limit=None):
     """
     Draw recorded force traces against time with labelled phases (the demo's plot).
 
@@ -438,15 +439,23 @@ def force_trace_figure(t, series, *, phases=(), title=None, ylabel='normal force
         ``(label, t_start, t_end)`` shaded in alternating colours.
     title : str, optional
     ylabel : str
+    error : (str, array_like), optional
+        A force error on the same time base, drawn in a lower panel [N].
+    error_limit : float, optional
+        Half range of the error axis [N].
 
     Returns
     -------
     matplotlib.figure.Figure
     """
-    figure, axes = new_figure(size=(9.0, 4.8))
+    rows = 2 if error is not None else 1
+    figure, axes = new_figure(rows, 1, size=(10.0, 6.5 if rows == 2 else 4.8), sharex=True,
+                              height_ratios=(3, 2) if rows == 2 else None)
     ax = axes[0, 0]
+    panels = [axes[i, 0] for i in range(rows)]
     for index, (label, start, end) in enumerate(phases):
-        ax.axvspan(start, end, color=_COLORS[index % len(_COLORS)], alpha=0.08)
+        for panel in panels:
+            panel.axvspan(start, end, color=_COLORS[index % len(_COLORS)], alpha=0.08)
         ax.text((start + end) / 2.0, 1.005 + 0.045 * (index % 2), label,
                 transform=ax.get_xaxis_transform(), ha='center', va='bottom',
                 fontsize='small')
@@ -454,9 +463,19 @@ def force_trace_figure(t, series, *, phases=(), title=None, ylabel='normal force
     for index, (label, values) in enumerate(series):
         ax.plot(t, values, linestyle=styles[index % len(styles)],
                 linewidth=1.0 if index else 1.3, label=label)
-    ax.set_xlabel('time [s]')
     ax.set_ylabel(ylabel)
     ax.set_title(title or 'Force vs time', pad=26)
-    ax.grid(True, alpha=0.3)
     ax.legend(fontsize='small', loc='lower right')
+    if error is not None:
+        label, values = error
+        ax_error = panels[1]
+        ax_error.plot(t, values, color='tab:red', linewidth=1.0, label=label)
+        ax_error.axhline(0.0, color='black', linewidth=0.8)
+        if error_limit is not None:
+            ax_error.set_ylim(-error_limit, error_limit)
+        ax_error.set_ylabel('force error [N]')
+        ax_error.legend(fontsize='small', loc='lower right')
+    panels[-1].set_xlabel('time [s]')
+    for panel in panels:
+        panel.grid(True, alpha=0.3)
     return figure

@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import ForceCtlError
 
-__all__ = ['FIGURES', 'build_report', 'markdown_to_html', 'reproduction_rows']
+__all__ = ['FIGURES', 'build_report', 'html_table', 'markdown_to_html', 'reproduction_rows']
 
 FIGURES = (
     ('fig05_ramp_curves.png', 'Figs. 5, 6: ramp steady-state error e_ss = M/Kp against Kp for '
@@ -76,7 +76,15 @@ def _fmt(value, digits=4):
     return str(value)
 
 
-def _table(header, rows):
+def html_table(header, rows):
+    """
+    Return an HTML table of ``rows`` (numbers right-aligned, 4 significant digits).
+
+    Parameters
+    ----------
+    header : sequence of str
+    rows : sequence of sequence
+    """
     out = ['<table>', '<tr>' + ''.join(f'<th>{html.escape(str(h))}</th>' for h in header)
            + '</tr>']
     for row in rows:
@@ -259,7 +267,7 @@ def _analysis_section(doc):
     intro = (f"<p>Gains kp = {_fmt(gains['kp'])} (m/s)/N, kd = {_fmt(gains['kd'])} m/N, "
              f"ki = {_fmt(gains['ki'])} (m/s^2)/N; e_max = "
              f"{_fmt(doc['ramp']['max_force_error'])} N.</p>")
-    return intro + _table(('quantity', 'value', 'unit'), rows)
+    return intro + html_table(('quantity', 'value', 'unit'), rows)
 
 
 def _design_section(doc):
@@ -275,7 +283,7 @@ def _design_section(doc):
     for key, value in doc.get('check', {}).items():
         if isinstance(value, (int, float, str, bool)):
             rows.append((f'check: {key}', value, ''))
-    return _table(('quantity', 'value', 'unit'), rows)
+    return html_table(('quantity', 'value', 'unit'), rows)
 
 
 def _tuning_section(plant):
@@ -298,7 +306,7 @@ def _tuning_section(plant):
               'tuned ki', 'target OS [%]', 'achieved OS [%]', 'target ts [s]',
               'achieved ts [s]')
     return ('<p>Gains tuned from the Table 1 specs (measured-force step, 2 % settling) '
-            "beside the paper's pidTuner gains.</p>" + _table(header, rows))
+            "beside the paper's pidTuner gains.</p>" + html_table(header, rows))
 
 
 def _simulation_section(params, analysis, results):
@@ -319,7 +327,7 @@ def _simulation_section(params, analysis, results):
                          summary.settling_time, 'linear model'))
     return ('<p>The nonlinear 1 ms simulation (the ROS control law, saturation and rate '
             'limit) against the linear prediction.</p>'
-            + _table(('scenario', 'metric', 'predicted', 'simulated', 'note'), rows))
+            + html_table(('scenario', 'metric', 'predicted', 'simulated', 'note'), rows))
 
 
 def _reproduction_section(plant, root):
@@ -330,7 +338,7 @@ def _reproduction_section(plant, root):
         return ('<p class="note">From <code>docs/reproduction.md</code>.</p>'
                 + markdown_to_html(text))
     rows = reproduction_rows(plant)
-    return _table(('quantity', 'paper', 'ours', 'note'), rows)
+    return html_table(('quantity', 'paper', 'ours', 'note'), rows)
 
 
 def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
@@ -408,7 +416,7 @@ def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
     return written
 
 
-def build_report(params, out_dir, *, params_file=None, tuning=True):
+def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sections=()):
     """
     Write the figures and ``index.html`` of the report into ``out_dir``.
 
@@ -423,6 +431,8 @@ def build_report(params, out_dir, *, params_file=None, tuning=True):
     tuning : bool
         Tune P, PD and PID to the Table 1 specs (a few seconds); ``False`` leaves the
         section with a note.
+    extra_sections : sequence of (str, str)
+        ``(title, html)`` shown first (the demo's measured-vs-predicted table and plot).
 
     Returns
     -------
@@ -450,7 +460,8 @@ def build_report(params, out_dir, *, params_file=None, tuning=True):
             sim_errors.append(f'{scenario}: {error}')
     written = _figures(params, plant, gains, margins, analysis, out_dir, sim_results)
 
-    sections = [_section('Analysis of the configured loop', _analysis_section(analysis))]
+    sections = [_section(title, body) for title, body in extra_sections]
+    sections.append(_section('Analysis of the configured loop', _analysis_section(analysis)))
     try:
         sections.append(_section('Design (maximum task speed under the margin constraints)',
                                  _design_section(design_summary(params))))
