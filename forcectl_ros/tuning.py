@@ -34,7 +34,9 @@ and ``r_ts = (ts - ts*)/(settling_tolerance ts*)``; ``max |r| <= 1`` means met.
     default (``pid_objective='max_kp'``) places the two zeros of ``Gc`` together,
     ``Gc = Kd (s + z)^2/s`` (``Kp = 2 Kd z``, ``Ki = Kd z^2``), the shape of the paper's
     Table 1 PID (its zeros are ``5.2 +- 0.05j`` rad/s), and runs the same shape search over
-    ``z``; among the solutions it takes the **largest Kp** like ``PD``.
+    ``z``; among the solutions it takes the **largest Kp** like ``PD``.  If that family
+    has no solution the zero pair ``Kd (s^2 + 2 zeta z s + z^2)/s`` is tried with
+    ``zeta = 0.6`` (complex zeros), then ``zeta = 2`` (two real zeros apart).
     ``pid_objective='max_gain_margin'`` then frees the three gains and maximises the gain
     margin (the paper's robustness measure, ``K_max = K GM``) with SLSQP subject to
     ``|r_os|, |r_ts| <= 0.5``, starting from that solution (a local maximum; every
@@ -70,6 +72,7 @@ STRUCTURES = ('P', 'PI', 'PD', 'PID')
 _STEP = 1e-4              # fine step of the model [s], as stepmetrics' default
 _PENALTY = 1.0e3          # residual of an unsettled candidate [tolerance units]
 _PID_BAND = 0.5           # PID: targets held to half the tolerance while maximising GM
+_PID_ZETAS = (1.0, 0.6, 2.0)  # damping of the PID zero pair, tried in this order
 
 
 @dataclass(frozen=True)
@@ -101,7 +104,7 @@ class TuningResult:
         ``r_os^2 + r_ts^2`` in tolerance units at the result [-].
     secondary_objective : str
         How the solution was chosen among several: ``'least_squares'`` (P),
-        ``'max_kp'`` (PD, PI, PID double zero), ``'max_gain_margin'`` (PID on request).
+        ``'max_kp'`` (PD, PI, PID zero pair), ``'max_gain_margin'`` (PID on request).
     evaluations : int
         Step responses computed by the search.
     """
@@ -360,10 +363,11 @@ def _solve_p(problem, kp0):
 class _ShapeSearch:
     """``Kp`` for the target overshoot at a given shape, and the settling time there."""
 
-    def __init__(self, problem, structure, kp0):
+    def __init__(self, problem, structure, kp0, zeta=1.0):
         self.problem = problem
         self.structure = structure
         self.kp_guess = kp0
+        self.zeta = zeta
         target = problem.overshoot
         # a 0 % target has no sign change: aim at a quarter of the tolerance instead
         self.overshoot_goal = max(target, 0.25 * problem.overshoot_tolerance)
@@ -373,8 +377,8 @@ class _ShapeSearch:
             return PidGains(kp, shape * kp)
         if self.structure == 'PI':
             return PidGains(kp, 0.0, shape * kp)
-        # PID with a double real zero at s = -shape: Kd (s + z)^2 / s
-        return PidGains(kp, kp / (2.0 * shape), kp * shape / 2.0)
+        # PID with its zeros at |s| = z = shape, damping zeta: Kd (s^2 + 2 zeta z s + z^2)/s
+        return PidGains(kp, kp / (2.0 * self.zeta * shape), kp * shape / (2.0 * self.zeta))
 
     def _excess(self, shape, log_kp):
         point = self.problem.evaluate(self.gains(shape, math.exp(log_kp)))
@@ -431,7 +435,7 @@ class _ShapeSearch:
         return point
 
 
-def _solve_shape(problem, structure, kp0, shapes):
+def _solve_shape(problem, structure, kp0, shapes, zeta=1.0):
     """
     Scan shapes, refine the settling-time roots, return ``(best, fallback)``.
 
@@ -439,7 +443,7 @@ def _solve_shape(problem, structure, kp0, shapes):
     polished towards the exact settling time when it sits next to a jump; ``fallback``
     is the scanned point of least cost (for the infeasibility message).
     """
-    search = _ShapeSearch(problem, structure, kp0)
+    search = _ShapeSearch(problem, structure, kp0, zeta)
     scanned = []
     for shape in shapes:
         point = search.solve(shape) if scanned else search.first_crossing(shape)
@@ -561,7 +565,7 @@ def tune(plant, structure, settling_time, overshoot_percent, *, overshoot_tolera
     settling_tolerance : float, optional
         Accepted relative deviation of the settling time [-] (default 0.03).
     pid_objective : {'max_kp', 'max_gain_margin'}
-        ``PID`` only: the double-zero solution with the largest ``Kp`` (default), or that
+        ``PID`` only: the zero-pair solution with the largest ``Kp`` (default), or that
         solution refined to a larger gain margin with three free gains.
 
     Returns
@@ -607,8 +611,12 @@ def tune(plant, structure, settling_time, overshoot_percent, *, overshoot_tolera
             best, fallback = _solve_shape(problem, 'PI', kp0,
                                              np.geomspace(0.002, 20.0, 13) / settling_time)
         elif structure == 'PID':
-            best, fallback = _solve_shape(problem, 'PID', kp0,
-                                             np.geomspace(0.3, 30.0, 13) / settling_time)
+            for zeta in _PID_ZETAS:
+                best, fallback = _solve_shape(problem, 'PID', kp0,
+                                              np.geomspace(0.3, 30.0, 13) / settling_time,
+                                              zeta)
+                if best is not None:
+                    break
         else:
             best, fallback = _solve_shape(problem, 'PD', kp0, pd_shapes)
         point = best if best is not None else fallback
@@ -640,6 +648,8 @@ def tune(plant, structure, settling_time, overshoot_percent, *, overshoot_tolera
 
 def _infeasible_reason(structure, settling_time, overshoot, point):
     target = f'a settling time of {settling_time:g} s with {overshoot:g} % overshoot'
+    if structure == 'PID':  # the searched family, not every PID
+        structure = 'PID (zero pair, damping ' + ', '.join(f'{z:g}' for z in _PID_ZETAS) + ')'
     if point is None or not math.isfinite(point.overshoot):
         return f'tune.settling_time: no stable {structure} gains reach {target}'
     settling = (f'{point.settling:.3g} s' if math.isfinite(point.settling)
