@@ -31,7 +31,8 @@ _COLORS = ('tab:blue', 'tab:orange', 'tab:green', 'tab:red', 'tab:purple', 'tab:
            'tab:pink', 'tab:olive', 'tab:cyan', 'tab:gray')
 
 
-def new_figure(rows=1, cols=1, *, size=(7.0, 4.5), sharex=False, height_ratios=None):
+def new_figure(rows=1, cols=1, *, size=(7.0, 4.5), sharex=False, height_ratios=None,
+               margins=None):
     """
     Return ``(figure, axes)`` on an Agg canvas (no pyplot, no global state).
 
@@ -45,11 +46,18 @@ def new_figure(rows=1, cols=1, *, size=(7.0, 4.5), sharex=False, height_ratios=N
         Share the x axis between the subplots.
     height_ratios : sequence of float, optional
         Relative heights of the rows.
+    margins : dict, optional
+        ``subplots_adjust`` fractions (``left``, ``right``, ``bottom``, ``top``, ``hspace``)
+        over the defaults; fixed margins draw several times faster than a layout engine.
     """
-    figure = Figure(figsize=size, layout='constrained')
+    figure = Figure(figsize=size)
     FigureCanvasAgg(figure)
     kwargs = {'gridspec_kw': {'height_ratios': height_ratios}} if height_ratios else {}
     axes = figure.subplots(rows, cols, sharex=sharex, squeeze=False, **kwargs)
+    layout = {'left': 0.75 / size[0], 'right': 1.0 - 0.2 / size[0], 'bottom': 0.55 / size[1],
+              'top': 1.0 - 0.4 / size[1], 'hspace': 0.3}
+    layout.update(margins or {})
+    figure.subplots_adjust(**layout)
     return figure, axes
 
 
@@ -187,7 +195,7 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
         top = 1.1 * k_gm_max if k_gm_max and math.isfinite(k_gm_max) else 7.0
         k_gm = np.linspace(0.1, top, 200)
     k_gm = np.asarray(k_gm, dtype=float)
-    figure, axes = new_figure(size=(8.5, 4.5))
+    figure, axes = new_figure(size=(9.0, 4.5), margins={'right': 0.69})
     ax = axes[0, 0]
     lowest = math.inf
     for index, (label, omega, amplitude) in enumerate(cases):
@@ -246,7 +254,7 @@ def bode_figure(loops, *, omega=None, title=None):
     from .model import loop_response
 
     omega = np.logspace(-1, 2.7, 2000) if omega is None else np.asarray(omega, dtype=float)
-    figure, axes = new_figure(2, 1, size=(7.0, 6.0), sharex=True)
+    figure, axes = new_figure(2, 1, size=(7.0, 6.0), sharex=True, margins={'hspace': 0.08})
     ax_mag, ax_phase = axes[0, 0], axes[1, 0]
     for index, (label, plant, gains, margins) in enumerate(loops):
         color = _COLORS[index % len(_COLORS)]
@@ -403,7 +411,8 @@ def simulation_figure(result, *, title=None):
     matplotlib.figure.Figure
     """
     t = np.asarray(result.t)
-    figure, axes = new_figure(2, 1, size=(9.0, 5.5), sharex=True, height_ratios=(3, 1))
+    figure, axes = new_figure(2, 1, size=(9.0, 5.5), sharex=True, height_ratios=(3, 1),
+                              margins={'right': 0.76, 'hspace': 0.08})
     ax, ax_surface = axes[0, 0], axes[1, 0]
     ax.plot(t, result.setpoint, color='black', linestyle='--', linewidth=1.0,
             label='set-point f_d')
@@ -449,8 +458,10 @@ def force_trace_figure(t, series, *, phases=(), title=None, ylabel='normal force
     matplotlib.figure.Figure
     """
     rows = 2 if error is not None else 1
-    figure, axes = new_figure(rows, 1, size=(10.0, 6.5 if rows == 2 else 4.8), sharex=True,
-                              height_ratios=(3, 2) if rows == 2 else None)
+    height = 6.5 if rows == 2 else 4.8
+    figure, axes = new_figure(rows, 1, size=(10.0, height), sharex=True,
+                              height_ratios=(3, 2) if rows == 2 else None,
+                              margins={'top': 1.0 - 0.75 / height, 'hspace': 0.08})
     ax = axes[0, 0]
     panels = [axes[i, 0] for i in range(rows)]
     for index, (label, start, end) in enumerate(phases):
