@@ -71,6 +71,7 @@ from .disturbance import ramp_peak_error, sine_force_error_amplitude
 from .errors import InfeasibleDesignError, ParameterError
 from .margins import Margins, discrete_margins, stability_margins
 from .model import PidGains, plant_from_params
+from .params import resolve
 from .speed import sine_omega_max
 from .tuning import loop_filter
 
@@ -486,6 +487,7 @@ def _binding(task, gains):
 def _check(params, task, gains, v_max):
     from .simulation import simulate  # local: the simulator is only needed here
 
+    params = resolve(dict(params))  # every key the simulator reads, also from a scoped set
     if task.kind == 'flat':
         speed, scenario, metric = 0.0, 'step', 'steady_state_error'
         result = simulate(params, 'step', gains=gains)

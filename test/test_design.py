@@ -133,6 +133,13 @@ def test_design_is_json(paper):
     assert document['v_max'] == pytest.approx(result.v_max)
 
 
+def test_design_from_the_analysis_scope(paper):
+    # the CLI and the design service may pass a scoped set: the check fills the rest
+    _, result = paper
+    scoped = resolve(PAPER_VALUES, scope='analysis')
+    assert design(scoped).gains == result.gains
+
+
 def test_p_design_binds_the_phase_margin_below_pd():
     params = _params(**{'design.structure': 'P'})
     result = design(params)
