@@ -392,13 +392,15 @@ class _Space:
         self.tau = plant.robot_time_constant
         kp_bounds = (-_LOG_BOUND, _LOG_BOUND)
         self.bounds = [kp_bounds]
-        self.axes = [np.log(np.geomspace(0.01, 10.0, 13 if self.size < 3 else 9))]
+        # PID: a coarser grid (7 x 4 x 4) keeps the margin evaluations near those of PD
+        points = (13, 7) if self.size < 3 else (7, 4)
+        self.axes = [np.log(np.geomspace(0.01, 10.0, points[0]))]
         if 'D' in structure:
             self.bounds.append((math.log(_TD_RANGE[0]), math.log(_TD_RANGE[1])))
-            self.axes.append(np.log(np.geomspace(0.02, 20.0, 7 if self.size < 3 else 5)))
+            self.axes.append(np.log(np.geomspace(0.02, 20.0, points[1])))
         if 'I' in structure:
             self.bounds.append((math.log(_TI_RANGE[0]), math.log(_TI_RANGE[1])))
-            self.axes.append(np.log(np.geomspace(0.02, _TI_RANGE[1], 7 if self.size < 3 else 5)))
+            self.axes.append(np.log(np.geomspace(0.02, _TI_RANGE[1], points[1])))
 
     def gains(self, x):
         x = np.clip(np.asarray(x, dtype=float), [b[0] for b in self.bounds],
