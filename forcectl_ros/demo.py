@@ -79,8 +79,8 @@ class DemoTiming:
 
     @classmethod
     def quick(cls):
-        """Shorter phases (tests): about 8 s of simulated time."""
-        return cls(settle=0.5, step=1.6, sine_periods=1.0, ramp=2.0, ramp_designed=1.6,
+        """Shorter phases (tests): about 10 s of simulated time."""
+        return cls(settle=0.5, step=1.5, sine_periods=2.0, ramp=1.8, ramp_designed=1.2,
                    average=0.5)
 
 

@@ -200,7 +200,7 @@ def test_design_meets_its_constraints(capsys):
     gains = doc['gains']
     assert set(gains) == {'kp', 'kd', 'ki'}
     assert doc['gain_margin'] >= 2.0 - 1e-6
-    assert doc['phase_margin_deg'] >= 45.0 - 1e-6
+    assert doc['phase_margin_deg'] >= 45.0 - 1e-3  # the optimiser's constraint tolerance
     assert isinstance(doc['binding_constraint'], str) and doc['binding_constraint']
     assert doc['check']
     # Ramp surface, PD: e_ss = M/Kp = e_max bounds v_max = e_max Kp / slope (the onset

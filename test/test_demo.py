@@ -69,7 +69,8 @@ def test_demo_runs_the_scenario_and_matches_the_predictions(quick_demo):
     assert applied['successful'] is True and applied['node'].endswith('force_controller')
     assert measured['ramp_steady_state_error_designed'] == pytest.approx(
         predicted['ramp_steady_state_error_designed'], rel=0.15)
-    # Sine at 2.5 rad/s: the exact amplitude |K/(1+L)| A within 15 %.
+    # Sine at 2.5 rad/s (second period): the exact amplitude |K/(1+L)| A within 15 %.
+    assert predicted['sine_amplitude'] == pytest.approx(4.747, abs=0.01)
     assert measured['sine_amplitude'] == pytest.approx(predicted['sine_amplitude'], rel=0.15)
     # Step of the filtered force: the offline twin runs the very same law at 1 ms.
     assert measured['step_overshoot_percent'] == pytest.approx(
