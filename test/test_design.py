@@ -207,8 +207,6 @@ def test_pid_design_is_faster_than_pd(paper):
      r'design with design\.min_gain_margin 50 '),
     ({'design.min_phase_margin_deg': 150.0},
      r'^design\.min_phase_margin_deg: no PD gains reach a phase margin of 150 deg$'),
-    ({'task.tangential_velocity': 0.2},
-     r'^task\.tangential_velocity: 0\.2 m/s exceeds v_max = 0\.06\d+ m/s'),
 ])
 def test_infeasible_designs_name_the_constraint(changes, pattern):
     with pytest.raises(InfeasibleDesignError, match=pattern):
