@@ -21,9 +21,11 @@ Objective per ``surface.profile``
     ``v_max = lambda w_max/(2 pi)`` with ``w_max`` the lowest frequency where it reaches
     ``e_max`` (:func:`forcectl_ros.speed.sine_omega_max`); the design maximises ``w_max``.
 ``flat`` (or a zero slope / amplitude)
-    The tangential speed causes no normal disturbance: ``v_max = inf``.  The design then
-    maximises the gain crossover frequency - the speed of response the margins allow -
-    so the set-point and any unmodelled unevenness are followed as fast as possible.
+    The tangential speed causes no normal disturbance: ``v_max = inf``.  The gains are
+    those of the ramp design (the smallest error per unit ramp rate, i.e. the steepest
+    unmodelled unevenness the margins allow).  Maximising the gain crossover frequency
+    instead was tried and rejected: it drives ``Kp`` to 0, a pure-D loop of type 0 that
+    never reaches the set-point.
 
 Constraints and search
 ----------------------
