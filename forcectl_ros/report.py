@@ -310,23 +310,25 @@ def _tuning_section(plant):
 
 
 def _simulation_section(params, analysis, results):
-    predicted = {
-        'step': ('overshoot_percent', analysis['step']['overshoot_percent'],
-                 'linear model, measured force'),
-        'ramp': ('steady_state_error', analysis['ramp']['steady_state_error'], 'M/Kp'),
-        'sine': ('error_amplitude', analysis['sine']['force_error_amplitude'],
-                 'exact |K/(1+L)| A'),
-    }
     rows = []
     for scenario, result in results.items():
         summary = result.summary
-        key, value, note = predicted[scenario]
-        rows.append((scenario, key, value, getattr(summary, key, float('nan')), note))
         if scenario == 'step':
-            rows.append((scenario, 'settling_time', analysis['step']['settling_time'],
-                         summary.settling_time, 'linear model'))
-    return ('<p>The nonlinear 1 ms simulation (the ROS control law, saturation and rate '
-            'limit) against the linear prediction.</p>'
+            rows.append((scenario, 'overshoot [%]', analysis['step']['overshoot_percent'],
+                         summary.overshoot_percent,
+                         'linear model (ideal derivative); the 1 ms law rate-limits the kick'))
+            rows.append((scenario, 'settling time [s]', analysis['step']['settling_time'],
+                         summary.settling_time, 'filtered force, 2 % band'))
+        elif scenario == 'ramp':
+            rows.append((scenario, '|e_ss| [N]', analysis['ramp']['steady_state_error'],
+                         abs(summary.steady_state_error), 'M/Kp; the ramp pushes f above f_d'))
+        elif scenario == 'sine':
+            rows.append((scenario, 'error amplitude [N]',
+                         analysis['sine']['force_error_amplitude'], summary.error_amplitude,
+                         'exact |K/(1+L)| A, last period'))
+        rows.append((scenario, 'stable', None, summary.stable, ''))
+    return ('<p>The nonlinear 1 ms simulation (the ROS control law with saturation and rate '
+            'limit, <code>forcectl simulate</code>) against the linear prediction.</p>'
             + html_table(('scenario', 'metric', 'predicted', 'simulated', 'note'), rows))
 
 
