@@ -167,8 +167,8 @@ class DesignResult:
     binding_constraint : str
         ``'gain_margin'``, ``'phase_margin'``, ``'both'`` or ``'none'``.
     objective : str
-        What was optimised: ``'min_ramp_error'``, ``'max_sine_frequency'`` or
-        ``'max_crossover_frequency'``.
+        What was optimised: ``'min_ramp_error'`` (ramp, trapezoid, flat) or
+        ``'max_sine_frequency'`` (sine).
     max_force_error : float
         ``e_max`` [N].
     tangential_velocity : float
