@@ -91,13 +91,34 @@ class Processes:
         self.procs = []
         self.logs = []
 
-    def start(self, executable, *ros_args, env=None):
+    def start(self, executable, *ros_args, env=None, realtime=False):
+        """
+        Start an executable (a name in the venv's bin, or a path).
+
+        ``realtime`` runs it with the real-time scheduling policy ``SCHED_FIFO`` (priority
+        10) where allowed, as a control loop runs on a robot PC (the kernel's RT throttling
+        still leaves 5 % to the rest); without the privilege it falls back to ``nice -10``,
+        then to the normal policy.
+        """
         log = tempfile.TemporaryFile(mode='w+')
         command = [executable if os.sep in executable else os.path.join(VENV_BIN, executable)]
         if ros_args:
             command += ['--ros-args', *ros_args]
+
+        def raise_priority():
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+                return
+            except (OSError, AttributeError):
+                pass
+            try:
+                os.nice(-10)
+            except OSError:
+                pass
+
         proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
-                                env=env or os.environ.copy(), start_new_session=True)
+                                env=env or os.environ.copy(), start_new_session=True,
+                                preexec_fn=raise_priority if realtime else None)
         self.procs.append(proc)
         self.logs.append(log)
         return proc

@@ -68,9 +68,13 @@ def test_step_at_1khz_settles_with_the_predicted_overshoot():
     procs = Processes()
     ros = RosHarness()
     try:
+        # The loop runs with a real-time scheduling policy where allowed, as on a robot PC:
+        # the measure is the control loop, not the other jobs sharing the machine's 2 cores.
         plant = procs.start('sim_plant', *common,
-                            '-p', f'plant.initial_penetration:={START / STIFFNESS!r}')
-        controller = procs.start('force_controller', *common, '-p', 'autostart:=true')
+                            '-p', f'plant.initial_penetration:={START / STIFFNESS!r}',
+                            realtime=True)
+        controller = procs.start('force_controller', *common, '-p', 'autostart:=true',
+                                 realtime=True)
         recorder = StateRecorder(ros.client_node)
 
         def ready():
@@ -81,7 +85,10 @@ def test_step_at_1khz_settles_with_the_predicted_overshoot():
         ros.spin_until(ready, 40.0, f'the preloaded loop settled at {START} N')
         (result,) = ros.set_parameters('force_controller', {'force_setpoint': FINAL})
         assert result.successful, result.reason
-        step_stamp = recorder.samples[-1][0]
+        # The step's sample: the first whose error jumps (the recorder may lag behind).
+        ros.spin_until(lambda: recorder.samples[-1][2] > 0.5 * (FINAL - START), 20.0,
+                       'the set-point step in ~/state')
+        step_stamp = next(s[0] for s in recorder.samples if s[2] > 0.5 * (FINAL - START))
         ros.spin_until(lambda: recorder.samples[-1][0] > step_stamp + RECORD, 40.0,
                        f'{RECORD} s of the step')
         ros.spin_until(lambda: 'force_controller: force control' in recorder.diagnostics,
@@ -101,7 +108,7 @@ def test_step_at_1khz_settles_with_the_predicted_overshoot():
         ros.close()
         procs.close()
     data = np.array(recorder.samples)
-    after = data[data[:, 0] > step_stamp]
+    after = data[(data[:, 0] >= step_stamp) & (data[:, 0] <= step_stamp + RECORD)]
     t = after[:, 0] - step_stamp
     force = after[:, 1]
     peak = float(np.max(force))
