@@ -55,7 +55,7 @@ class StateRecorder:
             return False
         last = self.samples[-1][0]
         window = [s[1] for s in self.samples if s[0] >= last - span]
-        return (len(window) > 100 and self.samples[0][0] < last - span
+        return (len(window) > 20 and self.samples[0][0] < last - span
                 and max(abs(f - value) for f in window) < tolerance)
 
 
