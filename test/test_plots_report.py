@@ -1,6 +1,9 @@
 """Figures draw the core's numbers (checked on the plotted data); the report links them."""
 
+import contextlib
 import html
+import io
+import json
 import os
 import re
 
@@ -8,11 +11,11 @@ import numpy as np
 import pytest
 
 from forcectl_ros import plots
-from forcectl_ros.cli import load_parameters
+from forcectl_ros.cli import load_parameters, main
 from forcectl_ros.disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
 from forcectl_ros.margins import stability_margins
 from forcectl_ros.model import PidGains, Plant, loop_response
-from forcectl_ros.report import FIGURES, build_report, markdown_to_html
+from forcectl_ros.report import FIGURES, markdown_to_html
 from forcectl_ros.rootlocus import damping_gain, root_locus
 
 PLANT = Plant(0.05, 0.008, 3000.0, 0.05)
@@ -118,9 +121,15 @@ def test_markdown_tables_and_escaping():
 
 @pytest.fixture(scope='module')
 def report_dir(tmp_path_factory):
+    """``forcectl report --out DIR --no-tuning --json`` run in-process."""
     out = tmp_path_factory.mktemp('report')
-    index = build_report(load_parameters(), str(out), tuning=False)
-    return out, index
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        status = main(['report', '--out', str(out), '--no-tuning', '--json'])
+    assert status == 0
+    document = json.loads(stdout.getvalue())
+    assert os.path.samefile(document['out'], out)
+    return out, document['index']
 
 
 def test_report_writes_every_figure_and_links_it(report_dir):
