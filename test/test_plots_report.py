@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from forcectl_ros import plots
-from forcectl_ros.cli import load_parameters, main
+from forcectl_ros.cli import main
 from forcectl_ros.disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
 from forcectl_ros.margins import stability_margins
 from forcectl_ros.model import PidGains, Plant, loop_response
