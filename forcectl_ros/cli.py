@@ -16,6 +16,7 @@ import importlib
 import math
 import os
 import sys
+import textwrap
 
 from . import __version__
 from .errors import ForceCtlError, InfeasibleDesignError, ParameterError
@@ -58,10 +59,15 @@ _STEP_DURATION = 3.0  # [s] the Table 1 loops settle within 1 s; retried 4x long
 
 _EPILOG = """\
 exit status: 0 success; 1 no solution (infeasible design: no gains meet
-design.min_gain_margin / design.min_phase_margin_deg), a failed check or an
-internal error; 2 bad input (unknown key, bad value, missing file, bad flag),
-reported as one line "forcectl: error: <key>: <rule>" on stderr.
+design.min_gain_margin / design.min_phase_margin_deg), a failed check or demo
+step, or an internal error; 2 bad input (unknown key, bad value, missing file,
+bad flag), reported as one line "forcectl: error: <key>: <rule>" on stderr;
+130 interrupted.
 """
+
+
+def _wrap(text):
+    return textwrap.fill(' '.join(text.split()), 79)
 
 
 class _UsageError(Exception):
@@ -600,8 +606,9 @@ def build_parser(argv=()):
     """
     parser = _Parser(prog='forcectl', epilog=_EPILOG,
                      formatter_class=argparse.RawDescriptionHelpFormatter,
-                     description='Analysis, design and simulation of direct force control '
-                                 '(force in, velocity out) on uneven surfaces.')
+                     description=_wrap('Analysis, design and simulation of direct force '
+                                       'control (force in, velocity out) on uneven '
+                                       'surfaces.'))
     parser.add_argument('--version', action='version', version=f'forcectl {__version__}')
     parser.add_argument('--debug', action='store_true', default=False,
                         help='show a traceback on internal errors')
@@ -609,23 +616,26 @@ def build_parser(argv=()):
     sub.required = True
 
     p = sub.add_parser('analyze', help='margins, step, ramp and sine errors, task speed',
-                       description='Analyse the configured loop (exact delay).', epilog=_EPILOG,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=_wrap('Analyse the configured loop (exact delay).'),
+                       epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
     p.set_defaults(func=_cmd_analyze)
 
     p = sub.add_parser('design', help='gains that maximise v_max under the margin constraints',
-                       description='Design gains of design.structure that maximise v_max for '
-                                   'the configured surface and task.max_force_error, subject '
-                                   'to design.min_gain_margin and design.min_phase_margin_deg. '
-                                   'An infeasible request exits with status 1.',
+                       description=_wrap('Design gains of design.structure that maximise '
+                                         'v_max for the configured surface and '
+                                         'task.max_force_error, subject to '
+                                         'design.min_gain_margin and '
+                                         'design.min_phase_margin_deg. An infeasible '
+                                         'request exits with status 1.'),
                        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
     p.set_defaults(func=_cmd_design)
 
     p = sub.add_parser('tune', help='gains from settling-time and overshoot specs',
-                       description='Tune gains so the measured force of a set-point step '
-                                   'meets a settling time (2 %%) and an overshoot.',
+                       description=_wrap('Tune gains so the measured force of a set-point '
+                                         'step meets a settling time (2 % band) and an '
+                                         'overshoot.'),
                        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
     p.add_argument('--structure', choices=('P', 'PI', 'PD', 'PID'), default=None,
@@ -637,7 +647,7 @@ def build_parser(argv=()):
     p.set_defaults(func=_cmd_tune)
 
     p = sub.add_parser('simulate', help='discrete closed-loop simulation (1 ms Euler)',
-                       description='Simulate a scenario of the nonlinear discrete loop.',
+                       description=_wrap('Simulate a scenario of the nonlinear discrete loop.'),
                        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
     p.add_argument('--scenario', choices=('step', 'ramp', 'sine', 'surface'), default='step',
@@ -652,7 +662,7 @@ def build_parser(argv=()):
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser('report', help='figures and index.html with the numbers',
-                       description="Write the paper's figures and an index.html.",
+                       description=_wrap("Write the paper's figures and an index.html."),
                        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
     p.add_argument('--out', metavar='DIR', default='build/report',
@@ -662,10 +672,10 @@ def build_parser(argv=()):
     p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser('demo', help="the three ROS 2 nodes running the paper's scenario",
-                       description='Start sim_plant, force_controller and design_service as '
-                                   "processes on a private ROS domain, run the paper's "
-                                   'scenario, print measured vs predicted, write the plot '
-                                   'and the report.',
+                       description=_wrap('Start sim_plant, force_controller and '
+                                         'design_service as processes on a private ROS '
+                                         "domain, run the paper's scenario, print measured "
+                                         'vs predicted, write the plot and the report.'),
                        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--params', metavar='FILE', default=None,
                    help='ROS 2 parameters file (default: config/paper.yaml)')
@@ -681,8 +691,9 @@ def build_parser(argv=()):
 
     command = _command_of(argv)
     for name, (module_name, help_text) in _PLUGINS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text.capitalize() + '.',
-                           epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+        p = sub.add_parser(name, help=help_text,
+                           description=_wrap(help_text.capitalize() + '.'), epilog=_EPILOG,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
         _debug(p)
         if name == command:
             module = _import_plugin(name, module_name)
