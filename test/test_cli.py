@@ -259,3 +259,23 @@ def test_debug_shows_the_exception_instead_of_one_line():
 
     with pytest.raises(ParameterError, match=r'plant\.stiffness: must be > 0'):
         main(['--debug', 'analyze', '--set', 'plant.stiffness=-1'])
+
+
+def test_faults_subcommand_is_wired_lazily(capsys):
+    status, out, _ = _run(capsys, 'faults', '--help')
+    assert status == 0
+    assert out.startswith('usage: forcectl faults') and '--quick' in out
+    status, out, err = _run(capsys, 'faults', '--no-such-flag')
+    assert status == 2 and out == ''
+    assert err == 'forcectl: error: unrecognized arguments: --no-such-flag\n'
+
+
+def test_analysis_commands_do_not_import_the_plugins():
+    code = ('import sys; from forcectl_ros.cli import build_parser; '
+            "build_parser(['analyze']); "
+            "print(sorted(m for m in ('forcectl_ros.faults', 'forcectl_ros.bench', 'rclpy', "
+            "'matplotlib') if m in sys.modules))")
+    result = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == '[]'
