@@ -132,3 +132,52 @@ def test_a_missing_target_is_reported(ros):
     applied = json.loads(reply.message)['applied']
     assert applied['successful'] is False
     assert "node 'no_such_controller' has no parameter service" in applied['reason']
+
+
+@pytest.mark.parametrize('value, text', [
+    (math.inf, '"inf"'),
+    (-math.inf, '"-inf"'),
+    (math.nan, '"nan"'),
+    (1.5, '1.5'),
+    (3, '3'),
+    (True, 'true'),
+    (None, 'null'),
+])
+def test_jsonio_scalars(value, text):
+    import numpy as np
+
+    assert to_json(value) == text
+    if isinstance(value, float):
+        assert to_json(np.float64(value)) == text
+        decoded = json.loads(to_json(value))
+        assert math.isnan(float(decoded)) if math.isnan(value) else float(decoded) == value
+
+
+def test_jsonio_nested_dataclasses_and_arrays_are_strict_json():
+    import dataclasses
+
+    import numpy as np
+
+    @dataclasses.dataclass(frozen=True)
+    class Inner:
+        margin: float
+        poles: object
+
+    @dataclasses.dataclass(frozen=True)
+    class Outer:
+        name: str
+        inner: Inner
+        values: tuple
+
+    doc = Outer('pd', Inner(math.inf, np.array([-1.0 + 2.0j, math.nan])),
+                (np.int64(2), np.array([[1.0, -math.inf]])))
+    text = to_json(doc)
+    assert 'Infinity' not in text and 'NaN' not in text
+    assert json.loads(text) == {
+        'name': 'pd',
+        'inner': {'margin': 'inf', 'poles': [{'real': -1.0, 'imag': 2.0},
+                                             {'real': 'nan', 'imag': 0.0}]},
+        'values': [2, [[1.0, '-inf']]],
+    }
+    with pytest.raises(TypeError, match='cannot convert function'):
+        to_json({'f': lambda: 0})
