@@ -11,9 +11,11 @@ Topics
 ``wrench`` (in, geometry_msgs/WrenchStamped, sensor-data QoS: best effort, so
 reliable and best-effort publishers both match)
     The pressing force is ``force_sign * wrench.force.<axis.normal>``; with
-    ``sensor.frame_id`` set, a sample in another frame is refused.  The filter and
-    the derivative use the interval between header stamps (receive time when the
-    stamp is zero).
+    ``sensor.frame_id`` set, a sample in another frame raises the latched fault
+    ``frame_mismatch``.  The filter and the derivative use the interval between
+    header stamps (receive time when the stamp is zero).  A sample the supervisor
+    drops (non-finite, out of range, stamp not after the last) republishes the
+    previous command; before the first sample nothing is published.
 ``cmd_vel`` (out, geometry_msgs/Twist or TwistStamped with ``command.stamped``;
 reliable, depth 10)
     ``linear.<axis.normal> = force_sign * v_normal`` (positive = into the
