@@ -254,6 +254,7 @@ def analysis_summary(params):
     )
     from .margins import discrete_margins, stability_margins
     from .model import gains_from_params, plant_from_params
+    from .rootlocus import damping_gain
     from .speed import ramp_v_max, sine_omega_max, sine_v_max
 
     plant = plant_from_params(params)
@@ -315,6 +316,9 @@ def analysis_summary(params):
         'gains': {'kp': gains.kp, 'kd': gains.kd, 'ki': gains.ki},
         'plant': _asdict(plant),
     }
+    locus = damping_gain(plant, gains, zeta=0.7, pade_order=2)
+    document['root_locus'] = {'zeta': 0.7, 'pade_order': 2, 'damping_gain': locus.gain,
+                              'critical_gain': locus.critical_gain}
     return document
 
 
@@ -343,6 +347,9 @@ def _analysis_rows(doc):
         ('  Eq. (6) approximation', doc['sine']['force_error_amplitude_paper'], 'N'),
         ('omega_max', doc['sine']['omega_max'], 'rad/s'),
         ('v_max', doc['sine']['v_max'], 'm/s'),
+        ('root locus (Pade 2)', None, ''),
+        ('gain for damping 0.7', doc['root_locus']['damping_gain'], 'x gains'),
+        ('critical gain', doc['root_locus']['critical_gain'], 'x gains'),
     ]
     return rows
 

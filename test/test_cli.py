@@ -77,6 +77,9 @@ def test_analyze_reproduces_the_paper_pd(analyze_pd):
     assert doc['sine']['force_error_amplitude'] > 0.0
     assert doc['sine']['v_max'] == pytest.approx(
         doc['sine']['omega_max'] * 0.1 / (2 * math.pi), rel=1e-6)
+    # Fig. 15: about 0.231 for damping 0.7; the Pade-2 critical gain sits at the exact GM.
+    assert doc['root_locus']['damping_gain'] == pytest.approx(0.231, abs=0.01)
+    assert doc['root_locus']['critical_gain'] == pytest.approx(doc['gain_margin'], rel=0.01)
 
 
 def test_analyze_pid_gain_margin_and_inf_as_string(capsys):
