@@ -110,3 +110,28 @@ def test_ctrl_c_stops_the_nodes(tmp_path):
     assert err.strip().splitlines()[-1] == 'forcectl: error: interrupted'
     assert 'Traceback' not in err
     assert all(_gone(pid) for pid in pids.values()), pids
+
+
+def test_a_dead_node_is_named_with_its_last_lines(tmp_path):
+    process = subprocess.Popen(_command('demo', '--quick', '--out', str(tmp_path)), cwd=ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = ''
+    deadline = time.monotonic() + 60.0
+    try:
+        while 'step the set-point' not in seen:
+            line = process.stdout.readline()
+            assert line, f'demo ended early: {seen}{process.stderr.read()}'
+            seen += line
+            assert time.monotonic() < deadline, seen
+        pids = _started_pids(seen)
+        os.kill(pids['sim_plant'], signal.SIGKILL)
+        _, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 1
+    assert 'Traceback' not in err.split('last lines of')[0]
+    assert err.startswith('forcectl: error: demo: sim_plant exited with status -9; last lines '
+                          f'of {tmp_path / "logs" / "sim_plant.log"}')
+    assert all(_gone(pid) for pid in pids.values()), pids
