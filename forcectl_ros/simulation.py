@@ -42,6 +42,7 @@ import numpy as np
 from .control_law import ControlLawSettings, ForceControlLaw
 from .errors import ParameterError
 from .plant import PlantSimulator, Surface
+from .stepmetrics import step_metrics
 
 __all__ = [
     'SCENARIOS',
@@ -66,29 +67,10 @@ _PERIODS = 3
 
 
 def _step_metrics(t, y, final):
-    try:
-        from .stepmetrics import step_metrics
-    except ImportError:
-        step_metrics = None
-    if step_metrics is not None:
-        metrics = step_metrics(t, y, final)
-        return float(metrics.overshoot_percent), float(metrics.settling_time)
-    return _own_step_metrics(t, y, final)
-
-
-def _own_step_metrics(t, y, final, band=0.02):
-    t = np.asarray(t, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if not (final != 0.0 and np.all(np.isfinite(y))):
+    if not (final != 0.0 and math.isfinite(final) and np.all(np.isfinite(y))):
         return math.nan, math.nan
-    overshoot = max(0.0, (float(np.max(y)) - final) / abs(final) * 100.0)
-    outside = np.nonzero(np.abs(y - final) > band * abs(final))[0]
-    if outside.size == 0:
-        return overshoot, float(t[0])
-    last = outside[-1]
-    if last + 1 >= len(t):
-        return overshoot, math.inf
-    return overshoot, float(t[last + 1] - t[0])
+    metrics = step_metrics(t, y, final)
+    return metrics.overshoot_percent, metrics.settling_time
 
 
 @dataclass(frozen=True)

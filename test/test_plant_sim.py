@@ -154,9 +154,8 @@ def test_linear_path_equals_nonlinear_loop(params, scenario, gains, extra):
                              derivative_filter_time_constant=q[
                                  'pid.derivative_filter_time_constant'])
     assert np.max(np.abs(result.true_force)) > 40.0
-    np.testing.assert_allclose(linear.true_force, result.true_force, rtol=0, atol=1e-9 * 50.0)
-    np.testing.assert_allclose(linear.filtered_force, result.filtered_force, rtol=0,
-                               atol=1e-9 * 50.0)
+    np.testing.assert_allclose(linear.true_force, result.true_force, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(linear.filtered_force, result.filtered_force, rtol=0, atol=1e-9)
     np.testing.assert_allclose(linear.command, result.command, rtol=0, atol=1e-9)
 
 
