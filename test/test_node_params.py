@@ -174,11 +174,16 @@ def test_sim_plant_checks_the_surface_geometry_and_applies_valid_changes(ros):
      'force_controller: error: pid.kp: gain margin 1.43 '),
     ('design_service', ['-p', 'design.structure:=PIDF'],
      'design_service: error: design.structure: must be one of P, PI, PD, PID'),
+    ('sim_plant', ['--params-file', '/nonexistent/params.yaml'],
+     "sim_plant: error: failed to initialize rcl: Couldn't parse params file: "
+     "'--params-file /nonexistent/params.yaml'"),
 ])
 def test_invalid_start_parameters_exit_with_one_clear_line(executable, args, message):
     status, output = run_to_exit(executable, *args)
     assert status == 2, output
-    lines = [line for line in output.splitlines() if line.strip()]
+    # rcl itself logs one '[ERROR] [rcl]' line for arguments it cannot parse.
+    lines = [line for line in output.splitlines()
+             if line.strip() and not line.startswith('[ERROR] [rcl]')]
     assert len(lines) == 1, output
     assert lines[0].startswith(message), output
 

@@ -4,7 +4,8 @@ The ``main()`` of every node executable (the ros2/demos pattern).
 ``rclpy.init``, build the node, spin, leave quietly on Ctrl-C or an external
 shutdown, and always destroy the node and ``rclpy.try_shutdown()``.  An invalid
 parameter at start prints one line ``<program>: error: <key>: <rule>`` on
-stderr and exits with status 2.
+stderr and exits with status 2, and so does a ROS argument rcl cannot parse (a bad
+``-p`` rule, a missing ``--params-file``).
 """
 
 import sys
@@ -37,7 +38,12 @@ def run(node_factory, args=None, *, program, executor_factory=SingleThreadedExec
     int
         Exit status: 0 after a normal shutdown, 2 for invalid parameters.
     """
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except RuntimeError as error:  # rcl's own argument errors (bad -p rule, missing file)
+        text = str(error).split(', at /')[0]
+        print(f'{program}: error: {text}', file=sys.stderr)
+        return 2
     node = None
     status = 0
     try:
