@@ -181,9 +181,9 @@ def test_sim_plant_checks_the_surface_geometry_and_applies_valid_changes(ros):
 def test_invalid_start_parameters_exit_with_one_clear_line(executable, args, message):
     status, output = run_to_exit(executable, *args)
     assert status == 2, output
-    # rcl itself logs one '[ERROR] [rcl]' line for arguments it cannot parse.
+    # rcl itself logs one '[ERROR] [...] [rcl]: ...' line for arguments it cannot parse.
     lines = [line for line in output.splitlines()
-             if line.strip() and not line.startswith('[ERROR] [rcl]')]
+             if line.strip() and '] [rcl]: ' not in line]
     assert len(lines) == 1, output
     assert lines[0].startswith(message), output
 
