@@ -30,8 +30,11 @@ import time
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, \
-    SingleThreadedExecutor
+from rclpy.executors import (
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
@@ -69,9 +72,7 @@ def cpu_seconds(pid):
 
 
 def percentile(values, q):
-    """
-    Return the ``q``-th percentile (0..100) of ``values`` (linear interpolation), NaN if empty.
-    """
+    """Return the ``q``-th percentile (0..100) of ``values`` (linear), NaN if empty."""
     data = sorted(values)
     if not data:
         return math.nan
@@ -82,9 +83,7 @@ def percentile(values, q):
 
 
 def make_executor(name, context=None):
-    """
-    Build the executor ``name`` (one of :data:`EXECUTORS`; ``spin_once`` gives None).
-    """
+    """Build the executor ``name`` (one of :data:`EXECUTORS`; ``spin_once`` gives None)."""
     if name == 'single':
         return SingleThreadedExecutor(context=context)
     if name == 'events':
