@@ -5,13 +5,15 @@ import math
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 
+from forcectl_ros.disturbance import ramp_error_trace
 from forcectl_ros.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
 from forcectl_ros.jsonio import to_json
 from forcectl_ros.margins import stability_margins
 from forcectl_ros.model import PidGains, Plant
 from forcectl_ros.stepmetrics import closed_loop_step, step_metrics
-from forcectl_ros.tuning import measured_step, tune
+from forcectl_ros.tuning import loop_filter, measured_step, tune
 
 PAPER = Plant(robot_time_constant=0.05, delay=0.008, stiffness=3000.0,
               filter_time_constant=0.05)
@@ -44,6 +46,23 @@ def test_measured_step_is_the_stepmetrics_loop(gains):
     np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-12)
     # the transfer-function form loses a few digits where Gc G has a double pole at 0
     np.testing.assert_allclose(y, y_ref, rtol=0, atol=5e-4 if gains.ki else 1e-6)
+
+
+@pytest.mark.parametrize('gains', [PidGains(0.004211, 0.001111), PidGains(0.00719, 0.000866),
+                                   PidGains(0.0053947, 0.0005154, 0.01411)])
+def test_loop_filter_sensitivity_is_the_ramp_error(gains):
+    # a/(a+b) is the sensitivity: K S x_d is the true-force error of a unit ramp x_d = t
+    t_ref, e_ref = ramp_error_trace(PAPER, gains, 1.0)
+    h, b, a = loop_filter(PAPER, gains)
+    t = np.arange(t_ref.size) * h
+    np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-9)
+    error = PAPER.stiffness * lfilter(a, a + b, t)
+    peak = np.max(np.abs(e_ref))
+    # the reference also holds x_d over each fine step: the peaks are 0.1 % apart
+    assert abs(np.max(np.abs(error)) - peak) < 1e-3 * peak
+    # with I, four poles within 0.2 % of z = 1 cost the direct form a few digits: the
+    # ramp-driven tail drifts (0.8 % of the peak after 3.8 s), the peak does not
+    assert np.max(np.abs(error - e_ref)) < (1e-2 if gains.ki else 1e-3) * peak
 
 
 @pytest.mark.parametrize('structure', ['P', 'PD', 'PID'])
