@@ -63,7 +63,13 @@ DERIVATIVE_ON = ('error', 'measurement')
 
 
 def _finite(value):
-    return isinstance(value, (int, float)) and math.isfinite(value)
+    """Return True for a finite real number (numpy scalars too), False for anything else."""
+    if isinstance(value, (str, bytes, bool)):
+        return False
+    try:
+        return math.isfinite(value)
+    except (TypeError, ValueError):
+        return False
 
 
 @dataclass(frozen=True)
@@ -364,6 +370,8 @@ class ForceControlLaw:
         if not (_finite(force) and _finite(dt) and dt > 0.0):
             prev = self._cmd
             return min(limit, max(-limit, prev))
+        force = float(force)
+        dt = float(dt)
         if dt != self._dt_cache:
             self._dt_cache = dt
             self._alpha = -math.expm1(-dt / self._tau)

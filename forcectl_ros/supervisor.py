@@ -79,7 +79,13 @@ _HYSTERESIS = 0.1
 
 
 def _finite(value):
-    return isinstance(value, (int, float)) and math.isfinite(value)
+    """Return True for a finite real number (numpy scalars too), False for anything else."""
+    if isinstance(value, (str, bytes, bool)):
+        return False
+    try:
+        return math.isfinite(value)
+    except (TypeError, ValueError):
+        return False
 
 
 @dataclass(frozen=True)
@@ -713,6 +719,8 @@ class Supervisor:
             self._dropped_stamp += 1
             return None
         self._consecutive_bad = 0
+        force = float(force)
+        stamp = float(stamp)
         s = self._s
         law = self._law
         dt = stamp - self._last_stamp if self._last_stamp is not None else s.sample_period

@@ -231,3 +231,12 @@ def test_property_commands_finite_bounded_rate_limited(samples, strategy, on, tf
             assert u == previous
         assert math.isfinite(law.filtered_force) and math.isfinite(law.integral)
         previous = u
+
+
+def test_numpy_scalars_are_samples():
+    import numpy as np
+
+    law, twin = make(**FREE), make(**FREE)
+    assert law.update(np.float32(10.0), np.float64(DT)) == twin.update(10.0, DT)
+    assert law.update(np.int64(12), DT) == twin.update(12.0, DT)
+    assert law.update(True, DT) == law.command        # a bool is not a force
