@@ -11,8 +11,12 @@ sample ``k`` (stamp ``k dt``) goes to the controller, its command drives
 paper's Simulink ``ode1``; the delay is an exact sample buffer.
 
 :func:`simulate_linear` is the same discrete loop (in contact, no saturation,
-no rate limit) as a closed-loop transfer function in ``z^-1`` run through
-``scipy.signal.lfilter``: a fast path for sweeps.  The two agree to rounding.
+no rate limit) as closed-loop transfer functions in ``z^-1`` run as
+second-order sections (``scipy.signal.sosfilt``; ``lfilter`` for the filter and
+controller outputs): a fast path for sweeps (60 s at 1 kHz in about 5 ms, the
+sample loop about 0.2 s).  The two agree to 1e-9 N.  :func:`closed_loop_poles`
+gives the loop's poles: with the Euler robot at 1 kHz the PD of Table 1 is
+stable up to ``K_GM = 3.183`` (3.371 at 2 kHz, 3.537 at 10 kHz, 3.581 continuous).
 
 Scenarios
 ---------
