@@ -177,6 +177,14 @@ def loop_filter(plant, gains, *, step=_STEP):
     -------
     tuple
         ``h`` [s] and the coefficient arrays ``b``, ``a`` (same length).
+
+    Notes
+    -----
+    Accuracy against :func:`~forcectl_ros.stepmetrics.loop_simulation`: 1e-7 of a unit
+    step without integral action.  With it, four poles lie within 0.2 % of ``z = 1`` and
+    the direct form loses digits: 1.5e-4 of a unit step, and a ramp-driven error drifts
+    by about 1 % of its peak after seconds.  Good for a search; report with the
+    reference functions.
     """
     if not (math.isfinite(step) and step > 0.0):
         raise ParameterError('step', f'must be > 0 (got {step!r})')
