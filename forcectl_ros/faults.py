@@ -407,7 +407,8 @@ class Loop:
         self.namespace = f'/faults_{os.getpid()}_{_LOOP_COUNT[0]}'
         self.controller_name = 'force_controller'
         self.context = Context()
-        rclpy.init(args=[], context=self.context)
+        # Logs still reach /rosout (recorded: one line per transition), not the console.
+        rclpy.init(args=['--ros-args', '--disable-stdout-logs'], context=self.context)
         self.executor = _make_executor(self.context)
         self.controller = None
         self.nodes = []
@@ -711,7 +712,8 @@ def scenario_bad_samples(quick=False):
                 sample.force = singles[k]
             return sample
 
-        loop.run(0.07, single)
+        last_single = max(singles) + 5
+        loop.run(1.0, single, until=lambda: loop.injector.k > last_single)
         no_fault = loop.controller.supervisor.fault_name == ''
         dropped_single = loop.controller.supervisor.status().dropped_bad == len(singles)
         # A burst of max_bad_samples bad samples in a row.
@@ -726,7 +728,7 @@ def scenario_bad_samples(quick=False):
                     burst_start['t'] = time.monotonic()
             return sample
 
-        loop.run(0.05 + n / p['sensor.rate'], burst)
+        loop.run(1.0, burst, until=lambda: loop.injector.k > first + n + 5)
         rec = _first(loop.injector.commands, burst_start.get('t', 0.0),
                      lambda c: c['fault'] == 'bad_samples' and c['normal'] == 0.0)
         reactions = [rec['t'] - burst_start['t']] if rec else []
@@ -764,7 +766,8 @@ def scenario_stamps(quick=False):
                 sample.force -= 30.0
             return sample
 
-        loop.run(0.02 + 0.01 * (len(kinds) + 1), stamps)
+        last_k = max(kinds) + 5
+        loop.run(1.0, stamps, until=lambda: loop.injector.k > last_k)
         states = loop.injector.states
         unchanged = 0
         for i in range(1, len(states)):
@@ -816,7 +819,10 @@ def scenario_over_force(quick=False, retract=False):
                   'reset_refused_above_limit': not refused,
                   'reset_after_force_below_limit': ok,
                   'logged_once': _logged(loop, 'fault over_force') == 1,
-                  'diagnostics_report_fault': _diag_shows(loop, 'fault', 'over_force')}
+                  'diagnostics_report_fault': _diag_shows(loop, 'fault', 'over_force'),
+                  'diagnostics_error_with_reason': any(
+                      v['_level'] == 2 and 'over_force' in v['_message'] and 'above the limit'
+                      in v.get('reason', '') for _, v in loop.injector.controller_diagnostics())}
         details = {'limit_n': limit, 'refused_reply': refused_msg, 'reset_reply': message,
                    'fault_commands': len(fault_cmds),
                    'min_fault_command': min((c['normal'] for c in fault_cmds), default=0.0)}
