@@ -227,3 +227,27 @@ def test_surface_scenario_over_a_trapezoid(params):
     # the flanks are ramps of rate M = 0.00314 m/s: |e| about M/Kp = 0.75 N on each flank
     assert result.summary.max_abs_force_error == pytest.approx(0.7457, abs=0.05)
     assert math.isnan(result.summary.overshoot_percent)
+
+
+def test_supervised_simulation_is_the_documented_sample_loop(params):
+    # the order the nodes follow in lockstep: sample k (stamp k dt) -> command -> plant.step
+    from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
+    from forcectl_ros.supervisor import SafetySettings, Supervisor
+
+    q = params.replace(**{'sensor.noise_std': 0.3, 'sensor.seed': 5})
+    result = simulate(q, 'ramp', 2.0, supervised=True)
+    law = ForceControlLaw(ControlLawSettings.from_params(q))
+    law.reset(filtered_force=50.0)
+    supervisor = Supervisor(law, SafetySettings.from_params(q))
+    supervisor.enable(True)
+    scenario = Scenario.from_params(q, 'ramp', 2.0)
+    plant = PlantSimulator.from_params(q, dt=0.001, surface=scenario.surface, y0=scenario.y0,
+                                       tangential_velocity=0.01, initial_penetration=50 / 3000)
+    normal, tangential = [], []
+    for k in range(len(result.t)):
+        command = supervisor.on_sample(plant.measured_force, k * 0.001, k * 0.001)
+        normal.append(command.normal)
+        tangential.append(command.tangential)
+        plant.step(command.normal, command.tangential, 0.001)
+    assert np.array_equal(result.command, normal)
+    assert np.array_equal(result.tangential_command, tangential)
