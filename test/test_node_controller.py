@@ -234,3 +234,17 @@ def test_timer_mode_runs_the_law_on_the_newest_sample_at_the_control_rate(ros):
     held = loop.node.supervisor.current_command().normal
     assert held > 0.0
     assert all(c.linear.x == held for c in loop.commands[count:count + 5])
+
+
+def test_unstamped_samples_fall_back_on_receive_time(ros):
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 10.0})
+    msg = WrenchStamped()  # stamp 0: a driver that does not stamp its samples
+    msg.wrench.force.x = 10.0
+    for n in range(1, 6):
+        loop.wrench_pub.publish(msg)
+        ros.spin_until(lambda n=n: loop.node.supervisor.status().samples >= n, 10.0,
+                       f'unstamped sample {n}')
+    status = loop.node.supervisor.status()
+    assert (status.samples, status.dropped_stamp, status.dropped_bad) == (5, 0, 0)
+    assert 0.0 < loop.node.law.filtered_force < 10.0   # the filter moved: dt > 0 each time
+    assert loop.node.supervisor.current_command().normal > 0.0
