@@ -319,12 +319,8 @@ def _state_time(truth, state):
     return state[:, 0] - offset
 
 
-def _predictions(params, gains_designed, omega, amplitude, low_force):
-    from .disturbance import (
-        ramp_steady_state_error,
-        sine_force_error_amplitude,
-        sine_force_error_amplitude_paper,
-    )
+def _step_predictions(params, low_force):
+    """Step metrics of the linear model and of the offline twin (same law, 1 ms)."""
     from .model import gains_from_params, plant_from_params
     from .plant import Surface
     from .simulation import Scenario, simulate
@@ -334,23 +330,65 @@ def _predictions(params, gains_designed, omega, amplitude, low_force):
     gains = gains_from_params(params)
     f_d = params['force_setpoint']
     model = step_response_metrics(plant, gains, setpoint=f_d, duration=3.0)
-    rate = params['surface.slope'] * params['task.tangential_velocity']
     twin = Scenario(name='ramp', duration=3.0, setpoint=f_d, initial_force=low_force,
                     surface=Surface('flat'), tangential_velocity=0.0, y0=0.0, onset=0.0,
                     period=math.nan)
     offline = simulate(params, twin)
     metrics = step_metrics(offline.t, offline.filtered_force - low_force,
                            final=f_d - low_force)
-    predicted = {
+    return {
         'step_overshoot_percent': model.overshoot_percent,
         'step_settling_time': model.settling_time,
         'step_overshoot_percent_offline': metrics.overshoot_percent,
         'step_settling_time_offline': metrics.settling_time,
+    }
+
+
+class _Background(threading.Thread):
+    """Compute the step predictions and import matplotlib while the nodes run."""
+
+    def __init__(self, params):
+        super().__init__(daemon=True)
+        self._params = params
+        self.result = None
+        self.error = None
+
+    def run(self):
+        try:
+            self.result = _step_predictions(self._params, _LOW_FORCE)
+            from . import plots  # noqa: F401 - warm import for the final plot
+        except Exception as error:  # noqa: BLE001 - re-raised in the main thread
+            self.error = error
+
+    def get(self):
+        """Return the step predictions (computed here if the thread never started)."""
+        if self.ident is None:
+            self.run()
+        else:
+            self.join()
+        if self.error is not None:
+            raise self.error
+        return self.result
+
+
+def _predictions(params, gains_designed, omega, amplitude, step):
+    from .disturbance import (
+        ramp_steady_state_error,
+        sine_force_error_amplitude,
+        sine_force_error_amplitude_paper,
+    )
+    from .model import gains_from_params, plant_from_params
+
+    plant = plant_from_params(params)
+    gains = gains_from_params(params)
+    rate = params['surface.slope'] * params['task.tangential_velocity']
+    predicted = dict(step)
+    predicted.update({
         'sine_amplitude': sine_force_error_amplitude(plant, gains, omega, amplitude),
         'sine_amplitude_paper': sine_force_error_amplitude_paper(plant, gains, omega,
                                                                  amplitude),
         'ramp_steady_state_error': ramp_steady_state_error(gains, rate),
-    }
+    })
     if gains_designed is not None:
         predicted['ramp_steady_state_error_designed'] = ramp_steady_state_error(
             gains_designed, rate)
@@ -517,7 +555,7 @@ def _plot(path, truth, state_t, state, marks, end_time):
     plots.save_figure(figure, path)
 
 
-def _ros_run(args, params, params_file, out_dir, timing):
+def _ros_run(args, params, params_file, out_dir, timing, background):
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
@@ -565,15 +603,18 @@ def _ros_run(args, params, params_file, out_dir, timing):
                    signal_handler_options=SignalHandlerOptions.NO)
         recorder = _Recorder(context, processes)
         recorder.wait_for_services(30.0)
+        background.start()
         _scenario(recorder, params, timing, marks, facts)
     except DemoError as error:
         failure = error
     finally:
+        _say('demo: stopping the nodes')
         if recorder is not None:
             recorder.close()
         if context is not None:
             rclpy.try_shutdown(context=context)
         stop_all(processes)
+        _say('demo: nodes stopped')
         for key, value in saved.items():
             if value is None:
                 os.environ.pop(key, None)
@@ -620,9 +661,10 @@ def run_demo(args):
 
     previous = signal.signal(signal.SIGTERM, on_term) \
         if threading.current_thread() is threading.main_thread() else None
+    background = _Background(params)
     try:
         facts, truth, state, marks, failure = _ros_run(args, params, params_file, out_dir,
-                                                       timing)
+                                                       timing, background)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
@@ -635,7 +677,7 @@ def run_demo(args):
     omega = 2.0 * math.pi * v_y / wavelength
     predicted = _predictions(params, designed, omega,
                              facts.get('sine_amplitude', params['surface.amplitude']),
-                             _LOW_FORCE)
+                             background.get())
     measured = _measure(truth, state_t, state, facts, f_d, _LOW_FORCE, v_y, timing)
     design_note = (f"kp {designed.kp:.4g}, v_max {design.get('v_max', float('nan')):.3g} m/s"
                    if designed is not None else 'no design')

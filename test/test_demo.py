@@ -118,7 +118,7 @@ def test_a_dead_node_is_named_with_its_last_lines(tmp_path):
     seen = ''
     deadline = time.monotonic() + 60.0
     try:
-        while 'step the set-point' not in seen:
+        while 'enable the controller' not in seen:
             line = process.stdout.readline()
             assert line, f'demo ended early: {seen}{process.stderr.read()}'
             seen += line
