@@ -17,8 +17,12 @@
     control:
       rate: 1000.0                  # [Hz] the paper's 1 ms step
     command:
-      max_velocity: 0.25            # [m/s] above Kp * f_d = 0.21 m/s, so the paper's step is linear
-      max_acceleration: 50.0        # [m/s^2] a 0.21 m/s jump takes 4 ms, small beside tau = 50 ms
+      # Limits of a real robot (the paper's loop has none). Kp * f_d = 0.21 m/s fits, but the PD's
+      # ideal derivative on the error kicks Kd * f_d / dt = 55 m/s for one sample on a set-point step:
+      # that spike is clipped here (step: 0 % overshoot, 1.27 s). Table 1 is the unclipped loop:
+      # forcectl simulate --set command.max_velocity=100 --set command.max_acceleration=1e6
+      max_velocity: 0.25            # [m/s]
+      max_acceleration: 50.0        # [m/s^2]
     task:
       max_force_error: 3.0          # e_max [N] (Section 4.4)
       tangential_velocity: 0.01     # v_y [m/s]
