@@ -722,7 +722,8 @@ def run_demo(args):
                 "<figcaption>Force over DDS: sim_plant truth and the controller's filtered "
                 'force, phases shaded.</figcaption></figure>')
         index = build_report(params, out_dir, params_file=params_file,
-                             extra_sections=[('ROS 2 demo: measured vs predicted', body)])
+                             extra_sections=[('ROS 2 demo: measured vs predicted', body)],
+                             design=design or None)
         _say(f'demo: report {index}')
     _say(f'demo: done in {time.monotonic() - started:.1f} s')
     return 0

@@ -418,7 +418,8 @@ def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
     return written
 
 
-def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sections=()):
+def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sections=(),
+                 design=None):
     """
     Write the figures and ``index.html`` of the report into ``out_dir``.
 
@@ -435,6 +436,9 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
         section with a note.
     extra_sections : sequence of (str, str)
         ``(title, html)`` shown first (the demo's measured-vs-predicted table and plot).
+    design : dict, optional
+        A ``forcectl design --json`` document already computed (the demo's design service
+        reply); default: computed here.
 
     Returns
     -------
@@ -466,7 +470,7 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
     sections.append(_section('Analysis of the configured loop', _analysis_section(analysis)))
     try:
         sections.append(_section('Design (maximum task speed under the margin constraints)',
-                                 _design_section(design_summary(params))))
+                                 _design_section(design or design_summary(params))))
     except ForceCtlError as error:
         sections.append(_section('Design', _error_block(f'infeasible: {error}')))
     if tuning:
