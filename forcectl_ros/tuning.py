@@ -520,8 +520,10 @@ def _solve_pid(problem, start):
     def residuals(u):
         return np.array(problem.evaluate(gains(u)).residuals)
 
-    fit = optimize.least_squares(residuals, np.zeros(3), method='trf', diff_step=2e-3,
-                                 xtol=1e-8, ftol=1e-10, max_nfev=60)
+    x0 = np.zeros(3)
+    if problem.evaluate(gains(x0)).worst > _PID_BAND:  # restore the targets first
+        x0 = optimize.least_squares(residuals, x0, method='trf', diff_step=2e-3, xtol=1e-8,
+                                    ftol=1e-10, max_nfev=60).x
     kept = {}
 
     def keep(u):
@@ -540,15 +542,15 @@ def _solve_pid(problem, start):
         return np.array([_PID_BAND - r_os, _PID_BAND + r_os, _PID_BAND - r_ts,
                          _PID_BAND + r_ts])
 
-    keep(fit.x)
-    optimize.minimize(objective, fit.x, method='SLSQP',
+    keep(x0)
+    optimize.minimize(objective, x0, method='SLSQP',
                       constraints=[{'type': 'ineq', 'fun': band}],
                       bounds=[(-6.0, 6.0)] * 3,
                       options={'maxiter': 25, 'ftol': 1e-6, 'eps': 2e-3})
     stable = [p for p in kept.values() if problem.margins(p.gains).stable]
     if stable:
         return max(stable, key=lambda p: (problem.margins(p.gains).gain_margin, -p.cost))
-    return problem.evaluate(gains(fit.x))
+    return problem.evaluate(gains(x0))
 
 
 def tune(plant, structure, settling_time, overshoot_percent, *, overshoot_tolerance=0.5,

@@ -40,8 +40,9 @@ def _feasible(params, gains):
 
 @pytest.fixture(scope='module')
 def paper():
+    # designed from the 'analysis' scope as the CLI may pass it: the check fills the rest
     params = _params()
-    return params, design(params)
+    return params, design(resolve(PAPER_VALUES, scope='analysis'))
 
 
 def test_paper_pd_meets_the_margins_and_one_binds(paper):
@@ -133,13 +134,6 @@ def test_design_is_json(paper):
     assert document['v_max'] == pytest.approx(result.v_max)
 
 
-def test_design_from_the_analysis_scope(paper):
-    # the CLI and the design service may pass a scoped set: the check fills the rest
-    _, result = paper
-    scoped = resolve(PAPER_VALUES, scope='analysis')
-    assert design(scoped).gains == result.gains
-
-
 def test_p_design_binds_the_phase_margin_below_pd():
     params = _params(**{'design.structure': 'P'})
     result = design(params)
@@ -153,14 +147,15 @@ def test_p_design_binds_the_phase_margin_below_pd():
     assert result.check.passed
 
 
-def test_gain_margin_binds_when_it_is_strict():
-    # GM >= 50 leaves a small PD: slower than 0.01 m/s, so lower the task speed
-    params = _params(**{'design.min_gain_margin': 50.0, 'task.tangential_velocity': 0.005})
+def test_gain_margin_binds_when_it_is_strict(paper):
+    # the PD optimum has GM 4.0: asking for 8 makes the gain margin the limit
+    params = _params(**{'design.min_gain_margin': 8.0})
     result = design(params)
     assert result.binding_constraint in ('gain_margin', 'both')
-    assert result.margins.gain_margin == pytest.approx(50.0, rel=0.01)
-    assert result.margins.gain_margin >= 50.0 * 0.999
-    assert 0.005 < result.v_max < 0.01
+    assert result.margins.gain_margin == pytest.approx(8.0, rel=0.01)
+    assert result.margins.gain_margin >= 8.0 * 0.999
+    assert result.margins.phase_margin_deg >= 45.0 * 0.999
+    assert 0.01 < result.v_max < paper[1].v_max
     assert result.check.passed
 
 

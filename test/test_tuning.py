@@ -127,7 +127,8 @@ def test_pid_max_gain_margin_objective(tuned):
     metrics = _reference_metrics(result.gains, 0.88)
     assert abs(metrics.overshoot_percent - 15.4) <= 0.5
     assert abs(metrics.settling_time - 0.88) <= 0.03 * 0.88
-    assert result.gain_margin >= tuned['PID'].gain_margin - 1e-9
+    # measured: GM 8.85 against 6.07 of the zero-pair solution it starts from
+    assert result.gain_margin > 1.2 * tuned['PID'].gain_margin
 
 
 def test_zero_overshoot_target():
