@@ -220,14 +220,15 @@ def _step_metrics(plant, gains, setpoint, stable=True):
     """Measured- and true-force step metrics of the continuous loop (longer if unsettled)."""
     from .stepmetrics import loop_simulation, step_metrics
 
-    if not setpoint > 0.0:
+    if not setpoint > 0.0 or not stable:  # no step, or a diverging one: no metrics
         nan = float('nan')
-        return (dict(overshoot_percent=nan, settling_time=nan, peak=nan),) * 2
+        settling = nan if not setpoint > 0.0 else math.inf
+        return (dict(overshoot_percent=nan, settling_time=settling, peak=nan),) * 2
     for duration in (_STEP_DURATION, 4.0 * _STEP_DURATION):
         trace = loop_simulation(plant, gains, duration, setpoint=setpoint)
         measured = step_metrics(trace.t, trace.measured_force, final=setpoint)
         true = step_metrics(trace.t, trace.true_force, final=setpoint)
-        if math.isfinite(measured.settling_time) or not stable:
+        if math.isfinite(measured.settling_time):
             break
     return _asdict(measured), _asdict(true)
 
@@ -273,6 +274,11 @@ def analysis_summary(params):
     wavelength = params['surface.wavelength']
     omega = 2.0 * math.pi * speed / wavelength
     omega_max = sine_omega_max(plant, gains, amplitude, e_max)
+    if omega > 0.0:
+        sine_error = sine_force_error_amplitude(plant, gains, omega, amplitude)
+        sine_error_paper = sine_force_error_amplitude_paper(plant, gains, omega, amplitude)
+    else:  # no tangential motion: the surface is a constant offset, rejected by the loop
+        sine_error = sine_error_paper = 0.0
     document = {
         **_margin_fields(margins),
         'kp_only_gain_margin': margins.kp_only_gain_margin,
@@ -306,9 +312,8 @@ def analysis_summary(params):
             'amplitude': amplitude,
             'wavelength': wavelength,
             'omega': omega,
-            'force_error_amplitude': sine_force_error_amplitude(plant, gains, omega, amplitude),
-            'force_error_amplitude_paper': sine_force_error_amplitude_paper(
-                plant, gains, omega, amplitude),
+            'force_error_amplitude': sine_error,
+            'force_error_amplitude_paper': sine_error_paper,
             'max_force_error': e_max,
             'omega_max': omega_max,
             'v_max': sine_v_max(plant, gains, amplitude, e_max, wavelength),
@@ -324,7 +329,8 @@ def analysis_summary(params):
 
 def _analysis_rows(doc):
     gains = doc['gains']
-    rows = [
+    rows = [] if doc['stable'] else [('UNSTABLE closed loop (Nyquist, exact delay)', None, '')]
+    rows += [
         ('gains', None, ''),
         ('kp', gains['kp'], '(m/s)/N'),
         ('kd', gains['kd'], 'm/N'),

@@ -282,3 +282,24 @@ def test_analysis_commands_do_not_import_the_plugins():
                             text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == '[]'
+
+
+def test_unstable_loop_is_flagged_without_step_metrics(capsys):
+    # Kp 12x the paper's PD: far beyond the Kp-only margin of 8.2.
+    status, out, err = _run(capsys, 'analyze', '--json', '--set', 'pid.kp=0.05')
+    assert status == 0, err
+    doc = json.loads(out)
+    assert doc['stable'] is False
+    assert doc['gain_margin'] < 1.0
+    assert doc['step']['overshoot_percent'] == 'nan'
+    assert doc['step']['settling_time'] == 'inf'
+    status, out, _ = _run(capsys, 'analyze', '--set', 'pid.kp=0.05')
+    assert out.splitlines()[1] == 'UNSTABLE closed loop (Nyquist, exact delay)'
+
+
+def test_no_tangential_motion_means_no_surface_error(capsys):
+    status, out, err = _run(capsys, 'analyze', '--json', '--set', 'task.tangential_velocity=0')
+    assert status == 0, err
+    doc = json.loads(out)
+    assert doc['ramp']['rate'] == 0.0 and doc['ramp']['steady_state_error'] == 0.0
+    assert doc['sine']['omega'] == 0.0 and doc['sine']['force_error_amplitude'] == 0.0
