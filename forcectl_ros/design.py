@@ -455,8 +455,11 @@ def _search(task):
         return np.array([*task.slack(gains), *(z[-1] - value for value in pieces)])
 
     bounds = space.bounds + [(None, None)]
-    starts = 2
-    for x0 in candidates[order[:starts]]:
+    # two starts: the best grid point and the best one of another shape (another basin)
+    first = candidates[order[0]]
+    others = [candidates[i] for i in order[1:]
+              if space.size == 1 or not np.allclose(candidates[i][1:], first[1:])]
+    for x0 in [first] + others[:1]:
         consider(x0)
         z0 = np.append(x0, task.cost(space.gains(x0)) + 1e-3)
         optimize.minimize(objective, z0, jac=gradient, method='SLSQP', bounds=bounds,
