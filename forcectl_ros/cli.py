@@ -408,6 +408,8 @@ def _design_rows(doc):
         *_margin_rows(doc),
         ('discrete gain margin', doc['discrete']['gain_margin'], ''),
         ('task', None, ''),
+        ('surface profile', doc.get('profile', '-'), ''),
+        ('objective', doc.get('objective', '-'), ''),
         ('v_max', doc['v_max'], 'm/s'),
         ('binding constraint', doc['binding_constraint'], ''),
         ('simulated check', None, ''),
