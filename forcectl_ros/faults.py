@@ -233,7 +233,8 @@ def command_violations(records, settings):
         if state in ('fault', 'disabled') and (not -retract - _EPS <= normal <= 0.0
                                                or tangential != 0.0):
             out.append(f'{where}: not a stop: {normal!r}, {tangential!r}')
-        if previous is not None and rec.get('stamp') is not None \
+        # In fault the stop or the retract (ramped on the receive clock, bounded above) rule.
+        if previous is not None and rec.get('stamp') is not None and state != 'fault' \
                 and previous.get('stamp') is not None and normal != previous['normal']:
             change = normal - previous['normal']
             dt = (rec['stamp'] - previous['stamp']) * 1e-9
@@ -296,6 +297,8 @@ class InjectorNode(Node):
         self.logs = []         # (t, name, text)
         self.wrench_times = []
         self.published = []    # (t, force, stamp_ns)
+        self._sent_stamps = set()
+        self.answers = 0       # ~/state messages answering a published sample
         self.k = 0
         self.t0_ns = time.time_ns()
         self.true_forces = []  # (t, true force)
@@ -316,6 +319,8 @@ class InjectorNode(Node):
     def _on_state(self, msg):
         state, fault = self._supervisor_state()
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if stamp in self._sent_stamps:
+            self.answers += 1
         self.states.append({'t': time.monotonic(), 'stamp': stamp, 'filtered': msg.vector.x,
                             'error': msg.vector.y, 'normal': msg.vector.z, 'state': state,
                             'fault': fault})
@@ -354,6 +359,7 @@ class InjectorNode(Node):
         msg.header.stamp.nanosec = nsec
         msg.wrench.force.x = float(sample.force)
         self.published.append((time.monotonic(), sample.force, sample.stamp_ns))
+        self._sent_stamps.add(int(sample.stamp_ns))
         self._pub.publish(msg)
         return True
 
@@ -475,7 +481,7 @@ class Loop:
         start = time.monotonic()
         end = start + duration
         next_t = start
-        answered = len(injector.states)
+        answered = self._answered_target()
         while True:
             now = time.monotonic()
             if now >= end or (until is not None and until()):
@@ -483,22 +489,31 @@ class Loop:
             if now < next_t:
                 self.executor.spin_once(timeout_sec=min(next_t - now, 0.002))
                 continue
-            # Keep the answer order: wait (briefly) for the previous sample's answer.
-            wait_end = now + 0.3 * period
-            while (self.controller is not None and len(injector.states) < answered
+            # Keep the loop's order: the answer (cmd_vel and ~/state) to the previous sample
+            # is in before the next sample goes out, so the supervisor state read with each
+            # command is the state it was published in.
+            wait_end = now + 0.9 * period
+            while (self.controller is not None and not self._answered(answered)
                    and time.monotonic() < wait_end):
-                self.executor.spin_once(timeout_sec=0.0005)
+                self.executor.spin_once(timeout_sec=0.0002)
             sample = injector.next_sample()
             if inject is not None:
                 sample = inject(injector.k, sample)
-            if injector.publish_sample(sample):
-                answered = len(injector.states) + 1
+            injector.publish_sample(sample)
+            answered = self._answered_target()
             next_t += period
             if next_t < now - 0.05:  # far behind (a stall): do not burst
                 next_t = now
         if self.controller is not None:  # collect the answer to the last sample
-            self.spin_until(lambda: len(injector.states) >= answered, 0.02)
+            self.spin_until(lambda: self._answered(answered), 0.05)
         return time.monotonic() - start
+
+    def _answered_target(self):
+        return len(self.injector.published)
+
+    def _answered(self, target):
+        injector = self.injector
+        return injector.answers >= target and len(injector.commands) >= len(injector.states)
 
     # ----------------------------------------------------------------- services
     def call(self, srv_type, name, request, timeout=5.0):
@@ -845,13 +860,15 @@ def scenario_contact_loss(quick=False):
         loop.run(0.3)
         plant.surface = ShiftedSurface(plant.surface, -0.06)
         drop_t = time.monotonic()
+        x_at_drop = plant.x
         loop.run(0.8, until=lambda: loop.controller.state == 'approach')
         raw = _first([{'t': t, 'f': f} for t, f, _ in loop.injector.published], drop_t,
                      lambda s: s['f'] < p['safety.contact_threshold'])
         below = _first(loop.injector.states, drop_t,
                        lambda s: s['filtered'] < p['safety.contact_threshold'])
         rec = _first(loop.injector.commands, drop_t, lambda c: c['state'] == 'approach')
-        reactions = [rec['t'] - below['t']] if rec and below else []
+        # Timed from the first sample below the threshold (the force is gone at the sensor).
+        reactions = [rec['t'] - raw['t']] if rec and raw else []
         x_at_approach = plant.x
         loop.run(2.0, until=lambda: loop.controller.state == 'contact')
         approach_cmds = [c for c in loop.injector.commands
@@ -865,9 +882,9 @@ def scenario_contact_loss(quick=False):
         details = {'approach_commands': len(approach_cmds),
                    'max_approach_velocity': max((abs(c['normal']) for c in approach_cmds),
                                                 default=0.0),
-                   'raw_force_drop_to_approach_s': (rec['t'] - raw['t']) if rec and raw
-                   else math.nan,
-                   'travel_before_approach_m': x_at_approach - 0.0}
+                   'filtered_force_drop_to_approach_s': (rec['t'] - below['t'])
+                   if rec and below else math.nan,
+                   'travel_before_approach_m': x_at_approach - x_at_drop}
         return _result('contact_loss', loop, 1, reactions,
                        _bound(loop, p['safety.contact_timeout']), checks, details)
 

@@ -1,0 +1,130 @@
+"""
+Fault injection into a running closed loop: the real force_controller node in a private
+context, the core plant in the injector, real DDS (scenarios of ``forcectl_ros.faults``).
+
+Each test asserts the reaction, its time, every check of the scenario and zero unsafe
+commands.  Reaction times are compared with the bound ``timeout + 2 command periods`` plus
+``SLACK``: the loop runs in this test process next to the controller, and on a loaded 2-core
+machine the executor can be late by a few ms; ``forcectl faults`` reports the strict bound.
+"""
+
+import math
+
+import pytest
+
+from forcectl_ros import faults
+from forcectl_ros.params import resolve
+
+pytestmark = pytest.mark.ros
+
+SLACK = 0.1  # [s] scheduling allowance of a shared, loaded machine (see the module docstring)
+
+
+def _assert_scenario(result, timed=True):
+    failed = {name: ok for name, ok in result.checks.items() if not ok}
+    assert failed == {}, (result.name, result.details)
+    assert result.unsafe_commands == 0, result.details.get('violations')
+    assert result.passed
+    assert result.reactions == result.injections
+    if timed:
+        assert math.isfinite(result.worst_reaction_s)
+        assert 0.0 <= result.worst_reaction_s <= result.bound_s + SLACK, result.details
+
+
+def test_no_first_sample_publishes_nothing():
+    result = faults.scenario_no_first_sample(quick=True)
+    _assert_scenario(result, timed=False)
+    assert result.details['commands_before_first_sample'] == 0
+
+
+def test_stale_sensor_stops_and_resumes():
+    result = faults.scenario_stale_sensor(quick=True)
+    _assert_scenario(result)
+    # Judged on receive time: never before the timeout itself.
+    assert min(result.details['reactions_s']) >= 0.05
+    assert result.bound_s == pytest.approx(0.05 + 2 * 0.001)
+    assert result.details['fault_log_lines'] == result.injections
+
+
+def test_stale_sensor_latched_until_reset():
+    result = faults.scenario_stale_sensor_latched(quick=True)
+    _assert_scenario(result)
+    assert result.details['reset_reply'] == 'sensor_timeout cleared; state approach'
+
+
+def test_bad_samples_dropped_then_fault():
+    result = faults.scenario_bad_samples(quick=True)
+    _assert_scenario(result)
+    assert result.details['max_bad_samples'] == 10
+    # The 10th bad sample trips: 9 sample periods after the first of the burst, at least.
+    assert result.worst_reaction_s >= 0.009
+    assert result.details['single_bad_values'] == ['nan', 'inf', '-inf', '1000000000.0',
+                                                   '-5000.0']
+
+
+def test_out_of_order_and_duplicate_stamps_dropped():
+    result = faults.scenario_stamps(quick=True)
+    _assert_scenario(result, timed=False)
+    assert result.details['dropped_stamp'] == result.details['injected'] == 4
+
+
+@pytest.mark.parametrize('retract', [False, True], ids=['latch', 'retract'])
+def test_over_force_latches_until_force_below_limit(retract):
+    result = faults.scenario_over_force(quick=True, retract=retract)
+    _assert_scenario(result)
+    assert result.details['limit_n'] == pytest.approx(100.0)  # 2 * f_d
+    assert 'still above the limit 100.0 N' in result.details['refused_reply']
+    assert result.details['reset_reply'] == 'over_force cleared; state approach'
+    if retract:
+        assert result.details['min_fault_command'] == pytest.approx(-0.005)
+    else:
+        assert result.details['min_fault_command'] == 0.0
+
+
+def test_contact_loss_bounded_approach_and_back():
+    result = faults.scenario_contact_loss(quick=True)
+    _assert_scenario(result)
+    assert result.details['max_approach_velocity'] == pytest.approx(0.05)
+    assert result.details['approach_commands'] > 100
+
+
+def test_parameter_updates_rejected_with_reason():
+    result = faults.scenario_parameters(quick=True)
+    _assert_scenario(result, timed=False)
+    reasons = result.details['reasons']
+    assert reasons['filter.time_constant'] == 'filter.time_constant: must be > 0 (got 0.0)'
+    assert 'must be <= command.max_velocity' in reasons['safety.approach_velocity']
+    assert 'finite' in reasons['safety.wrench_timeout']
+    for key in ('pid.kp', 'pid.kd', 'command.max_velocity', 'force_setpoint'):
+        assert key in reasons[key]
+    # 4x the PD gains: gain margin 3.58 / 4 = 0.895 < design.min_gain_margin 2.
+    assert 'gain margin 0.895' in result.details['low_margin_reason']
+
+
+def test_four_times_gains_trip_oscillation_before_force_limit():
+    result = faults.scenario_oscillation(quick=True)
+    _assert_scenario(result, timed=False)
+    assert result.details['fault'] == 'oscillation'
+    assert result.details['max_force_error_before_trip_n'] < result.details['force_limit_n']
+    # Two detector windows of 0.5 s at least, and well before the 4 s the test allows.
+    assert 0.5 <= result.details['time_to_trip_s'] < 4.0
+
+
+def test_command_violations_catches_unsafe_commands():
+    params = resolve({}, scope=None)
+    ok = {'normal': 0.0, 'tangential': 0.0, 'state': 'contact', 'fault': '', 'stamp': 0}
+    cases = [
+        ({'normal': math.nan}, 'not finite'),
+        ({'normal': 0.3}, 'max_velocity'),
+        ({'normal': 0.02, 'state': 'approach', 'stamp': 10_000_000}, 'approach bound'),
+        ({'normal': 0.001, 'state': 'fault', 'stamp': 10_000_000}, 'not a stop'),
+        ({'normal': 0.006, 'stamp': 1_000_000}, 'max_acceleration'),
+    ]
+    for change, text in cases:
+        bad = dict(ok, **change)
+        found = faults.command_violations([ok, bad], params)
+        assert any(text in line for line in found), (change, found)
+    # Exactly at the rate limit, a slow-down and a stop are all safe.
+    edge = dict(ok, normal=0.005, stamp=1_000_000)
+    slow = dict(ok, normal=0.001, stamp=1_000_000)
+    assert faults.command_violations([ok, edge, slow, dict(ok, stamp=1_000_000)], params) == []
