@@ -1,4 +1,6 @@
 """
+Fault injection into a running closed loop (scenarios of ``forcectl_ros.faults``).
+
 Fault injection into a running closed loop: the real force_controller node in a private
 context, the core plant in the injector, real DDS (scenarios of ``forcectl_ros.faults``).
 

@@ -1,4 +1,6 @@
 """
+Process death of the plant or the controller in a running loop.
+
 Process death: the venv's ``sim_plant`` and ``force_controller`` console scripts are killed
 in a running loop (scenarios of ``forcectl_ros.faults``; real DDS, no mocks).
 """

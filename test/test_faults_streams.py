@@ -1,4 +1,6 @@
 """
+Property tests through the node: random input streams give bounded commands.
+
 Property tests through the node: random input streams (NaN, Inf, huge values, zero and
 negative stamp steps, bursts, gaps) from an in-process publisher into the real
 force_controller node; every published command must be finite, within
