@@ -475,7 +475,7 @@ def simulation_summary(params, result):
 
 
 _CSV_COLUMNS = ('t', 'setpoint', 'true_force', 'measured_force', 'filtered_force', 'command',
-                'x', 'y', 'surface_x')
+                'x', 'y', 'surface_x', 'tangential_command')
 
 
 def write_csv(path, result):
@@ -488,7 +488,7 @@ def write_csv(path, result):
         Output file.
     result : SimulationResult
         Arrays ``t, setpoint, true_force, measured_force, filtered_force, command, x, y,
-        surface_x``.
+        surface_x, tangential_command`` (those it has, in this order).
     """
     import numpy as np
 
