@@ -213,7 +213,6 @@ class _Recorder:
         self.node = Node('forcectl_demo', context=context)
         self.truth = []     # (time, true_force, measured_force, x, y, surface_x, recv)
         self.state = []     # (stamp, filtered_force, error, command, recv)
-        self._lock = threading.Lock()
         self.node.create_subscription(Float64MultiArray, '/sim_plant/truth', self._on_truth,
                                       STATE_QOS)
         self.node.create_subscription(Vector3Stamped, '/force_controller/state',
@@ -253,13 +252,13 @@ class _Recorder:
             if not process.alive():
                 raise DemoError(process.failure())
 
-    def wait_until(self, condition, timeout, what):
+    def wait_until(self, condition, timeout, what, poll=0.01):
         deadline = time.monotonic() + timeout
         while not condition():
             self.check_processes()
             if time.monotonic() > deadline:
                 raise DemoError(f'timed out after {timeout:g} s waiting for {what}')
-            time.sleep(0.01)
+            time.sleep(poll)
 
     def wait_for_services(self, timeout):
         for client in (self.enable, self.controller_params, self.plant_params, self.design):
@@ -458,8 +457,10 @@ def _scenario(recorder, params, timing, marks, facts):
     facts['sine_start_time'] = recorder.sim_time()
     periods = max(1, math.ceil(timing.sine_periods))
     zero = start + periods * wavelength   # a zero of the sine, rising
+    # Poll fast: the ramp replaces the sine at its zero, the sooner the smaller the jump.
     recorder.wait_until(lambda: recorder.latest()[4] >= zero,
-                        max(20.0, 6.0 * periods * _SINE_PERIOD), 'the end of the sine')
+                        max(20.0, 6.0 * periods * _SINE_PERIOD), 'the end of the sine',
+                        poll=0.001)
     facts['sine_end_time'] = recorder.sim_time()
 
     slope = params['surface.slope']
