@@ -88,12 +88,16 @@ def demo_domain_id(pid=None):
     """
     Return the private ROS domain of a demo run: ``FORCECTL_DEMO_DOMAIN`` or from the pid.
 
-    The ids 1..100 are inside the range every RMW accepts and avoid the default 0.
+    The ids 1..100 are inside the range every RMW accepts and avoid the default 0; the
+    caller's own ``ROS_DOMAIN_ID`` (a test session, a running system) is skipped.
     """
     override = os.environ.get('FORCECTL_DEMO_DOMAIN')
     if override:
         return int(override)
-    return 1 + (os.getpid() if pid is None else pid) % 100
+    domain = 1 + (os.getpid() if pid is None else pid) % 100
+    if os.environ.get('ROS_DOMAIN_ID') == str(domain):
+        domain = 1 + domain % 100
+    return domain
 
 
 def _executable(name):
