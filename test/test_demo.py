@@ -135,3 +135,18 @@ def test_a_dead_node_is_named_with_its_last_lines(tmp_path):
     assert err.startswith('forcectl: error: demo: sim_plant exited with status -9; last lines '
                           f'of {tmp_path / "logs" / "sim_plant.log"}')
     assert all(_gone(pid) for pid in pids.values()), pids
+
+
+@pytest.mark.parametrize(('pid', 'caller', 'expected'), [
+    (7, '50', 8), (7, '8', 9), (99, '100', 1), (100, None, 1), (12345, None, 46)])
+def test_private_domain_from_the_pid_avoids_the_callers(monkeypatch, pid, caller, expected):
+    from forcectl_ros.demo import demo_domain_id
+
+    monkeypatch.delenv('FORCECTL_DEMO_DOMAIN', raising=False)
+    if caller is None:
+        monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
+    else:
+        monkeypatch.setenv('ROS_DOMAIN_ID', caller)
+    assert demo_domain_id(pid) == expected
+    monkeypatch.setenv('FORCECTL_DEMO_DOMAIN', '42')
+    assert demo_domain_id(pid) == 42
