@@ -151,3 +151,18 @@ def test_report_shows_the_numbers(report_dir):
         assert text in page, text
     # GM of the PD (3.581, 11.08 dB) and e_ss = 0.00314/0.004211 = 0.7457 N.
     assert '3.581' in page and '11.08' in page and '0.7457' in page
+
+
+def test_computed_reproduction_rows_hold_the_papers_numbers():
+    from forcectl_ros.report import reproduction_rows
+
+    rows = {quantity: (paper, ours) for quantity, paper, ours, _ in reproduction_rows(PLANT)}
+    paper, ours = rows['PD gain margin [dB]']
+    assert (paper, ours) == (11.1, pytest.approx(11.08, abs=0.01))
+    assert rows['PID gain margin [dB]'][1] == pytest.approx(15.97, abs=0.01)
+    assert rows['e_ss for M = 0.00314 (Fig. 9) [N]'][1] == pytest.approx(0.7457, abs=1e-4)
+    assert rows['e_ss for 4M, Kp = 0.013 (Fig. 14) [N]'][1] == pytest.approx(0.9662, abs=1e-3)
+    assert rows['PD overshoot (Table 1) [%]'][1] == pytest.approx(14.4, abs=0.5)
+    assert rows['root locus gain for zeta = 0.7 (Fig. 15)'][1] == pytest.approx(0.231, abs=0.01)
+    v_max = rows['v_max ramp, Kp = 0.005, e_max = 3 N (Fig. 20) [m/s]'][1]
+    assert v_max == pytest.approx(3.0 * 0.005 / 0.314, rel=1e-6)
