@@ -295,6 +295,53 @@ class _Recorder:
     def latest(self):
         return self.truth[-1] if self.truth else None
 
+    def tail(self, seconds):
+        """Return the ``~/truth`` samples of the last ``seconds`` of simulated time."""
+        truth = self.truth
+        if not truth:
+            return []
+        end = truth[-1][0]
+        i = len(truth) - 1
+        while i > 0 and truth[i - 1][0] > end - seconds:
+            i -= 1
+        return truth[i:]
+
+    def wait_settled(self, minimum, longest, window, tolerance, what):
+        """
+        Wait ``minimum`` s of simulated time, then until the true force is steady.
+
+        Steady: its peak-to-peak over the last ``window`` s is at most ``tolerance`` N;
+        give up waiting (and go on) after ``longest`` s.  A loop slowed down by a busy
+        machine then still reaches its steady state before it is measured.
+        """
+        start = self.sim_time()
+
+        def settled():
+            now = self.sim_time()
+            if now < start + minimum:
+                return False
+            if now >= start + longest:
+                return True
+            forces = [row[1] for row in self.tail(window)]
+            return len(forces) > 10 and max(forces) - min(forces) <= tolerance
+
+        self.wait_until(settled, max(10.0, 6.0 * longest), what)
+
+    def sine_periods_agree(self, zero, wavelength, f_d, tolerance=0.1):
+        """Return whether the error amplitudes of the two periods before ``zero`` agree."""
+        last, previous = [], []
+        for row in reversed(self.truth):
+            y = row[4]
+            if y < zero - 2.0 * wavelength:
+                break
+            if y <= zero:
+                (last if y > zero - wavelength else previous).append(f_d - row[1])
+        if len(last) < 10 or len(previous) < 10:
+            return False
+        a_last = (max(last) - min(last)) / 2.0
+        a_previous = (max(previous) - min(previous)) / 2.0
+        return abs(a_last - a_previous) <= tolerance * max(a_last, 1e-9)
+
     def wait_sim(self, duration, what):
         start = self.sim_time()
         # Real time or lockstep: simulated time advances at its own pace; allow a slow loop.
@@ -460,11 +507,17 @@ def _scenario(recorder, params, timing, marks, facts):
     marks.append(('sine', recorder.sim_time()))
     facts['sine_start_time'] = recorder.sim_time()
     periods = max(1, math.ceil(timing.sine_periods))
-    zero = start + periods * wavelength   # a zero of the sine, rising
-    # Poll fast: the ramp replaces the sine at its zero, the sooner the smaller the jump.
-    recorder.wait_until(lambda: recorder.latest()[4] >= zero,
-                        max(20.0, 6.0 * periods * _SINE_PERIOD), 'the end of the sine',
-                        poll=0.001)
+    while True:
+        zero = start + periods * wavelength   # a zero of the sine, rising
+        # Poll fast: the ramp replaces the sine at its zero, the sooner the smaller the jump.
+        recorder.wait_until(lambda end=zero: recorder.latest()[4] >= end,
+                            max(20.0, 6.0 * _SINE_PERIOD), 'the end of a sine period',
+                            poll=0.001)
+        if periods >= 2 * max(2, math.ceil(timing.sine_periods)) or \
+                recorder.sine_periods_agree(zero, wavelength, f_d):
+            break
+        periods += 1   # not steady yet (a slow loop on a busy machine): one more period
+    facts['sine_periods'] = periods
     facts['sine_end_time'] = recorder.sim_time()
 
     slope = params['surface.slope']
@@ -473,7 +526,7 @@ def _scenario(recorder, params, timing, marks, facts):
         'surface.slope': float(slope), 'surface.start': float(zero),
         'surface.profile': 'ramp'})
     marks.append(('ramp', recorder.sim_time()))
-    recorder.wait_sim(timing.ramp, 'the ramp')
+    recorder.wait_settled(timing.ramp, 3.0 * timing.ramp, timing.average, 0.05, 'the ramp')
     facts['ramp_end_time'] = recorder.sim_time()
 
     _say('demo: ask force_design for gains (apply_to force_controller)')
@@ -493,7 +546,8 @@ def _scenario(recorder, params, timing, marks, facts):
     marks.append(('designed gains', recorder.sim_time()))
     _say('demo: designed gains kp={kp:.5g} kd={kd:.5g} ki={ki:.5g} applied'.format(
         **design['gains']))
-    recorder.wait_sim(timing.ramp_designed, 'the ramp with the designed gains')
+    recorder.wait_settled(timing.ramp_designed, 3.0 * timing.ramp_designed, timing.average,
+                          0.05, 'the ramp with the designed gains')
     facts['end_time'] = recorder.sim_time()
     recorder.call(recorder.enable, SetBool.Request(data=False), 5.0,
                   '/force_controller/enable (off)')
@@ -709,6 +763,7 @@ def run_demo(args):
                 'failure': str(failure) if failure is not None else None,
                 'samples': {'truth': int(len(truth)), 'state': int(len(state))},
                 'lockstep': bool(args.lockstep), 'phases': marks,
+                'sine_periods': facts.get('sine_periods'),
                 'elapsed': time.monotonic() - started}
     from .jsonio import to_json
 
