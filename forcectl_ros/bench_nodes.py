@@ -29,7 +29,7 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
+from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped, WrenchStamped
 from rclpy.executors import (
     ExternalShutdownException,
     MultiThreadedExecutor,
@@ -152,12 +152,16 @@ class DriverNode(Node):
     (``angular.z``, the relay) or the sample's stamp (TwistStamped), else in arrival order.
     """
 
-    def __init__(self, *, stamped=False, tag=False, force=50.0, amplitude=1.0, **kwargs):
+    def __init__(self, *, stamped=False, tag=False, state_topic='', force=50.0, amplitude=1.0,
+                 **kwargs):
         super().__init__('bench_driver', **kwargs)
         self._pub = self.create_publisher(WrenchStamped, 'wrench', qos_profile_sensor_data)
-        reply_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+        reply_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         reply_type = TwistStamped if stamped else Twist
         self._sub = self.create_subscription(reply_type, 'cmd_vel', self._on_reply, reply_qos)
+        self.state_stamps = []   # header stamps of the controller's ~/state, in order
+        if state_topic:
+            self.create_subscription(Vector3Stamped, state_topic, self._on_state, reply_qos)
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
         self._msg = WrenchStamped()
         self._force = force
@@ -169,6 +173,7 @@ class DriverNode(Node):
         self.stamp_index = {}
         self.replies = []        # (receive_ns, tag) with tag = seq, ('stamp', s, ns) or None
         self.diagnostics = {}
+        self.diagnostics_log = []
 
     def wait_for_peer(self, executor, timeout):
         """Spin until the target's subscription and publisher are matched (or timeout)."""
@@ -189,8 +194,7 @@ class DriverNode(Node):
         msg.wrench.force.x = self._force + self._amplitude * math.sin(4.0 * math.pi * t)
         if self._tag:
             msg.wrench.force.z = float(self.seq + 1)
-        if self._stamped:
-            self.stamp_index[(sec, nsec)] = self.seq
+        self.stamp_index[(sec, nsec)] = self.seq
         self.send_ns.append(time.perf_counter_ns())
         self._pub.publish(msg)
         self.seq += 1
@@ -204,15 +208,22 @@ class DriverNode(Node):
         tag = msg.angular.z
         self.replies.append((now, int(tag) - 1 if tag >= 1.0 else None))
 
+    def _on_state(self, msg):
+        self.state_stamps.append((msg.header.stamp.sec, msg.header.stamp.nanosec))
+
     def _on_diagnostics(self, msg):
+        now = time.perf_counter_ns()
         for status in msg.status:
-            self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+            values = {kv.key: kv.value for kv in status.values}
+            self.diagnostics[status.name] = values
+            self.diagnostics_log.append((now, status.name, values))
 
 
 def _run_phase(node, executor, rate, duration, target_pid, drain=0.1):
     period_ns = int(round(1e9 / rate))
     first = node.seq
     node.replies.clear()
+    node.state_stamps.clear()
     start_index = len(node.send_ns)
     cpu0 = cpu_seconds(target_pid) if target_pid else math.nan
     own0 = time.process_time()
@@ -238,16 +249,34 @@ def _run_phase(node, executor, rate, duration, target_pid, drain=0.1):
     replies = list(node.replies)
     latencies = []
     tagged = [r for r in replies if r[1] is not None and first <= r[1] < first + count]
+    states = list(node.state_stamps)
     if len(tagged) == len(replies) and replies:
         matching = 'exact'
         for receive_ns, seq in tagged:
             latencies.append((receive_ns - sends[seq - first]) * 1e-6)
+    elif states and len(states) == len(replies):
+        # cmd_vel and ~/state leave the controller together, both reliable: the n-th of
+        # each belong to the same sample, whose stamp names it.
+        matching = 'exact_by_state_stamp'
+        for (receive_ns, _), key in zip(replies, states):
+            seq = node.stamp_index.get(key)
+            if seq is not None and first <= seq < first + count:
+                latencies.append((receive_ns - sends[seq - first]) * 1e-6)
     else:
         matching = 'arrival_order'
         for (receive_ns, _), send_ns in zip(replies, sends):
             latencies.append((receive_ns - send_ns) * 1e-6)
     wall = (wall1 - wall0) * 1e-9
     gaps = [(b - a) * 1e-6 for a, b in zip(sends, sends[1:])]
+    # The controller's own receive -> publish time from its /diagnostics windows (1 Hz).
+    own = [v for t, name, v in node.diagnostics_log
+           if wall0 <= t <= drain_end and 'latency_mean_us' in v]
+    node_latency = {
+        'windows': len(own),
+        'mean_us': (sum(float(v['latency_mean_us']) for v in own) / len(own)) if own
+        else math.nan,
+        'max_us': max((float(v['latency_max_us']) for v in own), default=math.nan),
+    }
     return {
         'rate_hz': rate,
         'duration_s': wall,
@@ -263,12 +292,14 @@ def _run_phase(node, executor, rate, duration, target_pid, drain=0.1):
         'driver_cpu_percent': 100.0 * (own1 - own0) / wall if wall > 0 else math.nan,
         'send_gap_p99_ms': percentile(gaps, 99),
         'achieved_rate_hz': (count - 1) / wall if wall > 0 and count > 1 else math.nan,
+        'node_latency': node_latency,
     }
 
 
 def _driver(options, ros_args):
     rclpy.init(args=ros_args)
-    node = DriverNode(stamped=options.stamped, tag=options.tag, force=options.force,
+    node = DriverNode(stamped=options.stamped, tag=options.tag,
+                      state_topic=options.state_topic, force=options.force,
                       amplitude=options.amplitude)
     executor = make_executor(options.executor) or SingleThreadedExecutor()
     executor.add_node(node)
@@ -281,8 +312,12 @@ def _driver(options, ros_args):
             for rate in options.rates:
                 phase = _run_phase(node, executor, rate, options.duration, options.target_pid)
                 result['phases'].append(phase)
-                if options.stop_on_fail and not (phase['lost'] == 0
-                                                 and phase['p99_ms'] < options.p99_limit_ms):
+            result['sweep'] = []
+            for rate in options.sweep:
+                phase = _run_phase(node, executor, rate, options.sweep_duration,
+                                   options.target_pid)
+                result['sweep'].append(phase)
+                if not (phase['lost'] == 0 and phase['p99_ms'] < options.p99_limit_ms):
                     break
             # Let one more diagnostics message arrive (1 Hz default).
             deadline = time.monotonic() + options.diagnostics_wait
@@ -342,10 +377,15 @@ def _parser():
     driver.add_argument('--target-pid', type=int, default=0)
     driver.add_argument('--stamped', action='store_true', help='replies are TwistStamped')
     driver.add_argument('--tag', action='store_true', help='sequence number in force.z')
+    driver.add_argument('--state-topic', default='',
+                        help="the controller's ~/state topic: pairs replies with samples")
     driver.add_argument('--force', type=float, default=50.0, help='mean force [N]')
     driver.add_argument('--amplitude', type=float, default=1.0, help='2 Hz sine [N]')
-    driver.add_argument('--stop-on-fail', action='store_true')
-    driver.add_argument('--p99-limit-ms', type=float, default=2.0)
+    driver.add_argument('--sweep', type=float, nargs='*', default=[],
+                        help='rates tried after the main phases, up to the first failure')
+    driver.add_argument('--sweep-duration', type=float, default=2.0, help='per rate [s]')
+    driver.add_argument('--p99-limit-ms', type=float, default=2.0,
+                        help='sweep: a rate is sustained with no loss and p99 below this')
     driver.add_argument('--discovery-timeout', type=float, default=10.0)
     driver.add_argument('--diagnostics-wait', type=float, default=0.0)
     return parser

@@ -1,0 +1,598 @@
+"""
+``forcectl bench``: the controller at 1 kHz beside a bare relay, closed-loop fidelity, core speed.
+
+Sections of the JSON document:
+
+``machine``
+    CPU, cores, Python, rclpy and RMW, load average before and after.
+``latency``
+    A driver process (:mod:`forcectl_ros.bench_nodes`) publishes WrenchStamped at 1 kHz and
+    times the Twist coming back; the target is (a) the real ``force_controller`` console
+    script, (b) the bare relay (same topics, no computation), each in its own process, one
+    after the other in the same run.  ``latency.controller`` and ``latency.relay`` hold
+    ``p50_ms, p99_ms, max_ms, lost, cpu_percent`` (round trip; CPU share of one core of the
+    target from ``/proc/<pid>/stat``); ``latency.ratio_p99`` is controller / relay;
+    ``latency.controller.node_latency_mean_us`` is the node's own receive -> publish time
+    from its ``/diagnostics``.
+``max_rate``
+    Highest input rate of a sweep with no loss and p99 round trip < 2 ms, per target.
+``experiments``
+    The same 1 kHz measurement with other rclpy set-ups: executors for the relay and for the
+    controller node class, a new Twist per sample instead of a reused one.
+``fidelity``
+    sim_plant + force_controller (processes, real time at 1 kHz, over DDS) against the
+    offline :func:`forcectl_ros.simulation.simulate` of the same supervised step:
+    ``rms_percent`` of f_d, and the extra effective delay (the extra plant delay with which
+    the offline run fits the DDS run best).
+``core``
+    Margins of one loop, a 200 x 200 design sweep, 60 s simulations (nonlinear and linear),
+    design service request latency.
+
+This is shell code: it starts processes and imports rclpy.
+"""
+
+import json
+import math
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+from .bench_nodes import percentile
+
+__all__ = [
+    'machine',
+    'measure_latency',
+    'fidelity',
+    'core_speed',
+    'design_service_latency',
+    'run_bench',
+    'format_report',
+    'add_arguments',
+    'run',
+]
+
+_VENV_BIN = os.path.dirname(sys.executable)
+_SWEEP = (1000.0, 2000.0, 3000.0, 4000.0, 6000.0, 8000.0)
+
+
+def _env():
+    env = os.environ.copy()
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('ROS_DOMAIN_ID', str(151 + os.getpid() % 80))
+    env.setdefault('ROS_LOG_DIR', os.path.join(tempfile.gettempdir(), 'forcectl_bench_log'))
+    return env
+
+
+def _start(command, env):
+    log = tempfile.TemporaryFile(mode='w+')
+    proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env,
+                            start_new_session=True)
+    proc.log = log
+    return proc
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGINT)
+            proc.wait(timeout=5)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(timeout=5)
+    proc.log.close()
+
+
+def machine():
+    """Describe the machine: CPU model, cores, OS, Python, rclpy, RMW and load average."""
+    model = platform.processor() or ''
+    try:
+        with open('/proc/cpuinfo', encoding='ascii', errors='replace') as stream:
+            for line in stream:
+                if line.startswith('model name'):
+                    model = line.split(':', 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        from importlib.metadata import version
+        rclpy_version = version('ros-jazzy-rclpy')
+    except Exception:  # noqa: BLE001 - metadata absent in a colcon install
+        rclpy_version = 'unknown'
+    return {
+        'cpu': model,
+        'cores': os.cpu_count(),
+        'system': f'{platform.system()} {platform.release()}',
+        'python': platform.python_version(),
+        'rclpy': rclpy_version,
+        'rmw': os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp (default)'),
+        'load_average': list(os.getloadavg()),
+    }
+
+
+def _driver(env, namespace, target_pid, rates, duration, sweep=(), sweep_duration=1.0,
+            tag=False):
+    command = [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'driver',
+               '--target-pid', str(target_pid), '--duration', str(duration),
+               '--rates', *[str(r) for r in rates], '--warmup', str(min(1.0, duration)),
+               '--sweep-duration', str(sweep_duration)]
+    if sweep:
+        command += ['--sweep', *[str(r) for r in sweep]]
+    if tag:
+        command.append('--tag')
+    else:
+        command += ['--state-topic', f'{namespace}/force_controller/state']
+    command += ['--ros-args', '-r', f'__ns:={namespace}']
+    timeout = 60.0 + duration * len(rates) + sweep_duration * len(sweep)
+    done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=timeout)
+    for line in reversed(done.stdout.splitlines()):
+        if line.startswith('{'):
+            return json.loads(line)
+    raise RuntimeError(f'bench driver failed (status {done.returncode}): '
+                       f'{done.stderr.strip()[-400:]}')
+
+
+def _target_command(kind, namespace, executor=None, reuse=True):
+    ns = ['-r', f'__ns:={namespace}']
+    if kind == 'controller':
+        params = ['-p', 'autostart:=true']
+        if executor is None:
+            return [os.path.join(_VENV_BIN, 'force_controller'), '--ros-args', *ns, *params]
+        return [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'controller', '--executor',
+                executor, '--ros-args', *ns, *params]
+    command = [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'relay',
+               '--executor', executor or 'single']
+    if not reuse:
+        command.append('--no-reuse')
+    return command + ['--ros-args', *ns]
+
+
+def _summary(phase):
+    keys = ('p50_ms', 'p99_ms', 'max_ms', 'lost', 'cpu_percent', 'sent', 'received',
+            'matching', 'achieved_rate_hz', 'driver_cpu_percent')
+    out = {key: phase[key] for key in keys}
+    out['lost'] = int(out['lost'])
+    return out
+
+
+def measure_latency(kind, window, *, sweep=(), sweep_duration=1.0, executor=None,
+                    reuse=True, env=None):
+    """
+    Measure the 1 kHz round trip through one target process.
+
+    Parameters
+    ----------
+    kind : str
+        ``'controller'`` or ``'relay'``.
+    window : float
+        Measurement time at 1 kHz [s].
+    sweep : sequence of float
+        Rates [Hz] tried afterwards (up to the first that fails).
+    sweep_duration : float
+        Time per sweep rate [s].
+    executor : str, optional
+        ``single``/``events``/``multi``/``spin_once``; None: the console script's own
+        (controller) or ``single`` (relay).
+    reuse : bool
+        Relay: publish one reused Twist (False: a new one per sample).
+    env : dict, optional
+        Process environment.
+
+    Returns
+    -------
+    dict
+        ``latency`` (the 1 kHz summary), ``sweep`` (per rate) and ``max_rate_hz``.
+    """
+    env = env or _env()
+    namespace = f'/bench_{os.getpid()}_{kind}_{int(time.monotonic() * 1000) % 100000}'
+    proc = _start(_target_command(kind, namespace, executor, reuse), env)
+    try:
+        result = _driver(env, namespace, proc.pid, [1000.0], window, sweep, sweep_duration,
+                         tag=(kind == 'relay'))
+    finally:
+        _stop(proc)
+    if result.get('error'):
+        raise RuntimeError(f'{kind}: {result["error"]}')
+    phase = result['phases'][0]
+    summary = _summary(phase)
+    if kind == 'controller':
+        own = phase['node_latency']
+        summary['node_latency_mean_us'] = own['mean_us']
+        summary['node_latency_max_us'] = own['max_us']
+        summary['node_latency_windows'] = own['windows']
+    sustained = [p['rate_hz'] for p in result.get('sweep', [])
+                 if p['lost'] == 0 and p['p99_ms'] < 2.0]
+    return {'latency': summary,
+            'sweep': [_summary(p) | {'rate_hz': p['rate_hz']} for p in result.get('sweep', [])],
+            'max_rate_hz': max(sustained) if sustained else 0.0}
+
+
+# ------------------------------------------------------------------------------ fidelity
+def _record_truth(env, namespace, duration):
+    """Start controller and plant processes, enable, and record ``~/truth``."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import SetBool
+
+    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    ns = ['-r', f'__ns:={namespace}']
+    controller = _start([os.path.join(_VENV_BIN, 'force_controller'), '--ros-args', *ns],
+                        env)
+    plant = _start([os.path.join(_VENV_BIN, 'sim_plant'), '--ros-args', *ns,
+                    '-p', 'surface.profile:=flat'], env)
+    context = Context()
+    rclpy.init(args=[], context=context)
+    node = rclpy.create_node('bench_fidelity', context=context, namespace=namespace)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    truth = {}
+    enabled = [None]
+
+    def on_truth(msg):
+        if enabled[0] is not None:
+            data = msg.data
+            truth[int(round(data[0] * 1000.0))] = (data[2], data[3])
+
+    node.create_subscription(Float64MultiArray, f'{namespace}/sim_plant/truth', on_truth,
+                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    client = node.create_client(SetBool, f'{namespace}/force_controller/enable')
+
+    def spin_until(condition, timeout):
+        deadline = time.monotonic() + timeout
+        while not condition() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        return condition()
+
+    try:
+        if not spin_until(client.service_is_ready, 30.0):
+            raise RuntimeError('fidelity: force_controller did not start')
+        future = client.call_async(SetBool.Request(data=True))
+        enabled[0] = time.monotonic()
+        if not spin_until(future.done, 10.0) or not future.result().success:
+            raise RuntimeError('fidelity: ~/enable failed')
+        end = time.monotonic() + duration
+        spin_until(lambda: time.monotonic() > end, duration + 1.0)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        _stop(controller)
+        _stop(plant)
+    return truth
+
+
+def _aligned(truth):
+    """Measured force from the sample where the tool starts to move (index -> force)."""
+    keys = sorted(truth)
+    start = next((k for k in keys if truth[k][1] > 0.0), None)
+    if start is None:
+        raise RuntimeError('fidelity: the plant never moved (no command arrived)')
+    return {k - start: truth[k][0] for k in keys if k >= start}
+
+
+def fidelity(duration=3.0, env=None):
+    """
+    Compare the closed loop over DDS in real time with the offline simulation of the step.
+
+    Both runs: the tool touches a flat surface at zero force, the controller is enabled at
+    ``t = 0`` (approach, then the PD of Table 1 to 50 N).  The traces are aligned on the
+    first sample where the tool moves and compared over ``duration`` [s].
+
+    Returns
+    -------
+    dict
+        ``rms_percent`` (RMS of the measured-force difference as % of f_d),
+        ``max_abs_difference_n``, ``extra_delay_ms`` (extra plant delay with the best
+        offline fit, parabolic refinement between whole samples), ``rms_percent_at_fit``,
+        ``samples`` compared and ``missing`` samples of the DDS trace.
+    """
+    from .params import resolve
+    from .simulation import simulate
+
+    env = env or _env()
+    namespace = f'/bench_{os.getpid()}_fidelity'
+    truth = _record_truth(env, namespace, duration + 1.0)
+    ros = _aligned(truth)
+    params = resolve({'surface.profile': 'flat'})
+    f_d = params['force_setpoint']
+    n = int(duration * 1000.0)
+
+    def offline(extra):
+        p = params.replace(**{'plant.delay': params['plant.delay'] + extra})
+        result = simulate(p, 'step', duration + 0.5, supervised=True)
+        keys = range(len(result.t))
+        trace = {k: (result.measured_force[k], result.x[k]) for k in keys}
+        return _aligned(trace)
+
+    def rms(sim):
+        diffs = [ros[k] - sim[k] for k in range(n) if k in ros and k in sim]
+        return math.sqrt(sum(d * d for d in diffs) / len(diffs)), diffs
+
+    base_rms, diffs = rms(offline(0.0))
+    fits = []
+    for extra in range(0, 7):
+        value, _ = rms(offline(extra * 1e-3))
+        fits.append(value)
+    best = min(range(len(fits)), key=fits.__getitem__)
+    refined = float(best)
+    if 0 < best < len(fits) - 1:
+        a, b, c = fits[best - 1], fits[best], fits[best + 1]
+        denominator = a - 2 * b + c
+        if denominator > 0:
+            refined = best + 0.5 * (a - c) / denominator
+    return {
+        'rms_percent': 100.0 * base_rms / f_d,
+        'max_abs_difference_n': max(abs(d) for d in diffs),
+        'extra_delay_ms': refined,
+        'rms_percent_at_fit': 100.0 * fits[best] / f_d,
+        'rms_percent_by_extra_delay_ms': [100.0 * v / f_d for v in fits],
+        'samples': len(diffs),
+        'missing': n - len(diffs),
+        'duration_s': duration,
+    }
+
+
+# ------------------------------------------------------------------------------ core
+def _timed(func, repeat):
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        func()
+        times.append(time.perf_counter() - start)
+    return min(times), percentile(times, 50)
+
+
+def core_speed(quick=False):
+    """
+    Time the core: margins of one loop, a 200 x 200 design sweep, 60 s simulations.
+
+    The design sweep is the paper's Figs. 16/18 grid: 200 control magnitudes ``K_GM``
+    (0.05 .. 1.0 of the gain margin) x 200 disturbance frequencies (0.1 .. 100 rad/s): the
+    sine force-error amplitude ``|K / (1 + L(jw))| A`` at every point and the gain margin of
+    every ``K_GM`` loop (200 :func:`stability_margins`).
+
+    Returns
+    -------
+    dict
+        Seconds (``*_s``: median of the repeats) or milliseconds (``*_ms``).
+    """
+    import numpy as np
+
+    from .margins import stability_margins
+    from .model import gains_from_params, plant_from_params, sensitivity_force_response
+    from .params import resolve
+    from .simulation import simulate, simulate_linear
+
+    params = resolve({'surface.profile': 'flat'})
+    plant = plant_from_params(params)
+    gains = gains_from_params(params)
+    repeat = 3 if quick else 10
+    _, margins_s = _timed(lambda: stability_margins(plant, gains), repeat * 3)
+    gm = stability_margins(plant, gains).gain_margin
+    scales = np.linspace(0.05, 1.0, 200) * gm
+    omega = np.logspace(-1, 2, 200)
+
+    def sweep():
+        grid = np.empty((200, 200))
+        margins = np.empty(200)
+        for i, scale in enumerate(scales):
+            scaled = gains.scaled(scale)
+            grid[i] = np.abs(sensitivity_force_response(plant, scaled, omega)) * 0.01
+            margins[i] = stability_margins(plant, scaled).gain_margin
+        return grid, margins
+
+    _, sweep_s = _timed(sweep, 1 if quick else 3)
+    _, nonlinear_s = _timed(lambda: simulate(params, 'step', 60.0), 1 if quick else 3)
+    _, supervised_s = _timed(lambda: simulate(params, 'step', 60.0, supervised=True),
+                             1 if quick else 2)
+    _, linear_s = _timed(lambda: simulate_linear(plant, gains, 60.0), repeat)
+    return {
+        'margins_ms': margins_s * 1e3,
+        'design_sweep_200x200_s': sweep_s,
+        'simulate_60s_nonlinear_s': nonlinear_s,
+        'simulate_60s_supervised_s': supervised_s,
+        'simulate_60s_linear_ms': linear_s * 1e3,
+    }
+
+
+def design_service_latency(requests=10, env=None):
+    """Time ``~/design`` requests to a running ``design_service`` process (p50/p99 [ms])."""
+    import rclpy
+    from rclpy.context import Context
+    from std_srvs.srv import Trigger
+
+    env = env or _env()
+    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    namespace = f'/bench_{os.getpid()}_design'
+    proc = _start([os.path.join(_VENV_BIN, 'design_service'), '--ros-args', '-r',
+                   f'__ns:={namespace}'], env)
+    context = Context()
+    rclpy.init(args=[], context=context)
+    node = rclpy.create_node('bench_design_client', context=context, namespace=namespace)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    client = node.create_client(Trigger, f'{namespace}/force_design/design')
+    times, ok = [], 0
+    try:
+        deadline = time.monotonic() + 30.0
+        while not client.service_is_ready() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        if not client.service_is_ready():
+            raise RuntimeError('design_service did not start')
+        for _ in range(requests):
+            start = time.perf_counter()
+            future = client.call_async(Trigger.Request())
+            end = time.monotonic() + 30.0
+            while not future.done() and time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.01)
+            times.append(time.perf_counter() - start)
+            ok += bool(future.done() and future.result().success)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        _stop(proc)
+    return {'p50_ms': percentile(times, 50) * 1e3, 'p99_ms': percentile(times, 99) * 1e3,
+            'requests': requests, 'successful': ok}
+
+
+# ------------------------------------------------------------------------------ the run
+def run_bench(quick=False, window=None, progress=None):
+    """
+    Run every section; return the JSON document (a dict).
+
+    Parameters
+    ----------
+    quick : bool
+        Short windows, fewer experiments (under 60 s).
+    window : float, optional
+        1 kHz measurement window per target [s] (default 20 s, quick 4 s); also scales the
+        other sections down when small (the smoke test).
+    progress : callable, optional
+        Called with a text line per finished section.
+    """
+    say = progress or (lambda text: None)
+    started = time.monotonic()
+    window = float(window) if window is not None else (4.0 if quick else 20.0)
+    short = window < 2.0
+    env = _env()
+    doc = {'machine': machine(), 'quick': bool(quick), 'window_s': window}
+    sweep_duration = 0.5 if short else (1.0 if quick else 2.0)
+    sweep = _SWEEP[:2] if short else _SWEEP
+    relay = measure_latency('relay', window, sweep=sweep, sweep_duration=sweep_duration,
+                            env=env)
+    say(f'relay: p99 {relay["latency"]["p99_ms"]:.3f} ms')
+    controller = measure_latency('controller', window, sweep=sweep,
+                                 sweep_duration=sweep_duration, env=env)
+    say(f'controller: p99 {controller["latency"]["p99_ms"]:.3f} ms')
+    ratio = controller['latency']['p99_ms'] / relay['latency']['p99_ms'] \
+        if relay['latency']['p99_ms'] > 0 else math.nan
+    doc['latency'] = {'rate_hz': 1000.0, 'controller': controller['latency'],
+                      'relay': relay['latency'], 'ratio_p99': ratio,
+                      'ratio_p50': controller['latency']['p50_ms'] / relay['latency']['p50_ms']
+                      if relay['latency']['p50_ms'] > 0 else math.nan}
+    doc['max_rate'] = {'controller_hz': controller['max_rate_hz'],
+                       'relay_hz': relay['max_rate_hz'], 'criterion': 'no loss, p99 < 2 ms',
+                       'controller_sweep': controller['sweep'], 'relay_sweep': relay['sweep']}
+    experiments = {}
+    if not short:
+        exp_window = 2.0 if quick else 5.0
+        variants = [('relay', 'events', True), ('relay', 'spin_once', True),
+                    ('relay', 'single', False), ('controller', 'events', True),
+                    ('controller', 'single', True)]
+        if not quick:
+            variants += [('relay', 'multi', True), ('controller', 'spin_once', True),
+                         ('controller', 'multi', True)]
+        for kind, executor, reuse in variants:
+            name = f'{kind}_{executor}' + ('' if reuse else '_new_message')
+            try:
+                result = measure_latency(kind, exp_window, executor=executor, reuse=reuse,
+                                         env=env)
+                experiments[name] = result['latency']
+            except (RuntimeError, subprocess.TimeoutExpired) as error:
+                experiments[name] = {'error': str(error)}
+        say(f'experiments: {len(experiments)}')
+    doc['experiments'] = experiments
+    doc['fidelity'] = fidelity(1.0 if short else (2.0 if quick else 3.0), env=env)
+    say(f'fidelity: {doc["fidelity"]["rms_percent"]:.3f} % of f_d')
+    doc['core'] = core_speed(quick or short)
+    doc['core']['design_service'] = design_service_latency(2 if short else (3 if quick else 10),
+                                                           env=env)
+    say('core speed')
+    doc['machine']['load_average_after'] = list(os.getloadavg())
+    doc['duration_s'] = time.monotonic() - started
+    return doc
+
+
+def _fmt(value, digits=3):
+    if isinstance(value, float):
+        return '-' if not math.isfinite(value) else f'{value:.{digits}f}'
+    return str(value)
+
+
+def format_report(doc):
+    """Return the benchmark document as text tables."""
+    lat = doc['latency']
+    lines = [f'machine: {doc["machine"]["cpu"]}, {doc["machine"]["cores"]} cores, '
+             f'Python {doc["machine"]["python"]}, rclpy {doc["machine"]["rclpy"]}, '
+             f'load {doc["machine"]["load_average"][0]:.2f} before / '
+             f'{doc["machine"]["load_average_after"][0]:.2f} after', '',
+             'round trip at 1 kHz   p50 [ms]  p99 [ms]  max [ms]  lost  CPU [% core]']
+    for name in ('controller', 'relay'):
+        r = lat[name]
+        lines.append(f'{name:<20}  {_fmt(r["p50_ms"]):>8}  {_fmt(r["p99_ms"]):>8}  '
+                     f'{_fmt(r["max_ms"]):>8}  {r["lost"]:>4}  {_fmt(r["cpu_percent"], 1):>12}')
+    lines.append(f'ratio p99 controller/relay: {_fmt(lat["ratio_p99"])}; node receive->publish '
+                 f'mean {_fmt(lat["controller"]["node_latency_mean_us"], 1)} us, max '
+                 f'{_fmt(lat["controller"]["node_latency_max_us"], 1)} us')
+    lines.append(f'highest sustainable rate (no loss, p99 < 2 ms): controller '
+                 f'{doc["max_rate"]["controller_hz"]:g} Hz, relay '
+                 f'{doc["max_rate"]["relay_hz"]:g} Hz')
+    if doc['experiments']:
+        lines += ['', 'experiment (1 kHz)            p50 [ms]  p99 [ms]  lost  CPU [% core]']
+        for name, r in doc['experiments'].items():
+            if 'error' in r:
+                lines.append(f'{name:<28}  error: {r["error"][:60]}')
+                continue
+            lines.append(f'{name:<28}  {_fmt(r["p50_ms"]):>8}  {_fmt(r["p99_ms"]):>8}  '
+                         f'{r["lost"]:>4}  {_fmt(r["cpu_percent"], 1):>12}')
+    fid = doc['fidelity']
+    core = doc['core']
+    lines += ['', f'fidelity: RMS {_fmt(fid["rms_percent"])} % of f_d over '
+              f'{fid["duration_s"]:g} s ({fid["samples"]} samples, {fid["missing"]} missing), '
+              f'extra effective delay {_fmt(fid["extra_delay_ms"], 2)} ms '
+              f'(RMS at the fit {_fmt(fid["rms_percent_at_fit"])} %)',
+              f'core: margins {_fmt(core["margins_ms"], 2)} ms, 200x200 design sweep '
+              f'{_fmt(core["design_sweep_200x200_s"])} s, simulate 60 s nonlinear '
+              f'{_fmt(core["simulate_60s_nonlinear_s"])} s (supervised '
+              f'{_fmt(core["simulate_60s_supervised_s"])} s), linear '
+              f'{_fmt(core["simulate_60s_linear_ms"], 2)} ms',
+              f'design service: p50 {_fmt(core["design_service"]["p50_ms"], 1)} ms, p99 '
+              f'{_fmt(core["design_service"]["p99_ms"], 1)} ms '
+              f'({core["design_service"]["successful"]}/{core["design_service"]["requests"]} '
+              'successful)',
+              f'bench time {doc["duration_s"]:.1f} s']
+    return '\n'.join(lines)
+
+
+def _json_safe(value):
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def add_arguments(parser):
+    """Add the options of ``forcectl bench`` to ``parser``."""
+    import argparse
+
+    parser.add_argument('--json', action='store_true', help='print one JSON document')
+    parser.add_argument('--quick', action='store_true', help='short windows (under 60 s)')
+    parser.add_argument('--window', type=float, default=None, help=argparse.SUPPRESS)
+
+
+def run(args):
+    """Run ``forcectl bench``; print the tables or the JSON document; return 0."""
+    if args.window is not None and not args.window > 0:
+        from .errors import ParameterError
+        raise ParameterError('--window', f'must be > 0 (got {args.window!r})')
+    quiet = args.json
+    doc = run_bench(args.quick, args.window,
+                    progress=None if quiet else (lambda text: print(f'  {text}',
+                                                                    file=sys.stderr)))
+    if args.json:
+        print(json.dumps(_json_safe(doc), indent=2))
+    else:
+        print(format_report(doc))
+    return 0
