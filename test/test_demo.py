@@ -88,12 +88,13 @@ def test_demo_leaves_no_process_behind(quick_demo):
 
 
 def test_ctrl_c_stops_the_nodes(tmp_path):
+    # Interrupted while the nodes start up (the moment a user most often gives up).
     process = subprocess.Popen(_command('demo', '--quick', '--out', str(tmp_path)), cwd=ROOT,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = ''
     deadline = time.monotonic() + 60.0
     try:
-        while 'enable the controller' not in seen:
+        while 'started design_service' not in seen:
             line = process.stdout.readline()
             assert line, f'demo ended early: {seen}{process.stderr.read()}'
             seen += line
