@@ -46,6 +46,11 @@ clamps.
 A sample with a non-finite force or a non-finite or non-positive ``dt`` never
 reaches the filter or the derivative: it is ignored and the previous command
 is returned.  Every returned command is finite and within the bounds.
+
+``update(..., restart=True)`` marks a discontinuity (the supervisor's stamp
+jump): the derivative restarts on that sample (``rate = 0``, no kick from
+whatever the force did during the jump); the filter, integral and rate limit
+use the ``dt`` passed (the supervisor passes a capped one).
 """
 
 import math
@@ -336,7 +341,7 @@ class ForceControlLaw:
             self._cmd = min(self._vmax, max(-self._vmax, float(command)))
 
     # ----------------------------------------------------------------- update
-    def update(self, force, dt, *, max_velocity=None, hold_integral=False):
+    def update(self, force, dt, *, max_velocity=None, hold_integral=False, restart=False):
         """
         Process one sample and return the normal velocity command.
 
@@ -352,6 +357,10 @@ class ForceControlLaw:
             ``command.max_velocity``.
         hold_integral : bool
             Freeze the integral (the supervisor's approach state).
+        restart : bool
+            The sample follows a discontinuity of the stamps: the derivative
+            memory restarts (``D = 0`` on this sample, the next one differences
+            against it).
 
         Returns
         -------
@@ -379,7 +388,7 @@ class ForceControlLaw:
         e = self._setpoint - yf
         s = e if self._on_error else -yf
         tf = self._tf
-        rate = (tf * self._rate + (s - self._s_prev)) / (tf + dt)
+        rate = 0.0 if restart else (tf * self._rate + (s - self._s_prev)) / (tf + dt)
         p = self._kp * e
         d = self._kd * rate
         bump = self._bump

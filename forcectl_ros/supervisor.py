@@ -19,6 +19,14 @@ Behaviour
 - Stamps not after the last accepted one (out of order, duplicate): dropped and
   counted; so ``dt > 0`` always reaches the law.  The first sample's ``dt`` is
   the nominal ``1/control.rate``.
+- Stamp discontinuity: a stamp step larger than ``safety.wrench_timeout`` (a
+  sensor clock step, a driver restart, the first sample after a silence) is
+  not elapsed time.  The law gets ``dt = min(1/control.rate, wrench_timeout)``
+  for its filter, integral and rate limit, its derivative restarts (no kick),
+  the tangential rate limit uses the same ``dt``, and the supervisor's own
+  timers (contact timeout, oscillation windows) run on the stamps minus the
+  skipped time.  Counted in ``status().discontinuities``.  Deterministic from
+  the stamps alone (receive times never enter ``dt``).
 - Over-force: filtered force above the limit (``safety.force_limit``, 0 =
   2 * f_d) -> fault ``over_force`` (latched), zero command, optionally a
   bounded retract at ``-safety.retract_velocity`` for ``safety.retract_time``
@@ -26,10 +34,13 @@ Behaviour
   :meth:`reset` refuses while the filtered force is still above the limit.
 - Contact: after enable (and after a reset) the state is ``approach``
   (tangential 0, integral frozen, ``|v| <= safety.approach_velocity``) until
-  the filtered force exceeds ``contact_threshold + contact_hysteresis``;
-  in ``contact`` the tangential velocity is ``task.tangential_velocity``; the
-  filtered force below ``contact_threshold`` for ``contact_timeout`` (stamps)
-  -> ``approach``.
+  both the filtered and the raw (accepted, tared) force exceed
+  ``contact_threshold + contact_hysteresis``; in ``contact`` the tangential
+  velocity is ``task.tangential_velocity``; the raw force (or the filtered
+  force) below ``contact_threshold`` for ``contact_timeout`` (stamps) ->
+  ``approach``.  The raw criterion reacts to a surface that drops away
+  without the filter's lag (tau_LP = 50 ms needs ~160 ms to fall from 50 N to
+  2 N).
 - Oscillation: in contact, the peak ``|e|`` of consecutive windows of
   ``safety.oscillation_window`` (stamps) is tracked with the number of sign
   changes of ``e`` (hysteresis ``0.2 * oscillation_threshold``).  The fault
@@ -282,6 +293,11 @@ class SupervisorStatus:
     transitions : int
         Number of transitions so far.
     last_transition : Transition or None
+    discontinuities : int
+        Accepted samples whose stamp step exceeded ``safety.wrench_timeout``
+        (handled as one nominal sample period, derivative restarted).
+    last_discontinuity : float
+        The last such stamp step [s] (``nan`` if none).
     """
 
     state: str
@@ -303,6 +319,8 @@ class SupervisorStatus:
     tare_pending: int
     transitions: int
     last_transition: Transition = field(default=None)
+    discontinuities: int = 0
+    last_discontinuity: float = math.nan
 
 
 class OscillationDetector:
@@ -457,7 +475,11 @@ class Supervisor:
         self._consecutive_bad = 0
         self._last_stamp = None
         self._last_receive = None
+        self._skipped = 0.0
+        self._discontinuities = 0
+        self._last_discontinuity = math.nan
         self._below_since = None
+        self._raw_below_since = None
         self._fault_time = None
         self._normal = 0.0
         self._tangential = 0.0
@@ -536,6 +558,10 @@ class Supervisor:
         self._transitions = []
         return out
 
+    def _clear_contact_timers(self):
+        self._below_since = None
+        self._raw_below_since = None
+
     def _stop(self):
         self._normal = 0.0
         self._tangential = 0.0
@@ -545,7 +571,7 @@ class Supervisor:
         if fault not in FAULTS:
             raise ValueError(f'unknown fault {fault!r}; one of {", ".join(FAULTS)}')
         self._fault_time = time if _finite(time) else None
-        self._below_since = None
+        self._clear_contact_timers()
         self._detector.reset()
         self._stop()
         self._go('fault', reason, time, fault=fault)
@@ -600,7 +626,7 @@ class Supervisor:
             self._enabled = True
             self._law.reset(filtered_force=self._law.filtered_force)
             self._detector.reset()
-            self._below_since = None
+            self._clear_contact_timers()
             self._stop()
             self._go('approach', 'enabled: approach until the force exceeds '
                      f'{self._s.contact_threshold + self._s.contact_hysteresis:g} N', time)
@@ -645,7 +671,7 @@ class Supervisor:
         self._fault_time = None
         self._law.reset(filtered_force=self._law.filtered_force)
         self._detector.reset()
-        self._below_since = None
+        self._clear_contact_timers()
         self._stop()
         state = self._idle_state()
         self._go(state, f'reset from {fault}', now)
@@ -725,6 +751,16 @@ class Supervisor:
         law = self._law
         dt = stamp - self._last_stamp if self._last_stamp is not None else s.sample_period
         self._last_stamp = stamp
+        jump = dt > s.wrench_timeout
+        if jump:
+            # A stamp step longer than the stale-sensor time is no elapsed time the law may
+            # integrate or rate-limit over: one nominal period, derivative restarted.
+            self._discontinuities += 1
+            self._last_discontinuity = dt
+            capped = min(s.sample_period, s.wrench_timeout)
+            self._skipped += dt - capped
+            dt = capped
+        now = stamp - self._skipped if self._skipped else stamp   # continuous stamp time
         if _finite(receive_time):
             self._last_receive = receive_time
         if self._tare_target:
@@ -735,15 +771,20 @@ class Supervisor:
             self._fault_time = None
             law.reset(filtered_force=law.filtered_force)
             self._detector.reset()
-            self._below_since = None
+            self._clear_contact_timers()
             self._go(self._idle_state(), 'fresh force samples again', receive_time)
         state = self._state
         if state == 'contact':
-            u = law.update(force, dt)
+            if force < s.contact_threshold:   # raw force gone: the approach bound at once
+                u = law.update(force, dt, max_velocity=s.approach_velocity, hold_integral=True,
+                               restart=jump)
+            else:
+                u = law.update(force, dt, restart=jump)
         elif state == 'approach':
-            u = law.update(force, dt, max_velocity=s.approach_velocity, hold_integral=True)
+            u = law.update(force, dt, max_velocity=s.approach_velocity, hold_integral=True,
+                           restart=jump)
         else:
-            u = law.update(force, dt, max_velocity=0.0, hold_integral=True)
+            u = law.update(force, dt, max_velocity=0.0, hold_integral=True, restart=jump)
         filtered = law.filtered_force
         if self._enabled and not self._fault:
             limit = self.force_limit
@@ -751,25 +792,18 @@ class Supervisor:
                 self._trip('over_force', f'filtered force {filtered:.1f} N above the limit '
                            f'{limit:.1f} N', receive_time)
             elif state == 'approach':
-                if filtered > s.contact_threshold + s.contact_hysteresis:
+                enter = s.contact_threshold + s.contact_hysteresis
+                if filtered > enter and force > enter:
                     self._detector.reset()
-                    self._below_since = None
-                    self._go('contact', f'contact: filtered force {filtered:.1f} N',
-                             receive_time)
+                    self._clear_contact_timers()
+                    self._go('contact', f'contact: filtered force {filtered:.1f} N, raw '
+                             f'{force:.1f} N', receive_time)
             elif state == 'contact':
-                if filtered < s.contact_threshold:
-                    if self._below_since is None:
-                        self._below_since = stamp
-                    if stamp - self._below_since >= s.contact_timeout:
-                        self._below_since = None
-                        self._go('approach', f'contact lost: filtered force {filtered:.1f} N '
-                                 f'for {s.contact_timeout:g} s', receive_time)
-                else:
-                    self._below_since = None
+                self._contact_loss(force, filtered, now, receive_time)
                 if self._state == 'contact':
                     vmax = law.settings.max_velocity
                     saturated = 1 if u >= vmax else (-1 if u <= -vmax else 0)
-                    if self._detector.feed(law.error, stamp, saturated):
+                    if self._detector.feed(law.error, now, saturated):
                         self._trip('oscillation', self._detector.cause, receive_time)
         state = self._state
         if state == 'contact':
@@ -794,6 +828,28 @@ class Supervisor:
         self._normal = normal
         self._tangential = target
         return Command(normal, target, state, self._fault)
+
+    def _contact_loss(self, force, filtered, now, receive_time):
+        # Raw (accepted, tared) or filtered force below the threshold for contact_timeout.
+        s = self._s
+        threshold = s.contact_threshold
+        if force < threshold:
+            if self._raw_below_since is None:
+                self._raw_below_since = now
+        else:
+            self._raw_below_since = None
+        if filtered < threshold:
+            if self._below_since is None:
+                self._below_since = now
+        else:
+            self._below_since = None
+        for since, name, value in ((self._raw_below_since, 'force', force),
+                                   (self._below_since, 'filtered force', filtered)):
+            if since is not None and now - since >= s.contact_timeout:
+                self._clear_contact_timers()
+                self._go('approach', f'contact lost: {name} {value:.1f} N below '
+                         f'{threshold:g} N for {s.contact_timeout:g} s', receive_time)
+                return
 
     def _retract(self, now):
         s = self._s
@@ -846,4 +902,6 @@ class Supervisor:
             error_peak=self._detector.peak, filtered_force=self._law.filtered_force,
             force_limit=self.force_limit, normal=self._normal, tangential=self._tangential,
             bias=self._bias, tare_pending=max(0, self._tare_target - self._tare_count),
-            transitions=self._transition_count, last_transition=self._last_transition)
+            transitions=self._transition_count, last_transition=self._last_transition,
+            discontinuities=self._discontinuities,
+            last_discontinuity=self._last_discontinuity)

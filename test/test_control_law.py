@@ -97,6 +97,26 @@ def test_derivative_filter_first_order():
     assert u1 == pytest.approx(tf / (tf + DT) * u0, rel=1e-12)
 
 
+@pytest.mark.parametrize('on, tf', [('error', 0.0), ('error', 0.01), ('measurement', 0.0)])
+def test_restart_drops_the_derivative_memory(on, tf):
+    law = make(kp=0.004, kd=0.001, derivative_on=on, derivative_filter_time_constant=tf, **FREE)
+    law.reset(filtered_force=50.0)
+    law.update(50.0, DT)
+    u = law.update(0.0, DT, restart=True)              # the force fell during a stamp jump
+    alpha = 1.0 - math.exp(-DT / 0.05)
+    assert law.filtered_force == pytest.approx(50.0 * (1.0 - alpha), rel=1e-12)
+    assert u == pytest.approx(0.004 * law.error, rel=1e-12)   # P only: no derivative kick
+    e1 = law.error
+    u2 = law.update(0.0, DT)                           # the next sample differences against it
+    e2 = law.error
+    assert u2 == pytest.approx(0.004 * e2 + 0.001 * (e2 - e1) / (tf + DT), rel=1e-9)
+    kicked = make(kp=0.004, kd=0.001, derivative_on=on, derivative_filter_time_constant=tf,
+                  **FREE)
+    kicked.reset(filtered_force=50.0)
+    kicked.update(50.0, DT)
+    assert kicked.update(0.0, DT) - u == pytest.approx(0.001 * e1 / (tf + DT), rel=1e-9)
+
+
 def test_integral_forward_euler_and_clamp():
     law = make(kp=0.0, kd=0.0, ki=0.02, i_clamp_min=-0.05, i_clamp_max=0.05,
                antiwindup_strategy='none', **FREE)

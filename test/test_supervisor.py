@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
 from forcectl_ros.errors import ParameterError
 from forcectl_ros.params import default_params_path, load_params_file, resolve
+from forcectl_ros.plant import PlantSimulator
 from forcectl_ros.simulation import simulate
 from forcectl_ros.supervisor import Command, SafetySettings, Supervisor
 
@@ -90,21 +91,142 @@ def test_approach_then_contact_then_tangential():
     assert sup.drain_transitions()[-1].to_state == 'contact'
 
 
-def test_contact_loss_goes_to_approach_with_frozen_integral(params):
+def test_contact_loss_on_the_raw_force_bounds_at_once_then_approach(params):
     sup = make(law_fields=dict(ki=0.01411))
     feed = in_contact(sup)
     feed(55.0, 200)
     integral = sup.law.integral
-    command = feed(0.0, 30)                              # filtered force falls under 2 N ...
-    assert sup.state == 'contact'
-    command = feed(0.0, 200)                             # ... for 50 ms
+    command = feed(0.0)                                  # the raw force is gone:
+    assert command.state == 'contact'                    # still contact (no timeout yet) ...
+    assert 0.0 < command.normal <= 0.01                  # ... but the approach bound at once
+    assert sup.law.integral == integral                  # and the integral frozen
+    command = feed(0.0, 48)                              # 49 samples = 48 ms below 2 N
+    assert command.state == 'contact' and abs(command.normal) <= 0.01
+    command = feed(0.0, 3)                               # 50 ms: approach
     assert command.state == 'approach'
     assert command.tangential == 0.0 and abs(command.normal) <= 0.01
-    frozen = sup.law.integral
+    filtered = sup.law.filtered_force
+    assert filtered > 10.0                               # the filter alone would wait ~100 ms
+    reason = sup.status().reason
+    assert reason == 'contact lost: force 0.0 N below 2 N for 0.05 s'
+    feed(3.9, 10)                                        # raw under 2 + 2 N: no re-entry ...
+    assert sup.state == 'approach' and sup.law.filtered_force > 10.0  # ... whatever the filter
     feed(0.0, 100)
-    assert sup.law.integral == frozen != integral
-    feed(50.0, 100)
-    assert sup.state == 'contact'
+    assert sup.law.integral == integral
+    feed(50.0, 100)                                      # both above 4 N: contact again
+    assert sup.state == 'contact' and sup.status().reason.startswith('contact: filtered')
+
+
+def test_a_short_raw_dip_only_bounds_the_command():
+    sup = make()
+    feed = in_contact(sup)
+    feed(50.0, 1000)
+    transitions = sup.status().transitions
+    dip = [feed(1.0) for _ in range(40)]                 # 40 ms < contact_timeout
+    assert all(c.state == 'contact' and abs(c.normal) <= 0.01 for c in dip)
+    after = [feed(50.0) for _ in range(200)]
+    assert all(c.state == 'contact' for c in after)
+    assert max(abs(c.normal) for c in after) > 0.01      # the bound is released
+    steps = np.diff([dip[-1].normal] + [c.normal for c in after])
+    assert np.max(np.abs(steps)) <= 50.0 * DT * (1 + 1e-9)  # ... through the rate limit
+    assert sup.status().transitions == transitions
+
+
+class _Shifted:
+    """A surface moved by ``offset`` [m] (negative: away from the robot)."""
+
+    def __init__(self, base, offset):
+        self.base, self.offset = base, offset
+
+    def height(self, y):
+        return self.base.height(y) + self.offset
+
+
+def _surface_drop(params, extra):
+    q = params.replace(**extra) if extra else params
+    law = ForceControlLaw(ControlLawSettings.from_params(q))
+    law.reset(filtered_force=50.0)
+    sup = Supervisor(law, SafetySettings.from_params(q))
+    plant = PlantSimulator.from_params(q, dt=DT, initial_penetration=50.0 / 3000.0)
+    sup.enable(True)
+    xs, states = [], []
+    for k in range(800):
+        if k == 300:
+            assert sup.state == 'contact'
+            plant.surface = _Shifted(plant.surface, -0.06)   # the surface drops 60 mm away
+        command = sup.on_sample(plant.measured_force, k * DT, k * DT)
+        plant.step(command.normal, command.tangential, DT)
+        xs.append(plant.x)
+        states.append(command.state)
+    return np.array(xs) - xs[299], states
+
+
+@pytest.mark.parametrize('extra', [{}, {'sensor.noise_std': 0.5, 'sensor.seed': 3}])
+def test_travel_into_free_space_after_a_surface_drop_is_bounded(params, extra):
+    travel, states = _surface_drop(params, extra)
+    lost = states.index('approach', 300)
+    # 8 ms delay + 50 ms contact_timeout; the filter alone took ~0.2 s (45 mm through the node).
+    assert 300 + 55 <= lost <= 300 + 62
+    assert abs(travel[lost]) < 0.5e-3                    # measured 0.07 mm, was 40 mm
+    assert np.max(travel[:300 + 200]) < 2.0e-3           # 1.25 mm at 200 ms
+    assert np.max(travel) < 10e-3                        # then only the 0.01 m/s approach
+    assert np.max(travel) < 0.01 * 0.5 + 0.5e-3
+
+
+# -------------------------------------------------------------------- stamp discontinuity
+def test_stamp_jump_is_one_nominal_period_without_derivative_kick():
+    sup = make()
+    feed = in_contact(sup)
+    feed(50.0, 500)
+    feed(20.0, 5)                                       # the PD drives into the surface
+    before = sup.current_command().normal
+    filtered = sup.law.filtered_force
+    command = sup.on_sample(20.0, feed.t + 2.0, feed.t + DT)   # stamp +2 s, received 1 ms later
+    assert abs(command.normal - before) <= 50.0 * DT * (1 + 1e-9)   # was 0.34 m/s
+    alpha = 1.0 - math.exp(-DT / 0.05)                  # the filter took one nominal period
+    assert sup.law.filtered_force == pytest.approx(filtered + alpha * (20.0 - filtered),
+                                                   rel=1e-12)
+    assert sup.law.unsaturated_command == pytest.approx(0.004211 * sup.law.error, rel=1e-12)
+    status = sup.status()
+    assert status.discontinuities == 1 and status.last_discontinuity == pytest.approx(2.0)
+    assert command.state == 'contact'
+    feed.t += 2.0
+    command = feed(20.0)                                # then ordinary samples again
+    assert sup.status().discontinuities == 1
+    assert abs(command.normal - sup.law.command) == 0.0
+
+
+def test_stamp_jump_does_not_count_as_contact_time():
+    sup = make()
+    feed = in_contact(sup)
+    feed(50.0, 200)
+    feed(0.0, 10)                                       # 10 ms below the threshold
+    command = sup.on_sample(0.0, feed.t + 5.0, feed.t + DT)
+    assert command.state == 'contact'                   # 11 ms of stamp time, not 5 s
+    feed.t += 5.0
+    assert feed(0.0, 38).state == 'contact'
+    assert feed(0.0, 3).state == 'approach'
+
+
+@pytest.mark.parametrize('step', [0.05, 0.0501, 0.2])
+def test_discontinuity_threshold_is_the_wrench_timeout(step):
+    sup = make()
+    feed = in_contact(sup)
+    sup.on_sample(50.0, feed.t + step, feed.t + DT)
+    assert sup.status().discontinuities == (1 if step > 0.05 else 0)
+
+
+def test_commands_depend_on_stamps_only(params):
+    stamps = np.cumsum(np.r_[np.full(300, DT), 1.5, np.full(100, DT), 0.3, np.full(50, DT)])
+    forces = np.r_[np.full(300, 50.0), np.full(151, 30.0), np.full(1, 60.0)]
+    runs = []
+    for jitter in (0.0, 0.0004):
+        sup = make()
+        sup.enable(True)
+        receive = stamps + jitter * np.sin(np.arange(len(stamps)))
+        runs.append([sup.on_sample(f, t, r).normal for f, t, r in zip(forces, stamps, receive)])
+    assert runs[0] == runs[1]
+    assert sup.status().discontinuities == 2
 
 
 def test_stale_sensor_times_out_and_resumes():
@@ -287,7 +409,8 @@ events = st.lists(st.tuples(
     st.sampled_from(['sample', 'sample', 'sample', 'tick', 'gap', 'reset', 'toggle']),
     st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-5.0, 150.0),
               st.sampled_from([0.0, 50.0, 3000.0])),
-    st.one_of(st.sampled_from([0.001, 0.001, 0.0, -0.001, 0.05, 0.2]), st.floats(-0.01, 0.1))),
+    st.one_of(st.sampled_from([0.001, 0.001, 0.0, -0.001, 0.05, 0.2, 2.0]),
+              st.floats(-0.01, 0.1))),
     min_size=1, max_size=120)
 
 
@@ -325,6 +448,8 @@ def test_property_supervisor_commands(stream, retract, latch):
             accepted = good and (last_accepted is None or stamp > last_accepted)
             if accepted:
                 dt = stamp - last_accepted if last_accepted is not None else 0.001
+                if dt > 0.05:              # a stamp discontinuity: one nominal period
+                    dt = min(0.001, 0.05)
                 last_accepted = stamp
             clock = max(clock, stamp)
             command = sup.on_sample(force, stamp, clock)
@@ -354,3 +479,38 @@ def test_property_supervisor_commands(stream, retract, latch):
                 slowdown = new * old >= 0.0 and abs(new) <= abs(old)
                 assert slowdown or abs(new - old) <= 50.0 * dt * (1 + 1e-9) + 1e-15
         last = command
+
+
+jumps = st.lists(st.tuples(
+    st.one_of(st.floats(-5.0, 150.0), st.sampled_from([0.0, 20.0, 50.0, 90.0, math.nan])),
+    st.sampled_from([0.001, 0.001, 0.002, 0.0005, 0.05, 0.0501, 0.3, 2.0, 1e3])),
+    min_size=1, max_size=80)
+
+
+@settings(max_examples=60, deadline=None)
+@given(stream=jumps, ki=st.sampled_from([0.0, 0.5]))
+def test_property_stamp_jumps_in_contact(stream, ki):
+    sup = make(law_fields=dict(kp=0.02, kd=0.002, ki=ki, **LIMITS))
+    feed = in_contact(sup)
+    last = sup.current_command()
+    receive = accepted = feed.t
+    expected = 0
+    for force, step in stream:
+        stamp = feed.t + step
+        feed.t = stamp
+        receive += DT                                   # the receive clock never jumps
+        command = sup.on_sample(force, stamp, receive)
+        if command is None:
+            continue
+        dt = stamp - accepted
+        accepted = stamp
+        expected += dt > 0.05
+        cap = dt if dt <= 0.05 else min(0.001, 0.05)
+        if command.state != 'fault' and last.state != 'fault':
+            for new, old in ((command.normal, last.normal), (command.tangential,
+                                                             last.tangential)):
+                slowdown = new * old >= 0.0 and abs(new) <= abs(old)
+                assert slowdown or abs(new - old) <= 50.0 * cap * (1 + 1e-9) + 1e-15
+        assert abs(command.normal) <= 0.25
+        last = command
+    assert sup.status().discontinuities == expected
