@@ -214,6 +214,10 @@ class ForceControlLaw:
         self._kd = settings.kd
         self._ki = settings.ki
         self._on_error = settings.derivative_on == 'error'
+        self._limits(settings)
+        self.reset()
+
+    def _limits(self, settings):
         self._tf = settings.derivative_filter_time_constant
         self._tau = settings.filter_time_constant
         self._vmax = settings.max_velocity
@@ -224,7 +228,6 @@ class ForceControlLaw:
         self._tt = settings.tracking_time_constant
         self._dt_cache = None
         self._alpha = 0.0
-        self.reset()
 
     # ------------------------------------------------------------------ state
     def reset(self, filtered_force=0.0):
@@ -250,7 +253,7 @@ class ForceControlLaw:
 
     @property
     def settings(self):
-        """The :class:`ControlLawSettings` given at construction."""
+        """The :class:`ControlLawSettings` given at construction or by :meth:`configure`."""
         return self._s
 
     @property
@@ -300,6 +303,39 @@ class ForceControlLaw:
             raise ParameterError('force_setpoint', f'must be a finite number (got {force!r})')
         self._setpoint = float(force)
 
+    def configure(self, settings):
+        """
+        Apply new settings keeping the state: bumpless, no reset.
+
+        The filter value, integral, derivative memory and last command stay.
+        New gains go through the bumpless transfer of :meth:`set_gains` (all
+        three 0 are accepted here, as in the settings); an integral outside a
+        new clamp is clamped and the part cut off joins the decaying transfer
+        term, so the output does not jump either; the last command is clamped
+        to a lower ``max_velocity`` (a slow-down).  A new ``derivative_on``
+        differences against the last sample's signal (no kick); a new
+        ``force_setpoint`` is a set-point step like :meth:`set_setpoint`.
+
+        Parameters
+        ----------
+        settings : ControlLawSettings
+        """
+        if not isinstance(settings, ControlLawSettings):
+            raise TypeError('settings must be a ControlLawSettings')
+        if (settings.kp, settings.kd, settings.ki) != (self._kp, self._kd, self._ki):
+            self._transfer(settings.kp, settings.kd, settings.ki)
+        self._s = settings
+        self._setpoint = settings.force_setpoint
+        on_error = settings.derivative_on == 'error'
+        if on_error != self._on_error:
+            self._on_error = on_error
+            self._s_prev = self._e if on_error else -self._yf
+        self._limits(settings)
+        clamped = min(self._imax, max(self._imin, self._i))
+        self._bump += self._i - clamped
+        self._i = clamped
+        self._cmd = min(self._vmax, max(-self._vmax, self._cmd))
+
     def set_gains(self, kp, kd, ki):
         """
         Change the PID gains without a jump of the output (bumpless).
@@ -320,6 +356,9 @@ class ForceControlLaw:
                 raise ParameterError(key, f'must be >= 0 (got {value!r})')
         if kp == 0.0 and kd == 0.0 and ki == 0.0:
             raise ParameterError('pid.kp', 'pid.kp, pid.kd and pid.ki must not all be 0')
+        self._transfer(kp, kd, ki)
+
+    def _transfer(self, kp, kd, ki):
         old = self._kp * self._e + self._kd * self._rate
         new = kp * self._e + kd * self._rate
         delta = old - new

@@ -533,6 +533,44 @@ class Supervisor:
         limit = self._s.force_limit
         return limit if limit > 0.0 else 2.0 * self._law.setpoint
 
+    def configure(self, settings):
+        """
+        Apply new :class:`SafetySettings` keeping the state (bumpless).
+
+        State, fault, tare bias (and a tare in progress), counters, stamps
+        and contact timers stay; the oscillation detector starts its windows
+        again only if its window or threshold changed.  The new limits hold
+        from the next sample on, and the current command is cut at once to
+        the new bounds (``command.max_velocity``, the approach bound in
+        ``approach``, ``task.tangential_velocity``; a slow-down), so a
+        republished command never exceeds them.  Change the law's settings
+        with :meth:`ForceControlLaw.configure` (the over-force limit 0 follows
+        the law's set-point).
+
+        Parameters
+        ----------
+        settings : SafetySettings
+        """
+        if not isinstance(settings, SafetySettings):
+            raise TypeError('settings must be a SafetySettings')
+        old = self._s
+        self._s = settings
+        if (settings.oscillation_window, settings.oscillation_threshold) != (
+                old.oscillation_window, old.oscillation_threshold):
+            self._detector = OscillationDetector(settings.oscillation_window,
+                                                 settings.oscillation_threshold)
+        bound = settings.max_velocity
+        if self._state == 'approach':
+            bound = min(bound, settings.approach_velocity)
+        elif self._state == 'fault':
+            bound = min(bound, settings.retract_velocity)
+        normal = min(bound, max(-bound, self._normal))
+        if normal != self._normal:
+            self._normal = normal
+            self._law.track(normal)
+        tangential = settings.tangential_velocity if self._state == 'contact' else 0.0
+        self._tangential = min(tangential, max(-tangential, self._tangential))
+
     def current_command(self):
         """Return the last command as a :class:`Command` (zero after a stop)."""
         return Command(self._normal, self._tangential, self._state, self._fault)

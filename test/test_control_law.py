@@ -260,3 +260,69 @@ def test_numpy_scalars_are_samples():
     assert law.update(np.float32(10.0), np.float64(DT)) == twin.update(10.0, DT)
     assert law.update(np.int64(12), DT) == twin.update(12.0, DT)
     assert law.update(True, DT) == law.command        # a bool is not a force
+
+
+def _settings(**fields):
+    values = dict(force_setpoint=50.0, kp=0.004211, kd=0.001111, ki=0.0)
+    values.update(fields)
+    return ControlLawSettings(**values)
+
+
+def test_configure_keeps_the_state_and_uses_the_new_filter():
+    law = make(ki=0.5, **FREE)
+    for _ in range(200):
+        law.update(30.0, DT)
+    before = (law.filtered_force, law.integral, law.command, law.error)
+    law.configure(_settings(ki=0.5, filter_time_constant=0.02, **FREE))
+    assert (law.filtered_force, law.integral, law.command, law.error) == before
+    assert law.settings.filter_time_constant == 0.02
+    yf = law.filtered_force
+    law.update(30.0, DT)
+    assert law.filtered_force == pytest.approx(yf + (1.0 - math.exp(-DT / 0.02)) * (30.0 - yf),
+                                               rel=1e-12)
+
+
+def test_configure_gains_equal_set_gains():
+    law, twin = make(ki=0.5, **FREE), make(ki=0.5, **FREE)
+    for force in (0.0, 10.0, 20.0, 25.0):
+        law.update(force, DT)
+        twin.update(force, DT)
+    law.configure(_settings(kp=0.003, kd=0.0005, ki=0.2, **FREE))
+    twin.set_gains(0.003, 0.0005, 0.2)
+    assert law.gains == twin.gains == (0.003, 0.0005, 0.2)
+    for force in (26.0, 27.0, 30.0):
+        assert law.update(force, DT) == twin.update(force, DT)
+
+
+def test_configure_tighter_limits_no_jump_then_effective():
+    law = make(kp=0.001, kd=0.0, ki=2.0, antiwindup_strategy='none', **FREE)
+    twin = make(kp=0.001, kd=0.0, ki=2.0, antiwindup_strategy='none', **FREE)
+    for _ in range(100):
+        law.update(40.0, DT)                            # e > 10 N: the integral reaches 0.05
+        twin.update(40.0, DT)
+    assert law.integral == 0.05
+    law.configure(_settings(kp=0.001, kd=0.0, ki=2.0, antiwindup_strategy='none',
+                            i_clamp_max=0.01, i_clamp_min=-0.01, **FREE))
+    assert law.integral == 0.01                         # clamped at once ...
+    u1, u_twin = law.update(40.0, DT), twin.update(40.0, DT)
+    # ... and the 0.04 m/s cut off decays with tracking_time_constant 0.1 s: no jump
+    assert u1 - u_twin == pytest.approx(-0.04 * (1.0 - math.exp(-DT / 0.1)), rel=1e-9)
+    for _ in range(2000):
+        u = law.update(40.0, DT)
+    assert u == pytest.approx(0.001 * law.error + 0.01, abs=1e-9)
+    law.configure(_settings(kp=0.001, kd=0.0, ki=2.0, max_velocity=0.01,
+                            max_acceleration=1.0))
+    assert law.command == 0.01                          # a lower bound: a slow-down at once
+
+
+def test_configure_derivative_on_switch_has_no_kick():
+    law = make(**FREE)
+    law.reset(filtered_force=50.0)
+    law.update(50.0, DT)
+    law.configure(_settings(derivative_on='measurement', **FREE))
+    law.set_setpoint(50.0)
+    assert law.update(50.0, DT) == pytest.approx(0.0, abs=1e-15)
+    law.configure(_settings(**FREE))
+    assert law.update(50.0, DT) == pytest.approx(0.0, abs=1e-15)
+    with pytest.raises(TypeError, match='ControlLawSettings'):
+        law.configure({'kp': 1.0})

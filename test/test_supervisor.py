@@ -366,6 +366,43 @@ def test_status_and_transitions_logged_once():
     assert [t.index for t in [status.last_transition]] == [2]
 
 
+def test_configure_keeps_state_bias_and_counters_and_applies_the_new_limits(params):
+    sup = make()
+    feed = Feed(sup)
+    sup.tare_start(4)
+    feed(3.0, 4)
+    feed(math.nan)
+    sup.enable(True)
+    feed(53.0, 300)
+    assert sup.state == 'contact'
+    law = sup.law
+    before = (law.filtered_force, law.command, sup.status().transitions, sup.status().samples)
+    sup.configure(SafetySettings.from_params(params, contact_threshold=30.0,
+                                             tangential_velocity=0.004))
+    status = sup.status()
+    assert (sup.state, sup.bias, status.dropped_bad) == ('contact', 3.0, 1)
+    assert (law.filtered_force, law.command, status.transitions, status.samples) == before
+    assert sup.current_command().tangential == 0.004     # cut to the new bound at once
+    assert sup.settings.contact_threshold == 30.0
+    feed(23.0, 60)                                       # 20 N raw: below the new threshold
+    assert sup.state == 'approach'
+    assert 'below 30 N' in sup.status().reason
+
+
+def test_configure_cuts_the_command_to_a_lower_bound(params):
+    sup = make()
+    sup.enable(True)
+    feed = Feed(sup)
+    feed(0.0, 20)
+    assert sup.current_command().normal == pytest.approx(0.01)
+    sup.configure(SafetySettings.from_params(params, approach_velocity=0.002))
+    assert sup.current_command().normal == 0.002 and sup.law.command == 0.002
+    command = feed(0.0)
+    assert command.normal == 0.002
+    with pytest.raises(TypeError, match='SafetySettings'):
+        sup.configure(None)
+
+
 # --------------------------------------------------------- oscillation trip in closed loop
 def _first_fault(result):
     for k, fault in enumerate(result.fault):

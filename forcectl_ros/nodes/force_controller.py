@@ -71,7 +71,8 @@ READ_ONLY = ('control.mode', 'control.rate', 'command.stamped', 'axis.normal',
 LIVE_KEYS = ('pid.kp', 'pid.kd', 'pid.ki', 'force_setpoint', 'sensor.frame_id',
              'command.frame_id', 'safety.allow_low_margin', 'design.min_gain_margin')
 """Keys applied at once while running (gains bumpless through ``set_gains``); every other
-key rebuilds the law and the supervisor, which is only allowed while disabled."""
+key is applied with ``configure`` on the law and the supervisor (state and tare bias kept),
+which is only allowed while disabled."""
 
 STATE_CODES = {'disabled': 0, 'approach': 1, 'contact': 2, 'fault': 3}
 """Numeric state in ``/diagnostics`` (``state_code``)."""
@@ -175,13 +176,9 @@ class ForceControllerNode(Node):
 
     # ------------------------------------------------------------- the core
     def _build_core(self, params):
-        old = getattr(self, 'supervisor', None)
         self.law = ForceControlLaw(ControlLawSettings.from_params(params))
         self.supervisor = Supervisor(self.law, SafetySettings.from_params(params))
         self._latest = None
-        if old is not None and old.bias != 0.0:
-            self.get_logger().warning(f'tare bias {old.bias:.3f} N cleared by the rebuild: '
-                                      'call ~/tare again')
 
     @property
     def params(self):
@@ -209,7 +206,9 @@ class ForceControllerNode(Node):
 
     def _apply(self, params, changed):
         if any(key not in LIVE_KEYS for key in changed):
-            self._build_core(params)
+            # Bumpless: filter, integral, tare bias and counters stay.
+            self.law.configure(ControlLawSettings.from_params(params))
+            self.supervisor.configure(SafetySettings.from_params(params))
         else:
             if any(key.startswith('pid.') for key in changed):
                 self.law.set_gains(params['pid.kp'], params['pid.kd'], params['pid.ki'])
