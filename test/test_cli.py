@@ -264,11 +264,12 @@ def test_debug_shows_the_exception_instead_of_one_line():
         main(['--debug', 'analyze', '--set', 'plant.stiffness=-1'])
 
 
-def test_faults_subcommand_is_wired_lazily(capsys):
-    status, out, _ = _run(capsys, 'faults', '--help')
+@pytest.mark.parametrize('command', ['faults', 'bench'])
+def test_plugin_subcommands_are_wired_lazily(capsys, command):
+    status, out, _ = _run(capsys, command, '--help')
     assert status == 0
-    assert out.startswith('usage: forcectl faults') and '--quick' in out
-    status, out, err = _run(capsys, 'faults', '--no-such-flag')
+    assert out.startswith(f'usage: forcectl {command}') and '--quick' in out
+    status, out, err = _run(capsys, command, '--no-such-flag')
     assert status == 2 and out == ''
     assert err == 'forcectl: error: unrecognized arguments: --no-such-flag\n'
 
