@@ -322,12 +322,14 @@ def fidelity(duration=3.0, env=None):
         value, _ = rms(offline(extra * 1e-3))
         fits.append(value)
     best = min(range(len(fits)), key=fits.__getitem__)
+    # Vertex of the parabola through the best whole-sample fit and its neighbours (the
+    # first three at the edge); an effective delay cannot be negative.
+    centre = min(max(best, 1), len(fits) - 2)
+    a, b, c = fits[centre - 1], fits[centre], fits[centre + 1]
+    denominator = a - 2 * b + c
     refined = float(best)
-    if 0 < best < len(fits) - 1:
-        a, b, c = fits[best - 1], fits[best], fits[best + 1]
-        denominator = a - 2 * b + c
-        if denominator > 0:
-            refined = best + 0.5 * (a - c) / denominator
+    if denominator > 0:
+        refined = min(max(centre + 0.5 * (a - c) / denominator, 0.0), len(fits) - 1.0)
     return {
         'rms_percent': 100.0 * base_rms / f_d,
         'max_abs_difference_n': max(abs(d) for d in diffs),
