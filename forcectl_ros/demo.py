@@ -395,7 +395,7 @@ def _step_predictions(params, low_force):
 
 
 class _Background(threading.Thread):
-    """Compute the step predictions and import matplotlib while the nodes run."""
+    """Compute the step predictions and import matplotlib while the design service works."""
 
     def __init__(self, params):
         super().__init__(daemon=True)
@@ -467,7 +467,7 @@ def _say(text):
     sys.stdout.flush()
 
 
-def _scenario(recorder, params, timing, marks, facts):
+def _scenario(recorder, params, timing, marks, facts, on_design=None):
     """Drive the nodes through the phases, filling ``facts`` (times, design reply) as it goes."""
     from std_srvs.srv import SetBool, Trigger
 
@@ -530,6 +530,8 @@ def _scenario(recorder, params, timing, marks, facts):
     facts['ramp_end_time'] = recorder.sim_time()
 
     _say('demo: ask force_design for gains (apply_to force_controller)')
+    if on_design is not None:
+        on_design()   # our own post-processing work overlaps the design, not a measurement
     reply = recorder.call(recorder.design, Trigger.Request(), 60.0, '/force_design/design')
     if not reply.success:
         raise DemoError(f'/force_design/design failed: {reply.message}')
@@ -662,8 +664,7 @@ def _ros_run(args, params, params_file, out_dir, timing, background):
                    signal_handler_options=SignalHandlerOptions.NO)
         recorder = _Recorder(context, processes)
         recorder.wait_for_services(30.0)
-        background.start()
-        _scenario(recorder, params, timing, marks, facts)
+        _scenario(recorder, params, timing, marks, facts, on_design=background.start)
     except DemoError as error:
         failure = error
     finally:
