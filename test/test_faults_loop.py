@@ -130,3 +130,31 @@ def test_command_violations_catches_unsafe_commands():
     edge = dict(ok, normal=0.005, stamp=1_000_000)
     slow = dict(ok, normal=0.001, stamp=1_000_000)
     assert faults.command_violations([ok, edge, slow, dict(ok, stamp=1_000_000)], params) == []
+
+
+def test_forcectl_faults_json_document():
+    import json
+    import os
+    import subprocess
+    import sys
+
+    forcectl = os.path.join(os.path.dirname(sys.executable), 'forcectl')
+    done = subprocess.run([forcectl, 'faults', '--json', '--quick', '--only', 'stamps',
+                           'parameters'], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    document = json.loads(done.stdout)
+    assert [s['name'] for s in document['scenarios']] == ['stamps', 'parameters']
+    assert document['unsafe_commands'] == 0 and document['passed'] is True
+    for scenario in document['scenarios']:
+        assert set(scenario) >= {'injections', 'worst_reaction_s', 'unsafe_commands',
+                                 'bound_s', 'checks'}
+        assert isinstance(scenario['unsafe_commands'], int)
+
+
+def test_format_table_lists_every_scenario():
+    campaign = faults.run_campaign(['no_first_sample', 'stamps'], quick=True)
+    text = faults.format_table(campaign)
+    lines = text.splitlines()
+    assert lines[0].split()[:2] == ['fault', 'injections']
+    assert lines[2].startswith('no_first_sample') and lines[3].startswith('stamps')
+    assert lines[-1].startswith('unsafe commands: 0; all scenarios passed')
