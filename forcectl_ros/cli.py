@@ -6,8 +6,9 @@ Every sub-command that computes reads the one parameter schema
 and then the repeated ``--set KEY=VALUE`` on top of it.  ``--json`` prints one
 JSON document on stdout and nothing else; without it a compact table is printed.
 
-Exit status: 0 success, 1 no solution (infeasible design) or a failed check or an
-internal error, 2 bad input (one line ``forcectl: error: <key>: <rule>`` on stderr).
+Exit status: 0 success; 1 no solution (infeasible design), a failed check or demo
+step, or an internal error (one line; ``--debug`` shows the traceback); 2 bad input
+(one line ``forcectl: error: <key>: <rule>`` on stderr); 130 interrupted.
 """
 
 import argparse
@@ -391,7 +392,9 @@ def design_summary(params):
         'binding_constraint': result.binding_constraint,
         'check': _asdict(result.check),
     }
-    for name in ('profile', 'max_force_error', 'predicted_error', 'objective'):
+    for name in ('profile', 'objective', 'max_force_error', 'tangential_velocity',
+                 'predicted_error', 'min_gain_margin', 'min_phase_margin_deg',
+                 'discrete_meets_constraints'):
         if hasattr(result, name):
             document[name] = getattr(result, name)
     return document
@@ -450,6 +453,11 @@ def _tuning_rows(doc):
         ('  target', doc['target']['overshoot_percent'], '%'),
         ('settling time (2 %)', doc['step']['settling_time'], 's'),
         ('  target', doc['target']['settling_time'], 's'),
+        ('stability', None, ''),
+        ('gain margin', doc['gain_margin'], ''),
+        ('gain margin', doc['gain_margin_db'], 'dB'),
+        ('phase margin', doc['phase_margin_deg'], 'deg'),
+        ('targets met', doc.get('converged'), ''),
     ]
 
 
