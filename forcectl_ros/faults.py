@@ -13,7 +13,9 @@ Every command the controller publishes is checked (:func:`command_violations`):
 finite, ``|v| <= command.max_velocity``, ``<= safety.approach_velocity`` in
 approach, zero (or the bounded retract) in fault and while disabled, and the
 documented rate limit: a change larger than ``command.max_acceleration * dt``
-(``dt`` the stamp difference of the samples answered) must be a slow-down.
+(``dt`` the stamp difference of the samples answered; a step above
+``safety.wrench_timeout`` is a discontinuity and counts as one nominal period)
+must be a slow-down.
 The reaction time of a fault is the receive time of the first command that
 shows the reaction minus the time of the injection; the bound is the fault's
 timeout plus two command periods.
@@ -216,6 +218,8 @@ def command_violations(records, settings):
     amax = settings['command.max_acceleration']
     approach = settings['safety.approach_velocity']
     retract = settings['safety.retract_velocity'] if settings['safety.retract_time'] > 0 else 0.0
+    timeout = settings['safety.wrench_timeout']
+    period = 1.0 / settings['control.rate']
     out = []
     previous = None
     for index, rec in enumerate(records):
@@ -238,6 +242,8 @@ def command_violations(records, settings):
                 and previous.get('stamp') is not None and normal != previous['normal']:
             change = normal - previous['normal']
             dt = (rec['stamp'] - previous['stamp']) * 1e-9
+            if dt > timeout:  # a stamp discontinuity counts as one nominal period
+                dt = min(period, timeout)
             slow_down = (abs(normal) <= abs(previous['normal']) + _EPS
                          and normal * previous['normal'] >= 0.0)
             if abs(change) > amax * max(dt, 0.0) + 1e-7 and not slow_down:

@@ -67,3 +67,23 @@ def test_saturating_stream_hits_the_bounds():
     # 2000 N >> 2 f_d: over_force latches and the command stops.
     assert records[-1]['fault'] == 'over_force'
     assert records[-1]['normal'] == 0.0
+
+
+def test_stamp_jump_is_no_license_to_jump():
+    # One sample stamped 2 s ahead while it arrives 1 ms after the previous one: the command
+    # may change by max_acceleration * one period only (the supervisor treats the step as a
+    # discontinuity); before that fix the command jumped -0.12 -> +0.22 m/s here.
+    stream = ([(50.0, 1_000_000, 0.001)] * 30 + [(0.0, 1_000_000, 0.001)] * 3
+              + [(0.0, 2_000_000_000, 0.001)] + [(0.0, 1_000_000, 0.001)] * 3)
+    with faults.Loop(initial_force=0.0) as loop:
+        records, unanswered = faults.run_stream(loop, stream)
+        params = loop.params
+        discontinuities = loop.controller.supervisor.status().discontinuities
+    assert unanswered == 0
+    assert discontinuities == 1
+    assert faults.command_violations(records, params) == []
+    step = params['command.max_acceleration'] / params['control.rate']
+    # Every change away from zero (not a slow-down) is within one period's step.
+    rises = [abs(b['normal'] - a['normal']) for a, b in zip(records, records[1:])
+             if abs(b['normal']) > abs(a['normal']) or a['normal'] * b['normal'] < 0.0]
+    assert rises and max(rises) <= step + 1e-9
