@@ -87,6 +87,8 @@ FAULTS = ('sensor_timeout', 'bad_samples', 'over_force', 'oscillation', 'frame_m
 
 _SUSTAIN = 0.9
 _HYSTERESIS = 0.1
+_TIME_TOLERANCE = 1e-9
+"""Slack [s] on the contact timeout: stamps like ``(ns - ns0) / 1e9`` differ in the last bits."""
 
 
 def _finite(value):
@@ -883,7 +885,7 @@ class Supervisor:
             self._below_since = None
         for since, name, value in ((self._raw_below_since, 'force', force),
                                    (self._below_since, 'filtered force', filtered)):
-            if since is not None and now - since >= s.contact_timeout:
+            if since is not None and now - since >= s.contact_timeout - _TIME_TOLERANCE:
                 self._clear_contact_timers()
                 self._go('approach', f'contact lost: {name} {value:.1f} N below '
                          f'{threshold:g} N for {s.contact_timeout:g} s', receive_time)

@@ -100,9 +100,9 @@ def test_contact_loss_on_the_raw_force_bounds_at_once_then_approach(params):
     assert command.state == 'contact'                    # still contact (no timeout yet) ...
     assert 0.0 < command.normal <= 0.01                  # ... but the approach bound at once
     assert sup.law.integral == integral                  # and the integral frozen
-    command = feed(0.0, 48)                              # 49 samples = 48 ms below 2 N
+    command = feed(0.0, 49)                              # 50 samples = 49 ms below 2 N
     assert command.state == 'contact' and abs(command.normal) <= 0.01
-    command = feed(0.0, 3)                               # 50 ms: approach
+    command = feed(0.0)                                  # 50 ms (summed float stamps): approach
     assert command.state == 'approach'
     assert command.tangential == 0.0 and abs(command.normal) <= 0.01
     filtered = sup.law.filtered_force
@@ -115,6 +115,17 @@ def test_contact_loss_on_the_raw_force_bounds_at_once_then_approach(params):
     assert sup.law.integral == integral
     feed(50.0, 100)                                      # both above 4 N: contact again
     assert sup.state == 'contact' and sup.status().reason.startswith('contact: filtered')
+
+
+@pytest.mark.parametrize('stamp', [lambda k: k * 1_000_000 / 1e9, lambda k: k * DT],
+                         ids=['node_ns', 'simulate'])
+def test_contact_timeout_is_exactly_contact_timeout_of_stamps(stamp):
+    sup = make()
+    sup.enable(True)
+    for k in range(400):
+        sup.on_sample(50.0, stamp(k), stamp(k))
+    states = [sup.on_sample(0.0, stamp(k), stamp(k)).state for k in range(400, 460)]
+    assert states.index('approach') == 50                 # 50 ms after the first 0 N sample
 
 
 def test_a_short_raw_dip_only_bounds_the_command():
