@@ -87,7 +87,8 @@ def test_demo_leaves_no_process_behind(quick_demo):
     assert all(_gone(pid) for pid in pids.values()), pids
 
 
-def test_ctrl_c_stops_the_nodes(tmp_path):
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['ctrl-c', 'sigterm'])
+def test_interrupt_stops_the_nodes(tmp_path, sig):
     # Interrupted while the nodes start up (the moment a user most often gives up).
     process = subprocess.Popen(_command('demo', '--quick', '--out', str(tmp_path)), cwd=ROOT,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -99,7 +100,7 @@ def test_ctrl_c_stops_the_nodes(tmp_path):
             assert line, f'demo ended early: {seen}{process.stderr.read()}'
             seen += line
             assert time.monotonic() < deadline, seen
-        process.send_signal(signal.SIGINT)
+        process.send_signal(sig)
         rest, err = process.communicate(timeout=30)
     finally:
         if process.poll() is None:
