@@ -1041,8 +1041,8 @@ def random_stream(rng, length=40):
     Return a random input stream: list of ``(force, stamp_step_ns, wait_s)``.
 
     Forces mix plausible values with NaN, +-Inf, huge and negative values; stamp steps mix
-    the nominal 1 ms with zero, negative and large steps; waits mix bursts (0) and gaps
-    (up to 80 ms, beyond the 50 ms wrench timeout).
+    the nominal 1 ms with zero, negative and large steps; waits mix bursts (-1, see
+    :func:`run_stream`) and gaps (up to 80 ms, beyond the 50 ms wrench timeout).
     """
     specials = (math.nan, math.inf, -math.inf, 1e12, -1e12, 3e3, -3e3, 0.0)
     out = []
@@ -1064,7 +1064,7 @@ def random_stream(rng, length=40):
         else:
             step = 1_000_000
         r = rng.random()
-        wait = 0.0 if r < 0.3 else (rng.uniform(0.051, 0.08) if r < 0.35 else 0.001)
+        wait = -1.0 if r < 0.3 else (rng.uniform(0.051, 0.08) if r < 0.35 else 0.001)
         out.append((force, step, wait))
     return out
 
@@ -1073,22 +1073,32 @@ def run_stream(loop, stream):
     """
     Feed ``stream`` (see :func:`random_stream`) to the loop's controller; return the records.
 
-    Each sample is published and its answer (a ``~/state`` message with the same stamp) is
-    awaited (watchdog commands in between are recorded too), so the records pair every
-    command with the stamp it answers.
+    A sample with a wait ``< 0`` is part of a burst: published right after the previous one
+    without waiting for its answer (at most 4 in a row, within the controller's sensor QoS
+    depth of 5).  Every other sample waits ``wait`` seconds first (a gap when above
+    ``safety.wrench_timeout``) and then for its answer (a ``~/state`` message with its stamp;
+    the controller answers in order, so the burst before it is in too).  Watchdog commands
+    in between are recorded as well.
 
     Returns
     -------
     (list of dict, int)
-        Records for :func:`command_violations` and the number of unanswered samples.
+        Records for :func:`command_violations` and the number of awaited samples that got
+        no answer within 1 s.
     """
     injector = loop.injector
     stamp_ns = injector.t0_ns
     unanswered = 0
+    burst = 0
     for force, step, wait in stream:
+        stamp_ns = max(1, stamp_ns + step)
+        if wait < 0.0 and burst < 4:
+            burst += 1
+            injector.publish_sample(Sample(force, stamp_ns))
+            continue
+        burst = 0
         if wait > 0.0:
             loop.spin_for(wait)
-        stamp_ns = max(1, stamp_ns + step)
         count = len(injector.states)
         injector.publish_sample(Sample(force, stamp_ns))
 

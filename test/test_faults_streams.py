@@ -28,7 +28,7 @@ _step = st.one_of(
     st.sampled_from([0, -1, -1_000_000, 1, 3_000_000_000]),
     st.integers(min_value=-5_000_000, max_value=500_000_000),
 )
-_wait = st.sampled_from([0.0, 0.0, 0.001, 0.001, 0.06])
+_wait = st.sampled_from([-1.0, -1.0, 0.0, 0.001, 0.001, 0.06])  # -1: burst, 0.06: gap
 _stream = st.lists(st.tuples(_force, _step, _wait), min_size=1, max_size=40)
 
 
