@@ -616,6 +616,18 @@ def _plot(path, truth, state_t, state, marks, end_time):
     plots.save_figure(figure, path)
 
 
+def _hold_signals():
+    """Ignore SIGINT/SIGTERM (main thread only); return the function that restores them."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore():
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+    return restore
+
+
 def _ros_run(args, params, params_file, out_dir, timing, background):
     import rclpy
     from rclpy.context import Context
@@ -668,13 +680,18 @@ def _ros_run(args, params, params_file, out_dir, timing, background):
     except DemoError as error:
         failure = error
     finally:
-        _say('demo: stopping the nodes')
-        if recorder is not None:
-            recorder.close()
-        if context is not None:
-            rclpy.try_shutdown(context=context)
-        stop_all(processes)
-        _say('demo: nodes stopped')
+        # A second Ctrl-C must not leave the nodes running: finish the clean-up first.
+        held = _hold_signals()
+        try:
+            _say('demo: stopping the nodes')
+            if recorder is not None:
+                recorder.close()
+            if context is not None:
+                rclpy.try_shutdown(context=context)
+            stop_all(processes)
+            _say('demo: nodes stopped')
+        finally:
+            held()
         for key, value in saved.items():
             if value is None:
                 os.environ.pop(key, None)
