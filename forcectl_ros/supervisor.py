@@ -40,7 +40,10 @@ Behaviour
   force) below ``contact_threshold`` for ``contact_timeout`` (stamps) ->
   ``approach``.  The raw criterion reacts to a surface that drops away
   without the filter's lag (tau_LP = 50 ms needs ~160 ms to fall from 50 N to
-  2 N).
+  2 N); while the raw force is below the threshold in contact the approach
+  bound and the integral freeze apply at once (the state is still
+  ``contact`` until the timeout), so the tool never runs into free space at
+  the PID's speed.
 - Oscillation: in contact, the peak ``|e|`` of consecutive windows of
   ``safety.oscillation_window`` (stamps) is tracked with the number of sign
   changes of ``e`` (hysteresis ``0.2 * oscillation_threshold``).  The fault
@@ -58,7 +61,8 @@ Every command is finite with ``|normal|, |tangential| <= command.max_velocity``
 first sample and in fault except the optional retract, ``-retract_velocity <=
 normal <= 0``).  Between two consecutive commands of :meth:`on_sample` a
 change is either within ``command.max_acceleration * dt`` (``dt`` the stamp
-difference) or a slow-down: the same sign (or zero) and a smaller magnitude.
+difference, ``min(1/control.rate, wrench_timeout)`` after a stamp
+discontinuity) or a slow-down: the same sign (or zero) and a smaller magnitude.
 A stop or a tightened bound is immediate because standing still is always safe
 (a stale sensor cannot wait for samples to ramp down).
 """
