@@ -120,7 +120,7 @@ def _driver(env, namespace, target_pid, rates, duration, sweep=(), sweep_duratio
             tag=False):
     command = [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'driver',
                '--target-pid', str(target_pid), '--duration', str(duration),
-               '--rates', *[str(r) for r in rates], '--warmup', str(min(1.0, duration)),
+               '--rates', *[str(r) for r in rates], '--warmup', str(min(1.0, duration / 3.0)),
                '--sweep-duration', str(sweep_duration)]
     if sweep:
         command += ['--sweep', *[str(r) for r in sweep]]
@@ -456,18 +456,18 @@ def run_bench(quick=False, window=None, progress=None):
     quick : bool
         Short windows, fewer experiments (under 60 s).
     window : float, optional
-        1 kHz measurement window per target [s] (default 20 s, quick 4 s); also scales the
+        1 kHz measurement window per target [s] (default 20 s, quick 3 s); also scales the
         other sections down when small (the smoke test).
     progress : callable, optional
         Called with a text line per finished section.
     """
     say = progress or (lambda text: None)
     started = time.monotonic()
-    window = float(window) if window is not None else (4.0 if quick else 20.0)
+    window = float(window) if window is not None else (3.0 if quick else 20.0)
     short = window < 2.0
     env = _env()
     doc = {'machine': machine(), 'quick': bool(quick), 'window_s': window}
-    sweep_duration = 0.5 if short else (1.0 if quick else 2.0)
+    sweep_duration = 0.5 if short or quick else 2.0
     sweep = _SWEEP[:2] if short else _SWEEP
     relay = measure_latency('relay', window, sweep=sweep, sweep_duration=sweep_duration,
                             env=env)
@@ -486,12 +486,12 @@ def run_bench(quick=False, window=None, progress=None):
                        'controller_sweep': controller['sweep'], 'relay_sweep': relay['sweep']}
     experiments = {}
     if not short:
-        exp_window = 2.0 if quick else 5.0
-        variants = [('relay', 'events', True), ('relay', 'spin_once', True),
-                    ('relay', 'single', False), ('controller', 'events', True),
-                    ('controller', 'single', True)]
+        exp_window = 1.5 if quick else 5.0
+        variants = [('relay', 'events', True), ('relay', 'single', False),
+                    ('controller', 'events', True)]
         if not quick:
-            variants += [('relay', 'multi', True), ('controller', 'spin_once', True),
+            variants += [('relay', 'spin_once', True), ('controller', 'single', True),
+                         ('relay', 'multi', True), ('controller', 'spin_once', True),
                          ('controller', 'multi', True)]
         for kind, executor, reuse in variants:
             name = f'{kind}_{executor}' + ('' if reuse else '_new_message')
