@@ -174,17 +174,39 @@ def _fine_step(delay, step):
     return delay / samples, samples
 
 
+def _controllable_form(num, den):
+    """
+    Return ``(a, b, c)`` of a strictly proper ``num/den`` in controllable canonical form.
+
+    The same realisation as :func:`scipy.signal.tf2ss`, without importing
+    ``scipy.signal`` (about 1 s of import time on the CLI's path).
+    """
+    den = np.asarray(den, dtype=float)
+    num = np.asarray(num, dtype=float) / den[0]
+    den = den / den[0]
+    n = len(den) - 1
+    if not len(num) <= n:
+        raise ValueError('transfer function must be strictly proper')
+    a = np.zeros((n, n))
+    a[0, :] = -den[1:]
+    a[1:, :-1] = np.eye(n - 1)
+    b = np.zeros((n, 1))
+    b[0, 0] = 1.0
+    c = np.zeros((1, n))
+    c[0, n - len(num):] = num
+    return a, b, c
+
+
 def _discretise(plant, gains, h):
     """Return ``(ad, b_e, b_x, c_x)`` of ``[Gc G ; G_LP]`` held over ``h`` (exact ZOH)."""
     from scipy.linalg import expm
-    from scipy.signal import tf2ss
 
     num = np.array([gains.kd, gains.kp, gains.ki], dtype=float)
     den = np.array([1.0, 0.0, 0.0])
     while num[-1] == 0.0 and den[-1] == 0.0:
         num, den = num[:-1], den[:-1]
     den = np.polymul(den, [plant.robot_time_constant, 1.0])
-    a1, b1, c1, _ = tf2ss(np.trim_zeros(num, 'f'), den)
+    a1, b1, c1 = _controllable_form(np.trim_zeros(num, 'f'), den)
     n = a1.shape[0]
     k, tau_lp = plant.stiffness, plant.filter_time_constant
     a = np.zeros((n + 1, n + 1))
