@@ -237,7 +237,9 @@ def test_timer_mode_runs_the_law_on_the_newest_sample_at_the_control_rate(ros):
 
 
 def test_unstamped_samples_fall_back_on_receive_time(ros):
-    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 10.0})
+    # kd = 0: with the derivative on the error the sign of the command would depend on the
+    # (receive-time) intervals between the samples; Kp * e > 0 does not.
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 10.0, 'pid.kd': 0.0})
     msg = WrenchStamped()  # stamp 0: a driver that does not stamp its samples
     msg.wrench.force.x = 10.0
     for n in range(1, 6):
