@@ -70,6 +70,7 @@ A stop or a tightened bound is immediate because standing still is always safe
 import math
 from dataclasses import dataclass, field
 
+from .control_law import _finite
 from .errors import ParameterError
 
 __all__ = [
@@ -93,16 +94,6 @@ _SUSTAIN = 0.9
 _HYSTERESIS = 0.1
 _TIME_TOLERANCE = 1e-9
 """Slack [s] on the contact timeout: stamps like ``(ns - ns0) / 1e9`` differ in the last bits."""
-
-
-def _finite(value):
-    """Return True for a finite real number (numpy scalars too), False for anything else."""
-    if isinstance(value, (str, bytes, bool)):
-        return False
-    try:
-        return math.isfinite(value)
-    except (TypeError, ValueError):
-        return False
 
 
 @dataclass(frozen=True)
