@@ -219,7 +219,7 @@ class DriverNode(Node):
             self.diagnostics_log.append((now, status.name, values))
 
 
-def _run_phase(node, executor, rate, duration, target_pid, drain=0.1):
+def _run_phase(node, executor, rate, duration, target_pid, drain=0.03):
     period_ns = int(round(1e9 / rate))
     first = node.seq
     node.replies.clear()
@@ -250,18 +250,23 @@ def _run_phase(node, executor, rate, duration, target_pid, drain=0.1):
     latencies = []
     tagged = [r for r in replies if r[1] is not None and first <= r[1] < first + count]
     states = list(node.state_stamps)
+    received = len(replies)
     if len(tagged) == len(replies) and replies:
         matching = 'exact'
         for receive_ns, seq in tagged:
             latencies.append((receive_ns - sends[seq - first]) * 1e-6)
-    elif states and len(states) == len(replies):
+    elif states and abs(len(states) - len(replies)) <= 1:
         # cmd_vel and ~/state leave the controller together, both reliable: the n-th of
-        # each belong to the same sample, whose stamp names it.
+        # each belong to the same sample, whose stamp names it (a watchdog command carries
+        # the node's clock and names none; the last state may still be in flight).
         matching = 'exact_by_state_stamp'
+        answered = 0
         for (receive_ns, _), key in zip(replies, states):
             seq = node.stamp_index.get(key)
             if seq is not None and first <= seq < first + count:
                 latencies.append((receive_ns - sends[seq - first]) * 1e-6)
+                answered += 1
+        received = answered
     else:
         matching = 'arrival_order'
         for (receive_ns, _), send_ns in zip(replies, sends):
@@ -281,9 +286,9 @@ def _run_phase(node, executor, rate, duration, target_pid, drain=0.1):
         'rate_hz': rate,
         'duration_s': wall,
         'sent': count,
-        'received': len(replies),
-        'lost': max(0, count - len(replies)),
-        'extra': max(0, len(replies) - count),
+        'received': received,
+        'lost': max(0, count - received),
+        'extra': max(0, len(replies) - received),
         'matching': matching,
         'p50_ms': percentile(latencies, 50),
         'p99_ms': percentile(latencies, 99),
