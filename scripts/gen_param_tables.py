@@ -26,9 +26,9 @@ def _read_only_sets():
     from forcectl_ros.nodes import force_controller, sim_plant
 
     return {
-        CONTROLLER: (frozenset(force_controller.READ_ONLY), frozenset(force_controller.LIVE_KEYS)),
-        PLANT: (frozenset(sim_plant.READ_ONLY), None),
-        DESIGN: (frozenset(), None),
+        CONTROLLER: frozenset(force_controller.READ_ONLY),
+        PLANT: frozenset(sim_plant.READ_ONLY),
+        DESIGN: frozenset(),
     }
 
 
@@ -48,18 +48,14 @@ def table(scope):
     """
     Return the Markdown table of one node's parameters.
 
-    Columns: name, type, default, rule, when it can change, description.
+    Columns: name, type, default, rule, when it can change (``start only`` for the
+    node's read-only keys, else ``live``), description.
     """
-    read_only, live = _read_only_sets()[scope]
+    read_only = _read_only_sets()[scope]
     lines = ['| Parameter | Type | Default | Rule | Change | Description |',
              '|---|---|---|---|---|---|']
     for name, spec in specs_for(scope).items():
-        if name in read_only:
-            change = 'start only'
-        elif live is not None and name not in live:
-            change = 'while disabled'
-        else:
-            change = 'live'
+        change = 'start only' if name in read_only else 'live'
         rule = spec.rule_text()
         if name == 'force_sign':
             rule = '+1 or -1'

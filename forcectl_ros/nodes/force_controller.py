@@ -26,7 +26,7 @@ reliable, depth 10)
     velocity command [m/s]; stamp of the sample.
 ``/diagnostics`` (out, diagnostic_msgs/DiagnosticArray at ``diagnostics.rate``)
     State, fault reason, input rate, filtered force, error RMS, processing
-    latency, dropped-sample counters.
+    latency, dropped-sample counters, stamp discontinuities.
 
 Services
 --------
@@ -40,6 +40,13 @@ Timing
 ``control.mode: timer`` at ``control.rate`` on the latest sample.  In both
 modes a timer at ``control.rate`` runs the watchdog, judged by receive time on
 the steady clock (never by header stamps).
+
+Parameters
+----------
+Every schema key of the ``force_controller`` scope is declared; the keys in
+:data:`READ_ONLY` are set at start, every other key (:data:`LIVE_KEYS`) changes at
+run time, in any state, through ``configure`` on the law and the supervisor
+(bumpless, tare bias kept).  An invalid value is refused with a reason.
 """
 
 import time
@@ -53,7 +60,7 @@ from ..control_law import ControlLawSettings, ForceControlLaw
 from ..errors import ParameterError
 from ..margins import stability_margins
 from ..model import gains_from_params, plant_from_params
-from ..params import CONTROLLER
+from ..params import CONTROLLER, specs_for
 from ..supervisor import SafetySettings, Supervisor
 from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, axis_reader, set_stamp
 from .ros_params import NodeParameters
@@ -65,14 +72,30 @@ __all__ = ['ForceControllerNode', 'main', 'NODE_NAME', 'READ_ONLY', 'LIVE_KEYS',
 NODE_NAME = 'force_controller'
 
 READ_ONLY = ('control.mode', 'control.rate', 'command.stamped', 'axis.normal',
-             'axis.tangential', 'force_sign', 'diagnostics.rate', 'autostart')
-"""Keys fixed at start (message types, axes, timers)."""
+             'axis.tangential', 'force_sign', 'autostart')
+"""Keys fixed at start.
 
-LIVE_KEYS = ('pid.kp', 'pid.kd', 'pid.ki', 'force_setpoint', 'sensor.frame_id',
-             'command.frame_id', 'safety.allow_low_margin', 'design.min_gain_margin')
-"""Keys applied at once while running (gains bumpless through ``set_gains``); every other
-key is applied with ``configure`` on the law and the supervisor (state and tare bias kept),
-which is only allowed while disabled."""
+``control.mode`` and ``command.stamped`` choose the callbacks and the ``cmd_vel``
+message type (a publisher cannot change type; a subscriber matched to it would be
+left behind).  ``axis.normal``, ``axis.tangential`` and ``force_sign`` choose what the
+measured force *is*: a new axis or sign turns 50 N of pressing into another
+component's reading (an input step the filter and the PID cannot make bumpless).
+``control.rate`` is the period of the watchdog/control timer, the nominal ``dt``
+of the first sample and of a stamp discontinuity, and the sampled loop the
+gains were designed for; changing it would rebuild the timer in the middle of the
+loop (one irregular period in timer mode), so it is set at start.
+``autostart`` only means something at start."""
+
+LIVE_KEYS = tuple(name for name in specs_for(CONTROLLER) if name not in READ_ONLY)
+"""Keys applied at once while running, also while enabled, in contact or in a fault.
+
+Validated first (schema rules, cross rules, the gain margin unless
+``safety.allow_low_margin``), then applied bumplessly with
+:meth:`ForceControlLaw.configure` and :meth:`Supervisor.configure`: the filter value,
+integral, command, state, fault, tare bias, counters and timers stay; gains change
+as :meth:`ForceControlLaw.set_gains`; a lower ``command.max_velocity`` (or approach
+bound) cuts the current command at once (a slow-down); every later command obeys
+the rate limit.  ``diagnostics.rate`` rebuilds only the diagnostics timer."""
 
 STATE_CODES = {'disabled': 0, 'approach': 1, 'contact': 2, 'fault': 3}
 """Numeric state in ``/diagnostics`` (``state_code``)."""
@@ -193,31 +216,26 @@ class ForceControllerNode(Node):
     # ------------------------------------------------------------ parameters
     def _check(self, params, changed):
         check_gain_margin(params, changed)
-        rebuild = [key for key in changed if key not in LIVE_KEYS]
-        supervisor = getattr(self, 'supervisor', None)
-        if rebuild and supervisor is not None:
-            if supervisor.enabled or supervisor.fault_name:
-                raise ParameterError(
-                    rebuild[0], 'can only change while disabled and without a fault (call '
-                    '~/enable false, ~/reset); live keys: ' + ', '.join(LIVE_KEYS))
-            # Build the new objects now so that their own checks can refuse the change.
-            ForceControlLaw(ControlLawSettings.from_params(params))
-            SafetySettings.from_params(params)
+        # Build the new settings now so that their own checks can refuse the change.
+        ControlLawSettings.from_params(params)
+        SafetySettings.from_params(params)
 
     def _apply(self, params, changed):
-        if any(key not in LIVE_KEYS for key in changed):
-            # Bumpless: filter, integral, tare bias and counters stay.
-            self.law.configure(ControlLawSettings.from_params(params))
-            self.supervisor.configure(SafetySettings.from_params(params))
-        else:
-            if any(key.startswith('pid.') for key in changed):
-                self.law.set_gains(params['pid.kp'], params['pid.kd'], params['pid.ki'])
-            if 'force_setpoint' in changed:
-                self.law.set_setpoint(params['force_setpoint'])
+        # Bumpless: filter, integral, command, state, fault, tare bias and counters stay.
+        law_settings = ControlLawSettings.from_params(params)
+        if law_settings != self.law.settings:
+            self.law.configure(law_settings)
+        safety_settings = SafetySettings.from_params(params)
+        if safety_settings != self.supervisor.settings:
+            self.supervisor.configure(safety_settings)
         self._frame_id = params['sensor.frame_id']
         self._state_msg.header.frame_id = params['sensor.frame_id']
         if self._writer.stamped:
             self._writer.msg.header.frame_id = params['command.frame_id']
+        if 'diagnostics.rate' in changed:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = self.create_timer(1.0 / params['diagnostics.rate'],
+                                                 self._on_diagnostics)
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{key}={params[key]!r}' for key in changed))
 
@@ -379,6 +397,8 @@ class ForceControllerNode(Node):
             ('dropped_stamp_samples', str(st.dropped_stamp)),
             ('consecutive_bad_samples', str(st.consecutive_bad)),
             ('sensor_timeouts', str(st.timeouts)),
+            ('stamp_discontinuities', str(st.discontinuities)),
+            ('last_stamp_discontinuity_s', f'{st.last_discontinuity:.6f}'),
             ('frame_mismatches', str(self.frame_mismatches)),
             ('commands_published', str(self.commands_published)),
             ('tare_bias', f'{st.bias:.6f}'),
