@@ -124,15 +124,48 @@ def test_gain_change_is_applied_to_the_running_law_and_int_is_accepted_for_float
     assert law.setpoint == 40.0
     assert node.get_parameter('force_setpoint').value == 40.0
     assert node.params['force_setpoint'] == 40.0
-    # A key outside the live set is refused while enabled, accepted once disabled.
-    (result,) = ros.set_parameters('force_controller', {'filter.time_constant': 0.02})
-    assert not result.successful
-    assert 'only change while disabled and without a fault' in result.reason
-    node.supervisor.enable(False)
-    (result,) = ros.set_parameters('force_controller', {'filter.time_constant': 0.02})
+    # Filter, limit, PID-option and safety keys also change while enabled (configure).
+    change = {'filter.time_constant': 0.02, 'pid.derivative_on': 'measurement',
+              'pid.i_clamp_max': 0.02, 'command.max_velocity': 0.2,
+              'safety.approach_velocity': 0.005, 'diagnostics.rate': 5.0}
+    (result,) = ros.set_parameters('force_controller', change, atomically=True)
     assert result.successful, result.reason
-    assert node.law.settings.filter_time_constant == 0.02
-    assert node.law.gains == (0.003, 0.001111, 0.0)
+    assert node.law is law and node.supervisor.enabled
+    settings = node.law.settings
+    assert (settings.filter_time_constant, settings.derivative_on, settings.i_clamp_max,
+            settings.max_velocity) == (0.02, 'measurement', 0.02, 0.2)
+    assert node.supervisor.settings.approach_velocity == 0.005
+    assert node.law.gains == (0.003, 0.001111, 0.0) and law.setpoint == 40.0
+    assert node._diag_timer.timer_period_ns == 200_000_000
+
+
+def test_live_change_in_a_fault_keeps_the_fault(ros):
+    node = ros.add(ForceControllerNode(context=ros.context, parameter_overrides=[
+        parameter('autostart', True)]))
+    node.supervisor.fault('frame_mismatch', 'injected by the test', 0.0)
+    (result,) = ros.set_parameters('force_controller', {'safety.force_limit': 120.0,
+                                                        'safety.retract_velocity': 0.01},
+                                 atomically=True)
+    assert result.successful, result.reason
+    assert node.supervisor.fault_name == 'frame_mismatch' and node.state == 'fault'
+    assert node.supervisor.force_limit == 120.0
+    assert node.supervisor.current_command().normal == 0.0
+
+
+def test_start_only_keys_are_read_only_at_run_time(ros):
+    node = ros.add(ForceControllerNode(context=ros.context))
+    values = {'control.mode': 'timer', 'control.rate': 500.0, 'command.stamped': True,
+              'axis.normal': 'z', 'axis.tangential': 'z', 'force_sign': -1.0,
+              'autostart': True}
+    assert set(values) == set(force_controller.READ_ONLY)
+    assert not set(force_controller.READ_ONLY) & set(force_controller.LIVE_KEYS)
+    assert set(force_controller.READ_ONLY) | set(force_controller.LIVE_KEYS) == set(
+        specs_for(CONTROLLER))
+    for key, value in values.items():
+        (result,) = ros.set_parameters('force_controller', {key: value})
+        assert not result.successful, key
+        assert 'read-only' in result.reason, (key, result.reason)
+        assert node.params[key] == specs_for(CONTROLLER)[key].default
 
 
 @pytest.mark.parametrize('key, value, needle', [
