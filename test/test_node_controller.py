@@ -250,3 +250,37 @@ def test_unstamped_samples_fall_back_on_receive_time(ros):
     assert (status.samples, status.dropped_stamp, status.dropped_bad) == (5, 0, 0)
     assert 0.0 < loop.node.law.filtered_force < 10.0   # the filter moved: dt > 0 each time
     assert loop.node.supervisor.current_command().normal > 0.0
+
+
+def _diagnostic_values(loop):
+    for msg in reversed(loop.diagnostics):
+        for status in msg.status:
+            if status.name == 'force_controller: force control':
+                return {kv.key: kv.value for kv in status.values}
+    return None
+
+
+def test_stamp_discontinuities_are_counted_in_diagnostics(ros):
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 10.0,
+                      'diagnostics.rate': 20.0})
+    for _ in range(20):
+        loop.send({'x': 10.0})
+    ros.spin_until(lambda: (_diagnostic_values(loop) or {}).get('samples_received') == '20',
+                   10.0, 'diagnostics after 20 samples')
+    values = _diagnostic_values(loop)
+    assert (values['stamp_discontinuities'], values['last_stamp_discontinuity_s']) == ('0', 'nan')
+    for k in range(20):
+        loop.expect(10.0, k)
+    # Stamps jump by 12.5 s then 30 s (above safety.wrench_timeout = 10 s); 1 ms otherwise.
+    for k in (12519, 12520, 42520, 42521):
+        state, _ = loop.send({'x': 10.0}, k=k)
+        assert state.vector.z == loop.expect(10.0, k).normal
+    status = loop.node.supervisor.status()
+    assert (status.samples, status.discontinuities) == (24, 2)
+    assert status.last_discontinuity == pytest.approx(30.0, abs=1e-9)
+    ros.spin_until(lambda: (_diagnostic_values(loop) or {}).get('samples_received') == '24',
+                   10.0, 'diagnostics after the jumps')
+    values = _diagnostic_values(loop)
+    assert values['stamp_discontinuities'] == '2'
+    assert values['last_stamp_discontinuity_s'] == '30.000000'
+    assert loop.reference.status().discontinuities == 2
