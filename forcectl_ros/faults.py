@@ -204,8 +204,9 @@ def command_violations(records, settings):
     ----------
     records : sequence of dict
         Commands in publication order with keys ``normal``, ``tangential`` [m/s],
-        ``state``, ``fault`` and ``stamp``: the stamp [ns] of the last sample the law accepted
-        when the command was published (None: not known, no rate check).
+        ``state``, ``fault`` (``'unknown'``: only the state-free bounds apply) and
+        ``stamp``: the stamp [ns] of the last sample the law accepted when the command was
+        published (None: not known, no rate check).
     settings : Mapping
         Controller parameters (``command.*``, ``safety.*``).
 
@@ -304,6 +305,7 @@ class InjectorNode(Node):
         self.wrench_times = []
         self.published = []    # (t, force, stamp_ns)
         self._sent_stamps = set()
+        self.burst_stamps = set()  # samples sent without waiting for the previous answer
         self.answers = 0       # ~/state messages answering a published sample
         self.k = 0
         self.t0_ns = time.time_ns()
@@ -502,6 +504,11 @@ class Loop:
             while (self.controller is not None and not self._answered(answered)
                    and time.monotonic() < wait_end):
                 self.executor.spin_once(timeout_sec=0.0002)
+            if self.controller is not None and injector.published \
+                    and not self._answered(answered):
+                # Late answer: its command may be heard after the next sample changed the
+                # state, so its state label is not trusted (see command_records).
+                injector.burst_stamps.add(injector.published[-1][2])
             sample = injector.next_sample()
             if inject is not None:
                 sample = inject(injector.k, sample)
@@ -583,6 +590,10 @@ class Loop:
                     if published[ahead][2] == stamp:
                         force = published[ahead][1]
                         pointer = ahead + 1
+                        if stamp in injector.burst_stamps:
+                            # The controller may have taken the next sample of the burst
+                            # before this command was heard: its state is not known.
+                            rec['state'] = rec['fault'] = 'unknown'
                         if (math.isfinite(force) and abs(force) <= limit
                                 and (last is None or stamp > last)):
                             last = stamp
@@ -1094,6 +1105,7 @@ def run_stream(loop, stream):
         stamp_ns = max(1, stamp_ns + step)
         if wait < 0.0 and burst < 4:
             burst += 1
+            injector.burst_stamps.add(stamp_ns)
             injector.publish_sample(Sample(force, stamp_ns))
             continue
         burst = 0
