@@ -15,7 +15,8 @@ Sections of the JSON document:
     ``latency.controller.node_latency_mean_us`` is the node's own receive -> publish time
     from its ``/diagnostics``.
 ``max_rate``
-    Highest input rate of a sweep with no loss and p99 round trip < 2 ms, per target.
+    Highest input rate of a sweep (250 Hz .. 8 kHz, up to the first failure) with no loss
+    and p99 round trip < 2 ms, per target (0: not even 250 Hz).
 ``experiments``
     The same 1 kHz measurement with other rclpy set-ups: executors for the relay and for the
     controller node class, a new Twist per sample instead of a reused one.
@@ -56,7 +57,7 @@ __all__ = [
 ]
 
 _VENV_BIN = os.path.dirname(sys.executable)
-_SWEEP = (1000.0, 2000.0, 3000.0, 4000.0, 6000.0, 8000.0)
+_SWEEP = (250.0, 500.0, 1000.0, 2000.0, 3000.0, 4000.0, 6000.0, 8000.0)
 
 
 def _env():
@@ -468,7 +469,7 @@ def run_bench(quick=False, window=None, progress=None):
     env = _env()
     doc = {'machine': machine(), 'quick': bool(quick), 'window_s': window}
     sweep_duration = 0.5 if short or quick else 2.0
-    sweep = _SWEEP[:2] if short else _SWEEP
+    sweep = _SWEEP[1:3] if short else _SWEEP
     relay = measure_latency('relay', window, sweep=sweep, sweep_duration=sweep_duration,
                             env=env)
     say(f'relay: p99 {relay["latency"]["p99_ms"]:.3f} ms')
