@@ -44,6 +44,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from .params import resolve
@@ -1016,8 +1017,7 @@ def scenario_controller_death(quick=False):
                 Parameter('diagnostics.rate', value=100.0)]))
         truth = []
         loop.injector.create_subscription(
-            __import__('std_msgs.msg', fromlist=['Float64MultiArray']).Float64MultiArray,
-            f'{loop.namespace}/sim_plant/truth',
+            Float64MultiArray, f'{loop.namespace}/sim_plant/truth',
             lambda m: truth.append((time.monotonic(), m.data[3])), 1000)
         proc = _start_process('force_controller', loop.namespace, ('autostart', 'true'),
                               ('diagnostics.rate', 1.0))
