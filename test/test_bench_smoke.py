@@ -62,3 +62,32 @@ def test_other_sections(document):
     assert core['design_service']['p50_ms'] <= core['design_service']['p99_ms']
     machine = document['machine']
     assert machine['cores'] >= 1 and machine['cpu'] and len(machine['load_average']) == 3
+
+
+def test_percentile_matches_numpy():
+    import random
+
+    import numpy as np
+
+    from forcectl_ros.bench_nodes import percentile
+
+    rng = random.Random(3)
+    data = [rng.expovariate(2.0) for _ in range(1001)]
+    for q in (0, 1, 50, 99, 100):
+        assert percentile(data, q) == pytest.approx(float(np.percentile(data, q)), rel=1e-12)
+    assert math.isnan(percentile([], 50))
+
+
+def test_cpu_seconds_reads_proc_stat():
+    import time
+
+    from forcectl_ros.bench_nodes import cpu_seconds
+
+    before, own_before = cpu_seconds(os.getpid()), time.process_time()
+    end = time.process_time() + 0.3
+    while time.process_time() < end:
+        pass
+    after, own_after = cpu_seconds(os.getpid()), time.process_time()
+    # /proc/<pid>/stat counts whole clock ticks (10 ms): agree with process_time to 3 ticks.
+    assert after - before == pytest.approx(own_after - own_before, abs=0.03)
+    assert math.isnan(cpu_seconds(2 ** 22 + 12345))
