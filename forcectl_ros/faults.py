@@ -703,8 +703,11 @@ def scenario_stale_sensor(quick=False):
                 reactions.append(reaction)
             loop.run(0.08)
             resumed.append(loop.controller.state in ('contact', 'approach'))
+        loop.run(0.06)  # one more diagnostics message (20 Hz) after the last timeout
         checks = {'resumes_on_fresh_samples': all(resumed),
                   'diagnostics_report_fault': _diag_shows(loop, 'fault', 'sensor_timeout'),
+                  'diagnostics_count_timeouts': _diag_shows(loop, 'sensor_timeouts',
+                                                            str(count)),
                   'logged_once_per_transition': _logged(loop, 'fault sensor_timeout') == count}
         details = {'reactions_s': reactions,
                    'fault_log_lines': _logged(loop, 'fault sensor_timeout')}
@@ -768,7 +771,10 @@ def scenario_bad_samples(quick=False):
         loop.spin_for(0.06)
         checks = {'single_bad_samples_dropped_without_fault': no_fault and dropped_single,
                   'latched': loop.controller.supervisor.fault_name == 'bad_samples',
-                  'diagnostics_count_drops': _diag_shows(loop, 'fault', 'bad_samples'),
+                  'diagnostics_report_fault': _diag_shows(loop, 'fault', 'bad_samples'),
+                  'diagnostics_count_drops': any(
+                      int(v.get('dropped_bad_samples', '0')) == len(singles) + n
+                      for _, v in loop.injector.controller_diagnostics()),
                   'logged_once': _logged(loop, 'fault bad_samples') == 1}
         ok, message = loop.reset()
         checks['reset_clears'] = ok
@@ -813,7 +819,10 @@ def scenario_stamps(quick=False):
                     and rec['normal'] == states[i - 1]['normal']:
                 unchanged += 1
         status = loop.controller.supervisor.status()
+        loop.spin_for(0.06)  # one more diagnostics message (20 Hz)
         checks = {'dropped_count': status.dropped_stamp == len(kinds),
+                  'diagnostics_count_drops': _diag_shows(loop, 'dropped_stamp_samples',
+                                                         str(len(kinds))),
                   'filter_and_command_unchanged': unchanged >= len(kinds),
                   'no_fault': status.fault == ''}
         details = {'injected': len(kinds), 'dropped_stamp': status.dropped_stamp,
