@@ -703,7 +703,7 @@ def scenario_stale_sensor(quick=False):
                 reactions.append(reaction)
             loop.run(0.08)
             resumed.append(loop.controller.state in ('contact', 'approach'))
-        loop.run(0.06)  # one more diagnostics message (20 Hz) after the last timeout
+        loop.run(0.5, until=lambda: _diag_shows(loop, 'sensor_timeouts', str(count)))
         checks = {'resumes_on_fresh_samples': all(resumed),
                   'diagnostics_report_fault': _diag_shows(loop, 'fault', 'sensor_timeout'),
                   'diagnostics_count_timeouts': _diag_shows(loop, 'sensor_timeouts',
@@ -768,7 +768,9 @@ def scenario_bad_samples(quick=False):
         rec = _first(loop.injector.commands, burst_start.get('t', 0.0),
                      lambda c: c['fault'] == 'bad_samples' and c['normal'] == 0.0)
         reactions = [rec['t'] - burst_start['t']] if rec else []
-        loop.spin_for(0.06)
+        loop.spin_until(lambda: any(
+            int(v.get('dropped_bad_samples', '0')) == len(singles) + n
+            for _, v in loop.injector.controller_diagnostics()), 0.2)
         checks = {'single_bad_samples_dropped_without_fault': no_fault and dropped_single,
                   'latched': loop.controller.supervisor.fault_name == 'bad_samples',
                   'diagnostics_report_fault': _diag_shows(loop, 'fault', 'bad_samples'),
@@ -819,7 +821,8 @@ def scenario_stamps(quick=False):
                     and rec['normal'] == states[i - 1]['normal']:
                 unchanged += 1
         status = loop.controller.supervisor.status()
-        loop.spin_for(0.06)  # one more diagnostics message (20 Hz)
+        loop.run(0.5, until=lambda: _diag_shows(loop, 'dropped_stamp_samples',
+                                                str(len(kinds))))
         checks = {'dropped_count': status.dropped_stamp == len(kinds),
                   'diagnostics_count_drops': _diag_shows(loop, 'dropped_stamp_samples',
                                                          str(len(kinds))),
@@ -1002,10 +1005,14 @@ def scenario_plant_death(quick=False):
             started = loop.spin_until(lambda: len(loop.injector.commands) > 200, 20.0)
             _kill(proc)
             killed_t = time.monotonic()
-            loop.spin_for(0.15)
+
+            def timed_out():
+                return _first(loop.injector.commands, killed_t - 0.05,
+                              lambda c: c['fault'] == 'sensor_timeout' and c['normal'] == 0.0)
+
+            loop.spin_until(timed_out, 1.0)
             last = max((t for t in loop.injector.wrench_times if t <= killed_t), default=None)
-            rec = _first(loop.injector.commands, killed_t - 0.05,
-                         lambda c: c['fault'] == 'sensor_timeout' and c['normal'] == 0.0)
+            rec = timed_out()
             reactions = [rec['t'] - last] if rec and last else []
             checks = {'loop_ran': started, 'sensor_timeout': bool(rec)}
             return _result('plant_death', loop, 1, reactions, bound, checks,
