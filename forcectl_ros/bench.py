@@ -15,8 +15,8 @@ Sections of the JSON document:
     ``latency.controller.node_latency_mean_us`` is the node's own receive -> publish time
     from its ``/diagnostics``.
 ``max_rate``
-    Highest input rate of a sweep (250 Hz .. 8 kHz, up to the first failure) with no loss
-    and p99 round trip < 2 ms, per target (0: not even 250 Hz).
+    Highest input rate of a sweep (250 Hz .. 8 kHz, up to two failures in a row) with no
+    loss and p99 round trip < 2 ms, per target (0: none).
 ``experiments``
     The same 1 kHz measurement with other rclpy set-ups: executors for the relay and for the
     controller node class, a new Twist per sample instead of a reused one.

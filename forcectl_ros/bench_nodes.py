@@ -318,11 +318,14 @@ def _driver(options, ros_args):
                 phase = _run_phase(node, executor, rate, options.duration, options.target_pid)
                 result['phases'].append(phase)
             result['sweep'] = []
+            failures = 0
             for rate in options.sweep:
                 phase = _run_phase(node, executor, rate, options.sweep_duration,
                                    options.target_pid)
                 result['sweep'].append(phase)
-                if not (phase['lost'] == 0 and phase['p99_ms'] < options.p99_limit_ms):
+                ok = phase['lost'] == 0 and phase['p99_ms'] < options.p99_limit_ms
+                failures = 0 if ok else failures + 1
+                if failures >= 2:  # two rates in a row missed the criterion: stop
                     break
             # Let one more diagnostics message arrive (1 Hz default).
             deadline = time.monotonic() + options.diagnostics_wait
@@ -387,7 +390,7 @@ def _parser():
     driver.add_argument('--force', type=float, default=50.0, help='mean force [N]')
     driver.add_argument('--amplitude', type=float, default=1.0, help='2 Hz sine [N]')
     driver.add_argument('--sweep', type=float, nargs='*', default=[],
-                        help='rates tried after the main phases, up to the first failure')
+                        help='rates tried after the main phases, up to two failures in a row')
     driver.add_argument('--sweep-duration', type=float, default=2.0, help='per rate [s]')
     driver.add_argument('--p99-limit-ms', type=float, default=2.0,
                         help='sweep: a rate is sustained with no loss and p99 below this')
