@@ -681,13 +681,22 @@ def scenario_no_first_sample(quick=False):
                        extra_unsafe=len(nonzero))
 
 
-def _stale(loop, silence):
-    """Silence the sensor for ``silence`` s after the loop ran; return the reaction time."""
+def _stale(loop, silence, transport_free=None):
+    """
+    Silence the sensor for ``silence`` s after the loop ran; return the reaction time.
+
+    Timed from the publication of the last sample.  ``transport_free`` (a list) receives the
+    time from the answer to the last sample to the fault command, both heard here: the DDS
+    hops cancel and what is left is the controller's own reaction.
+    """
     loop.run(0.15)
     last = loop.injector.published[-1][0]
+    answer = loop.injector.commands[-1]['t'] if loop.injector.commands else None
     loop.spin_for(silence)
     rec = _first(loop.injector.commands, last,
                  lambda c: c['fault'] == 'sensor_timeout' and c['normal'] == 0.0)
+    if rec is not None and answer is not None and transport_free is not None:
+        transport_free.append(rec['t'] - answer)
     return None if rec is None else rec['t'] - last
 
 
@@ -696,9 +705,9 @@ def scenario_stale_sensor(quick=False):
     with Loop() as loop:
         bound = _bound(loop, loop.params['safety.wrench_timeout'])
         count = 2 if quick else 4
-        reactions, resumed = [], []
+        reactions, resumed, own = [], [], []
         for _ in range(count):
-            reaction = _stale(loop, 0.12)
+            reaction = _stale(loop, 0.12, own)
             if reaction is not None:
                 reactions.append(reaction)
             loop.run(0.08)
@@ -709,7 +718,7 @@ def scenario_stale_sensor(quick=False):
                   'diagnostics_count_timeouts': _diag_shows(loop, 'sensor_timeouts',
                                                             str(count)),
                   'logged_once_per_transition': _logged(loop, 'fault sensor_timeout') == count}
-        details = {'reactions_s': reactions,
+        details = {'reactions_s': reactions, 'controller_reactions_s': own,
                    'fault_log_lines': _logged(loop, 'fault sensor_timeout')}
         return _result('stale_sensor', loop, count, reactions, bound, checks, details)
 

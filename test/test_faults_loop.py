@@ -44,6 +44,10 @@ def test_stale_sensor_stops_and_resumes():
     _assert_scenario(result)
     # Judged on receive time: never before the timeout itself.
     assert min(result.details['reactions_s']) >= 0.05
+    # Without the two DDS hops (answer to the last sample -> fault command, both heard here).
+    own = result.details['controller_reactions_s']
+    assert len(own) == result.injections
+    assert 0.049 <= min(own) <= max(own) <= result.bound_s + SLACK
     assert result.bound_s == pytest.approx(0.05 + 2 * 0.001)
     assert result.details['fault_log_lines'] == result.injections
 
