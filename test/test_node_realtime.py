@@ -112,7 +112,12 @@ def test_step_at_1khz_settles_with_the_predicted_overshoot():
     t = after[:, 0] - step_stamp
     force = after[:, 1]
     peak = float(np.max(force))
-    final = float(np.mean(force[t > RECORD - 0.3]))
+    tail = force[t > RECORD - 0.3]
+    if tail.size < 30:
+        # Under heavy load the test process (not the loop) can fall behind the reliable
+        # depth-100 ~/state stream and lose a stretch: judge the last samples it did get.
+        tail = force[-100:]
+    final = float(np.mean(tail))
     overshoot = (peak - FINAL) / (FINAL - START) * 100.0
     tl, yl = closed_loop_step(Plant(0.05, 0.008, STIFFNESS, 0.05), PidGains(KP), FINAL - START,
                               3.0, signal='measured')
