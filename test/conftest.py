@@ -1,11 +1,30 @@
-"""Shared test set-up: a private ROS domain for this test session."""
+"""Shared test set-up: a private ROS domain for each test module."""
 
+import itertools
 import os
 
-# A distinct ROS_DOMAIN_ID per test process group, so parallel runs or leftover nodes
-# never cross-talk; subprocesses started by the tests inherit it.
+import pytest
+
+# A distinct ROS_DOMAIN_ID per test process group, so parallel runs or leftover nodes never
+# cross-talk; subprocesses started by the tests inherit it. Each test module then gets its own
+# domain (below), so a node left over by one module cannot answer another module's calls.
 if 'FORCECTL_TEST_DOMAIN_SET' not in os.environ:
     os.environ['ROS_DOMAIN_ID'] = str(1 + os.getpid() % 100)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     os.environ['FORCECTL_TEST_DOMAIN_SET'] = '1'
 os.environ.setdefault('ROS_LOG_DIR', os.path.join('/tmp', f'forcectl_ros_log_{os.getpid()}'))
+
+_SESSION_DOMAIN = int(os.environ['ROS_DOMAIN_ID'])
+_NEXT_MODULE = itertools.count()
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _module_ros_domain():
+    """Give every test module its own ROS_DOMAIN_ID (1..100), restored afterwards."""
+    previous = os.environ.get('ROS_DOMAIN_ID')
+    os.environ['ROS_DOMAIN_ID'] = str(1 + (_SESSION_DOMAIN + next(_NEXT_MODULE)) % 100)
+    yield
+    if previous is None:
+        os.environ.pop('ROS_DOMAIN_ID', None)
+    else:
+        os.environ['ROS_DOMAIN_ID'] = previous
