@@ -1125,10 +1125,12 @@ def run_stream(loop, stream):
     injector = loop.injector
     stamp_ns = injector.t0_ns
     unanswered = 0
-    burst = 0
+    burst = burst_start = 0
     for force, step, wait in stream:
         stamp_ns = max(1, stamp_ns + step)
         if wait < 0.0 and burst < 4:
+            if not burst:
+                burst_start = len(injector.states)
             burst += 1
             injector.burst_stamps.add(stamp_ns)
             injector.publish_sample(Sample(force, stamp_ns))
@@ -1140,6 +1142,14 @@ def run_stream(loop, stream):
         injector.publish_sample(Sample(force, stamp_ns))
 
         def answered(count=count, target=stamp_ns):
+            return any(s['stamp'] == target for s in injector.states[count:])
+
+        if not loop.spin_until(answered, 1.0):
+            unanswered += 1
+    if burst:
+        # The stream ends in a burst: wait for the answer to its last sample (a fixed
+        # interval is overrun on a loaded machine: no record at all for a one-sample stream).
+        def answered(count=burst_start, target=stamp_ns):
             return any(s['stamp'] == target for s in injector.states[count:])
 
         if not loop.spin_until(answered, 1.0):
