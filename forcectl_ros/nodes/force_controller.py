@@ -419,7 +419,7 @@ class ForceControllerNode(Node):
 
 def main(args=None):
     """Run the ``force_controller`` node."""
-    return run(ForceControllerNode, args, program='force_controller')
+    return run(ForceControllerNode, args, program='force_controller', events_executor=True)
 
 
 if __name__ == '__main__':

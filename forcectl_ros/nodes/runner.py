@@ -8,6 +8,7 @@ stderr and exits with status 2, and so does a ROS argument rcl cannot parse (a b
 ``-p`` rule, a missing ``--params-file``).
 """
 
+import os
 import sys
 
 import rclpy
@@ -15,10 +16,33 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from ..errors import ForceCtlError
 
-__all__ = ['run']
+__all__ = ['run', 'EXECUTOR_ENV']
+
+EXECUTOR_ENV = 'FORCECTL_EXECUTOR'
+"""Environment variable choosing the executor of the 1 kHz nodes: ``events`` or ``single``."""
 
 
-def run(node_factory, args=None, *, program, executor_factory=SingleThreadedExecutor):
+def _spin_events(node):
+    """
+    Spin ``node`` with rclpy's EventsExecutor in a ``spin_once`` loop until shutdown.
+
+    Measured on the 2-core bench machine at 1 kHz it halves the executor's CPU cost against
+    ``SingleThreadedExecutor.spin()`` (controller 55 % vs 97 % of a core).  Its ``spin()``
+    delivers no callback in rclpy 7.1.6 and ignores SIGINT, so it is never called here.
+    """
+    from rclpy.experimental import EventsExecutor
+
+    executor = EventsExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while rclpy.ok(context=node.context):
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        executor.shutdown(timeout_sec=0.0)
+
+
+def run(node_factory, args=None, *, program, executor_factory=SingleThreadedExecutor,
+        events_executor=False):
     """
     Run one node until shutdown.
 
@@ -31,7 +55,10 @@ def run(node_factory, args=None, *, program, executor_factory=SingleThreadedExec
     program : str
         Name used in the error line.
     executor_factory : callable
-        Builds the executor.
+        Builds the executor (when the EventsExecutor is not used).
+    events_executor : bool
+        Spin with rclpy's EventsExecutor (a ``spin_once`` loop) unless the environment
+        variable ``FORCECTL_EXECUTOR`` is ``single``; for the nodes on the 1 kHz path.
 
     Returns
     -------
@@ -48,9 +75,15 @@ def run(node_factory, args=None, *, program, executor_factory=SingleThreadedExec
     status = 0
     try:
         node = node_factory()
-        executor = executor_factory()
-        executor.add_node(node)
-        executor.spin()
+        choice = os.environ.get(EXECUTOR_ENV, 'events' if events_executor else 'single')
+        if choice not in ('events', 'single'):
+            raise ForceCtlError(f'{EXECUTOR_ENV}: must be one of events, single (got {choice!r})')
+        if choice == 'events':
+            _spin_events(node)
+        else:
+            executor = executor_factory()
+            executor.add_node(node)
+            executor.spin()
     except ForceCtlError as error:
         print(f'{program}: error: {error}', file=sys.stderr)
         status = 2

@@ -258,7 +258,7 @@ class SimPlantNode(Node):
 
 def main(args=None):
     """Run the ``sim_plant`` node."""
-    return run(SimPlantNode, args, program='sim_plant')
+    return run(SimPlantNode, args, program='sim_plant', events_executor=True)
 
 
 if __name__ == '__main__':
