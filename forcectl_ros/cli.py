@@ -53,7 +53,7 @@ TABLE1 = {
 _PLUGINS = {
     'faults': ('forcectl_ros.faults',
                'fault-injection scenarios against the supervised controller'),
-    'bench': ('forcectl_ros.bench', 'performance benchmarks of the core'),
+    'bench': ('forcectl_ros.bench', '1 kHz latency vs a bare relay, loop fidelity, core speed'),
 }
 
 _STEP_DURATION = 3.0  # [s] the Table 1 loops settle within 1 s; retried 4x longer if not
