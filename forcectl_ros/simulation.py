@@ -38,6 +38,7 @@ Errors are ``e = f_d - f`` of the true contact force ``f`` (negative when the
 surface pushes the force above ``f_d``).
 """
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -654,6 +655,35 @@ def _run_sos(sos_delay, x):
     return y
 
 
+@functools.lru_cache(maxsize=64)
+def _linear_loop(plant, kp, kd, ki, rate, derivative_on, derivative_filter_time_constant):
+    """
+    Build (once per loop) the sections and filters :func:`simulate_linear` runs.
+
+    Cached: a sweep of set-points or surfaces over one loop builds it once.
+    """
+    poly = loop_polynomials(plant, (kp, kd, ki), rate, derivative_on,
+                            derivative_filter_time_constant)
+    n_p, d_p = poly['robot']
+    n_f, d_f = poly['filter']
+    c1, d_c = poly['controller_reference']
+    c2, _ = poly['controller_feedback']
+    dd = poly['derivative_denominator']
+    stiffness = poly['stiffness']
+    poles = closed_loop_poles(plant, (kp, kd, ki), rate, derivative_filter_time_constant)
+    den_lead = float(poly['characteristic'][0])
+    integrator = [np.array([1.0, -1.0])] if ki > 0.0 else []
+    robot_den = [np.array([1.0, -1.0]), np.array([1.0, d_p[1] + 1.0])]
+    return {
+        'sos_setpoint': _factored_sos([stiffness * n_p, c1, d_f], poles, den_lead),
+        'sos_disturbance': _factored_sos([stiffness * robot_den[0], robot_den[1], *integrator,
+                                          dd, d_f], poles, den_lead),
+        'delay': poly['delay'],
+        'filter': (n_f, d_f),
+        'controller': (c1, c2, d_c),
+    }
+
+
 def simulate_linear(plant, gains, duration=None, *, rate=1000.0, setpoint=50.0,
                     disturbance=None, initial_force=0.0, derivative_on='error',
                     derivative_filter_time_constant=0.0):
@@ -720,26 +750,20 @@ def simulate_linear(plant, gains, duration=None, *, rate=1000.0, setpoint=50.0,
     h = np.zeros(n) if disturbance is None else np.asarray(disturbance, dtype=float)[:n]
     if len(r) < n or len(h) < n:
         raise ValueError('setpoint and disturbance arrays must cover the duration')
-    poly = loop_polynomials(plant, (kp, kd, ki), rate, derivative_on,
-                            derivative_filter_time_constant)
-    n_p, d_p = poly['robot']
-    n_f, d_f = poly['filter']
-    c1, d_c = poly['controller_reference']
-    c2, _ = poly['controller_feedback']
-    dd = poly['derivative_denominator']
-    stiffness = poly['stiffness']
-    delay = poly['delay']
-    poles = closed_loop_poles(plant, (kp, kd, ki), rate, derivative_filter_time_constant)
-    den_lead = float(poly['characteristic'][0])
-    integrator = [np.array([1.0, -1.0])] if ki > 0.0 else []
-    robot_den = [np.array([1.0, -1.0]), np.array([1.0, d_p[1] + 1.0])]
-    sos_h = _factored_sos([stiffness * robot_den[0], robot_den[1], *integrator, dd, d_f],
-                          poles, den_lead)
-    sos_r = _factored_sos([stiffness * n_p, c1, d_f], poles, den_lead)
+    loop = _linear_loop(plant, kp, kd, ki, float(rate), derivative_on,
+                        float(derivative_filter_time_constant))
     dr = r - initial_force
-    df = _run_sos(sos_r, dr) + _run_sos(sos_h, h)
+    df = np.zeros(n)
+    # A path with an all-zero input contributes nothing: skip running it.
+    if np.any(dr):
+        df += _run_sos(loop['sos_setpoint'], dr)
+    if np.any(h):
+        df += _run_sos(loop['sos_disturbance'], h)
     f = initial_force + df
+    delay = loop['delay']
     dm = np.concatenate([np.zeros(delay), df[:n - delay]]) if delay else df
+    n_f, d_f = loop['filter']
+    c1, c2, d_c = loop['controller']
     dyf = lfilter(n_f, d_f, dm)
     du = lfilter(c1, d_c, dr) - lfilter(c2, d_c, dyf)
     t = np.arange(n) / rate
