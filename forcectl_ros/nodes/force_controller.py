@@ -186,7 +186,15 @@ class ForceControllerNode(Node):
         self.create_service(SetBool, '~/enable', self._on_enable)
         self.create_service(Trigger, '~/tare', self._on_tare)
         self.create_service(Trigger, '~/reset', self._on_reset)
-        self._tick_timer = self.create_timer(1.0 / p['control.rate'], self._on_tick)
+        # Event mode: the watchdog timer is re-armed by every sample and fires only when
+        # none came for safety.wrench_timeout; then it ticks at control.rate (precise stale
+        # detection, the zero/retract stream) until samples return. A free-running 1 kHz
+        # tick cost 36 % of a core on its own (docs/benchmarks.md). Timer mode: control.rate.
+        self._fast_period_ns = int(round(1e9 / p['control.rate']))
+        self._tick_fast = self._timer_mode
+        self._tick_timer = self.create_timer(
+            1.0 / p['control.rate'] if self._timer_mode else p['safety.wrench_timeout'],
+            self._on_tick)
         self._diag_timer = self.create_timer(1.0 / p['diagnostics.rate'], self._on_diagnostics)
         if p['autostart']:
             self.supervisor.enable(True, time.monotonic())
@@ -232,6 +240,9 @@ class ForceControllerNode(Node):
         self._state_msg.header.frame_id = params['sensor.frame_id']
         if self._writer.stamped:
             self._writer.msg.header.frame_id = params['command.frame_id']
+        if 'safety.wrench_timeout' in changed and not self._timer_mode and not self._tick_fast:
+            self._tick_timer.timer_period_ns = self._watchdog_period_ns()
+            self._tick_timer.reset()
         if 'diagnostics.rate' in changed:
             self.destroy_timer(self._diag_timer)
             self._diag_timer = self.create_timer(1.0 / params['diagnostics.rate'],
@@ -250,9 +261,21 @@ class ForceControllerNode(Node):
             self._stamp_epoch_ns = stamp_ns
         return (stamp_ns - self._stamp_epoch_ns) / 1e9
 
+    def _watchdog_period_ns(self):
+        return int(round(self.params['safety.wrench_timeout'] * 1e9))
+
+    def _rearm_watchdog(self):
+        # Event mode: a sample arrived, so the next watchdog tick is due one timeout from now.
+        if self._tick_fast:
+            self._tick_fast = False
+            self._tick_timer.timer_period_ns = self._watchdog_period_ns()
+        self._tick_timer.reset()
+
     def _on_wrench(self, msg):
         start = time.perf_counter_ns()
         receive = time.monotonic()
+        if not self._timer_mode:
+            self._rearm_watchdog()
         self._have_sample = True
         self._window_samples += 1
         header = msg.header
@@ -289,6 +312,10 @@ class ForceControllerNode(Node):
                     command = supervisor.current_command()
                 self._publish(command, header_stamp)
                 return
+        if not self._tick_fast:
+            # A whole timeout without a sample: tick at control.rate until samples return.
+            self._tick_fast = True
+            self._tick_timer.timer_period_ns = self._fast_period_ns
         if not self._have_sample:
             return  # before the first sample nothing is published (the robot holds still)
         command = supervisor.on_tick(now)
