@@ -19,7 +19,7 @@ def test_readme_starts_with_the_two_commands_and_has_the_sections():
     assert first_block.strip().splitlines()[0].startswith('make demo')
     assert first_block.strip().splitlines()[1].startswith('make test')
     for heading in ('## ROS 2 workspace', '## Reproduction', '## Safety', '### force_controller',
-                    '### sim_plant'):
+                    '### sim_plant', '## Benchmarks'):
         assert heading in text, heading
 
 
