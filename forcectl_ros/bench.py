@@ -43,6 +43,7 @@ import tempfile
 import time
 
 from .bench_nodes import percentile
+from .jsonio import to_jsonable
 
 __all__ = [
     'machine',
@@ -566,14 +567,6 @@ def format_report(doc):
     return '\n'.join(lines)
 
 
-def _json_safe(value):
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
 
 
 def add_arguments(parser):
@@ -595,7 +588,7 @@ def run(args):
                     progress=None if quiet else (lambda text: print(f'  {text}',
                                                                     file=sys.stderr)))
     if args.json:
-        print(json.dumps(_json_safe(doc), indent=2))
+        print(json.dumps(to_jsonable(doc), indent=2))
     else:
         print(format_report(doc))
     return 0

@@ -47,6 +47,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
+from .jsonio import to_jsonable
 from .params import resolve
 from .plant import PlantSimulator
 
@@ -1262,14 +1263,6 @@ def format_table(campaign):
     return '\n'.join(lines)
 
 
-def _json_safe(value):
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
 
 
 def add_arguments(parser):
@@ -1294,7 +1287,7 @@ def run(args):
 
     campaign = run_campaign(args.only, quick=args.quick, progress=progress)
     if args.json:
-        document = _json_safe(asdict(campaign))
+        document = to_jsonable(asdict(campaign))
         document['bound_rule'] = 'timeout + 2 / control.rate'
         print(json.dumps(document, indent=2))
     else:
