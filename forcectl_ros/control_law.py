@@ -415,7 +415,11 @@ class ForceControlLaw:
             if not (_finite(max_velocity) and max_velocity >= 0.0):
                 max_velocity = 0.0
             limit = min(limit, max_velocity)
-        if not (_finite(force) and _finite(dt) and dt > 0.0):
+        if type(force) is float and type(dt) is float:  # the per-sample fast path
+            valid = force - force == 0.0 and dt - dt == 0.0 and dt > 0.0  # finite, dt > 0
+        else:
+            valid = _finite(force) and _finite(dt) and dt > 0.0
+        if not valid:
             prev = self._cmd
             return min(limit, max(-limit, prev))
         force = float(force)
@@ -450,8 +454,9 @@ class ForceControlLaw:
             elif self._aw == 'back_calculation':
                 increment += (cmd - raw) * dt / self._tt
             i_new = min(self._imax, max(self._imin, i_old + increment))
-        values = (yf, rate, i_new, raw, cmd, bump)
-        if not all(math.isfinite(v) for v in values):
+        isfinite = math.isfinite
+        if not (isfinite(yf) and isfinite(rate) and isfinite(i_new) and isfinite(raw)
+                and isfinite(cmd) and isfinite(bump)):
             return min(limit, max(-limit, prev))
         self._yf = yf
         self._e = e

@@ -294,6 +294,15 @@ class PlantSimulator:
         self._measured = self._sense(delayed)
         return self._measured
 
+    def snapshot(self):
+        """
+        Return ``(measured_force, true_force, x, y, surface_x)`` in one call.
+
+        The offline loop reads these every sample; one call instead of five
+        property reads is a tenth of its time.
+        """
+        return self._measured, self._f, self._x, self._y, self._xd
+
     @property
     def measured_force(self):
         """Sensor output [N]: delayed true force plus bias and noise."""

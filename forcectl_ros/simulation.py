@@ -328,18 +328,15 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
     v_t = scenario.tangential_velocity
     if supervisor is None:
         update = law.update
+        snapshot = plant.snapshot
         for k in range(n):
-            m = plant.measured_force
+            m, true[k], xs[k], ys[k], xd[k] = snapshot()
             meas[k] = m
-            true[k] = plant.true_force
-            xs[k] = plant.x
-            ys[k] = plant.y
-            xd[k] = plant.surface_x
             u = update(m, dt)
             filt[k] = law.filtered_force
             cmd[k] = u
             tan[k] = v_t
-            step(u, v_t, dt)
+            step(u, v_t)  # the plant's own dt = 1/control.rate (no per-step check)
         states = ('contact',) * n
         faults = ('',) * n
     else:
@@ -348,14 +345,11 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
         on_sample = supervisor.on_sample
         u = 0.0
         w = 0.0
+        snapshot = plant.snapshot
         for k in range(n):
             stamp = k * dt
-            m = plant.measured_force
+            m, true[k], xs[k], ys[k], xd[k] = snapshot()
             meas[k] = m
-            true[k] = plant.true_force
-            xs[k] = plant.x
-            ys[k] = plant.y
-            xd[k] = plant.surface_x
             command = on_sample(m, stamp, stamp)
             if command is not None:
                 u = command.normal
