@@ -119,7 +119,7 @@ def machine():
 
 
 def _driver(env, namespace, target_pid, rates, duration, sweep=(), sweep_duration=1.0,
-            tag=False):
+            tag=False, state=True):
     command = [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'driver',
                '--target-pid', str(target_pid), '--duration', str(duration),
                '--rates', *[str(r) for r in rates], '--warmup', str(min(1.0, duration / 3.0)),
@@ -128,7 +128,7 @@ def _driver(env, namespace, target_pid, rates, duration, sweep=(), sweep_duratio
         command += ['--sweep', *[str(r) for r in sweep]]
     if tag:
         command.append('--tag')
-    else:
+    elif state:
         command += ['--state-topic', f'{namespace}/force_controller/state']
     command += ['--ros-args', '-r', f'__ns:={namespace}']
     timeout = 60.0 + duration * len(rates) + sweep_duration * len(sweep)
@@ -164,7 +164,7 @@ def _summary(phase):
 
 
 def measure_latency(kind, window, *, sweep=(), sweep_duration=1.0, executor=None,
-                    reuse=True, env=None):
+                    reuse=True, env=None, state=True):
     """
     Measure the 1 kHz round trip through one target process.
 
@@ -185,6 +185,9 @@ def measure_latency(kind, window, *, sweep=(), sweep_duration=1.0, executor=None
         Relay: publish one reused Twist (False: a new one per sample).
     env : dict, optional
         Process environment.
+    state : bool
+        Controller: subscribe its ``~/state`` to pair replies exactly (False: no subscriber,
+        so the node does not publish it, as in deployment; replies paired in arrival order).
 
     Returns
     -------
@@ -196,7 +199,7 @@ def measure_latency(kind, window, *, sweep=(), sweep_duration=1.0, executor=None
     proc = _start(_target_command(kind, namespace, executor, reuse), env)
     try:
         result = _driver(env, namespace, proc.pid, [1000.0], window, sweep, sweep_duration,
-                         tag=(kind == 'relay'))
+                         tag=(kind == 'relay'), state=state)
     finally:
         _stop(proc)
     if result.get('error'):
@@ -490,16 +493,22 @@ def run_bench(quick=False, window=None, progress=None):
     if not short:
         exp_window = 1.5 if quick else 5.0
         variants = [('relay', 'events', True), ('relay', 'single', False),
-                    ('controller', 'events', True)]
+                    ('controller', 'events', True), ('controller', None, 'no_state')]
         if not quick:
             variants += [('relay', 'spin_once', True), ('controller', 'single', True),
                          ('relay', 'multi', True), ('controller', 'spin_once', True),
                          ('controller', 'multi', True)]
         for kind, executor, reuse in variants:
-            name = f'{kind}_{executor}' + ('' if reuse else '_new_message')
+            if reuse == 'no_state':
+                # The console script as deployed: nobody subscribes ~/state, so it is not
+                # published (replies paired in arrival order).
+                name, reuse, state = 'controller_no_state_subscriber', True, False
+            else:
+                name = f'{kind}_{executor}' + ('' if reuse else '_new_message')
+                state = True
             try:
                 result = measure_latency(kind, exp_window, executor=executor, reuse=reuse,
-                                         env=env)
+                                         env=env, state=state)
                 experiments[name] = result['latency']
             except (RuntimeError, subprocess.TimeoutExpired) as error:
                 experiments[name] = {'error': str(error)}

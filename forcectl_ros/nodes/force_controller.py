@@ -333,16 +333,19 @@ class ForceControllerNode(Node):
         error = law.error
         self._window_error_sq += error * error
         self._window_errors += 1
-        state = self._state_msg
-        if stamp is None:
-            set_stamp(state.header.stamp, now_ns)
-        else:
-            state.header.stamp = stamp
-        vector = state.vector
-        vector.x = law.filtered_force
-        vector.y = error
-        vector.z = command.normal
-        self._state_pub.publish(state)
+        # ~/state is for plotting and tests: serialised only while someone listens (a
+        # reliable publication per sample is a third of the node's publishing cost).
+        if self._state_pub.get_subscription_count():
+            state = self._state_msg
+            if stamp is None:
+                set_stamp(state.header.stamp, now_ns)
+            else:
+                state.header.stamp = stamp
+            vector = state.vector
+            vector.x = law.filtered_force
+            vector.y = error
+            vector.z = command.normal
+            self._state_pub.publish(state)
         if command.state != self._last_state or command.fault != self._last_fault:
             self._log_transitions()
 
