@@ -454,9 +454,9 @@ class ForceControlLaw:
             elif self._aw == 'back_calculation':
                 increment += (cmd - raw) * dt / self._tt
             i_new = min(self._imax, max(self._imin, i_old + increment))
-        isfinite = math.isfinite
-        if not (isfinite(yf) and isfinite(rate) and isfinite(i_new) and isfinite(raw)
-                and isfinite(cmd) and isfinite(bump)):
+        # x - x is 0.0 for a finite x and NaN otherwise: one exact test for all six values.
+        if ((yf - yf) + (rate - rate) + (i_new - i_new) + (raw - raw) + (cmd - cmd)
+                + (bump - bump)) != 0.0:
             return min(limit, max(-limit, prev))
         self._yf = yf
         self._e = e

@@ -272,9 +272,9 @@ class PlantSimulator:
             dt = self.dt
         elif not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f'dt must be > 0 (got {dt!r})')
-        if not math.isfinite(v_normal):
+        if v_normal - v_normal != 0.0:  # NaN or infinite (x - x is NaN): the robot stops
             v_normal = 0.0
-        if not math.isfinite(v_tangential):
+        if v_tangential - v_tangential != 0.0:
             v_tangential = 0.0
         a = dt / self.robot_time_constant
         vx, vy = self._vx, self._vy
@@ -283,16 +283,22 @@ class PlantSimulator:
         self._vx = vx + a * (v_normal - vx)
         self._vy = vy + a * (v_tangential - vy)
         self._t += dt
-        self._xd = self.surface.height(self._y)
-        self._f = self._force()
+        self._xd = xd = self.surface.height(self._y)
+        pen = self._x + xd  # as _force(), inlined: this runs every sample
+        f = self.stiffness * pen if pen > 0.0 else 0.0
+        self._f = f
         buffer = self._buffer
         if buffer:
-            buffer.append(self._f)
+            buffer.append(f)
             delayed = buffer.popleft()
         else:
-            delayed = self._f
-        self._measured = self._sense(delayed)
-        return self._measured
+            delayed = f
+        if self.noise_std > 0.0:  # as _sense()
+            measured = delayed + self.bias + self._rng.gauss(0.0, self.noise_std)
+        else:
+            measured = delayed + self.bias
+        self._measured = measured
+        return measured
 
     def snapshot(self):
         """
