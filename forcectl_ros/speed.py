@@ -25,7 +25,7 @@ from .disturbance import (
     sine_force_error_amplitude,
     sine_force_error_amplitude_paper,
 )
-from .errors import ParameterError
+from .model import _check
 
 __all__ = [
     'RampTask',
@@ -40,26 +40,6 @@ __all__ = [
     'sine_v_max',
     'analyze_task',
 ]
-
-
-def _positive(key, value):
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(key, f'must be a number (got {value!r})') from None
-    if not (math.isfinite(number) and number > 0.0):
-        raise ParameterError(key, f'must be > 0 (got {value!r})')
-    return number
-
-
-def _finite(key, value):
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(key, f'must be a number (got {value!r})') from None
-    if not math.isfinite(number):
-        raise ParameterError(key, f'must be a finite number (got {value!r})')
-    return number
 
 
 @dataclass(frozen=True)
@@ -150,14 +130,14 @@ class TaskSpeed:
 
 def ramp_rate(slope, tangential_velocity):
     """Return the ramp rate ``M = slope v_y`` [m/s]."""
-    return _finite('surface.slope', slope) * _finite('task.tangential_velocity',
-                                                      tangential_velocity)
+    return _check('surface.slope', slope) * _check('task.tangential_velocity',
+                                                     tangential_velocity)
 
 
 def sine_frequency(tangential_velocity, wavelength):
     """Return ``w = 2 pi v_y / lambda`` [rad/s]."""
-    return (2.0 * math.pi * _finite('task.tangential_velocity', tangential_velocity)
-            / _positive('surface.wavelength', wavelength))
+    return (2.0 * math.pi * _check('task.tangential_velocity', tangential_velocity)
+            / _check('surface.wavelength', wavelength, positive=True))
 
 
 def ramp_rate_max(gains, e_max):
@@ -166,7 +146,7 @@ def ramp_rate_max(gains, e_max):
 
     ``inf`` with integral action (``e_ss = 0``); 0 if ``Kp = Ki = 0``.
     """
-    e_max = _positive('task.max_force_error', e_max)
+    e_max = _check('task.max_force_error', e_max, positive=True)
     if gains.ki > 0.0:
         return math.inf
     return e_max * gains.kp
@@ -178,7 +158,7 @@ def ramp_v_max(gains, slope, e_max):
 
     ``inf`` with integral action or on a flat surface (``slope = 0``).
     """
-    slope = abs(_finite('surface.slope', slope))
+    slope = abs(_check('surface.slope', slope))
     rate_max = ramp_rate_max(gains, e_max)
     if slope == 0.0 or rate_max == math.inf:
         return math.inf
@@ -194,8 +174,8 @@ def ramp_v_max_peak(plant, gains, slope, e_max):
     float
         [m/s]; ``inf`` on a flat surface, 0 if the loop is unstable.
     """
-    slope = abs(_finite('surface.slope', slope))
-    e_max = _positive('task.max_force_error', e_max)
+    slope = abs(_check('surface.slope', slope))
+    e_max = _check('task.max_force_error', e_max, positive=True)
     if slope == 0.0:
         return math.inf
     unit = ramp_peak_error(plant, gains, 1.0)
@@ -227,8 +207,8 @@ def sine_omega_max(plant, gains, amplitude, e_max, *, omega_min=1e-3, omega_max=
     """
     from .margins import frequency_grid
 
-    amplitude = _finite('surface.amplitude', amplitude)
-    e_max = _positive('task.max_force_error', e_max)
+    amplitude = _check('surface.amplitude', amplitude)
+    e_max = _check('task.max_force_error', e_max, positive=True)
     if amplitude == 0.0:
         return math.inf
     grid = frequency_grid(plant)
@@ -247,7 +227,7 @@ def sine_omega_max(plant, gains, amplitude, e_max, *, omega_min=1e-3, omega_max=
 
 def sine_v_max(plant, gains, amplitude, e_max, wavelength):
     """Return ``lambda omega_max / (2 pi)`` [m/s] (see :func:`sine_omega_max`)."""
-    wavelength = _positive('surface.wavelength', wavelength)
+    wavelength = _check('surface.wavelength', wavelength, positive=True)
     return wavelength * sine_omega_max(plant, gains, amplitude, e_max) / (2.0 * math.pi)
 
 
