@@ -377,27 +377,7 @@ def design_summary(params):
     """
     from .design import design
 
-    result = design(params)
-    gains = result.gains
-    document = {
-        'structure': params['design.structure'],
-        'gains': {'kp': gains.kp, 'kd': gains.kd, 'ki': gains.ki},
-        **_margin_fields(result.margins),
-        'kp_only_gain_margin': result.margins.kp_only_gain_margin,
-        'discrete': {
-            'gain_margin': result.discrete.gain_margin,
-            'phase_margin_deg': result.discrete.phase_margin_deg,
-        },
-        'v_max': result.v_max,
-        'binding_constraint': result.binding_constraint,
-        'check': _asdict(result.check),
-    }
-    for name in ('profile', 'objective', 'max_force_error', 'tangential_velocity',
-                 'predicted_error', 'min_gain_margin', 'min_phase_margin_deg',
-                 'discrete_meets_constraints'):
-        if hasattr(result, name):
-            document[name] = getattr(result, name)
-    return document
+    return design(params).to_dict()
 
 
 def _design_rows(doc):

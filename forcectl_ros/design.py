@@ -215,14 +215,12 @@ class DesignResult:
             ``gains {kp, kd, ki}``, ``gain_margin``, ``gain_margin_db``,
             ``phase_crossover_frequency``, ``phase_margin_deg``, ``gain_crossover_frequency``,
             ``stiffness_max``, ``kp_only_gain_margin``, ``discrete {gain_margin,
-            gain_margin_db, phase_margin_deg}``, ``v_max``, ``binding_constraint``,
-            ``check {...}`` and the context fields.
+            phase_margin_deg}``, ``v_max``, ``binding_constraint``, ``check {...}``, the
+            context fields and ``discrete_meets_constraints``.
         """
         m, d = self.margins, self.discrete
         return {
             'structure': self.structure,
-            'profile': self.profile,
-            'objective': self.objective,
             'gains': {'kp': self.gains.kp, 'kd': self.gains.kd, 'ki': self.gains.ki},
             'gain_margin': m.gain_margin,
             'gain_margin_db': m.gain_margin_db,
@@ -231,19 +229,19 @@ class DesignResult:
             'gain_crossover_frequency': m.gain_crossover_frequency,
             'stiffness_max': m.stiffness_max,
             'kp_only_gain_margin': m.kp_only_gain_margin,
-            'discrete': {'gain_margin': d.gain_margin, 'gain_margin_db': d.gain_margin_db,
-                         'phase_margin_deg': d.phase_margin_deg,
-                         'meets_constraints': self.discrete_meets_constraints},
+            'discrete': {'gain_margin': d.gain_margin, 'phase_margin_deg': d.phase_margin_deg},
             'v_max': self.v_max,
             'binding_constraint': self.binding_constraint,
-            'constraints': {'min_gain_margin': self.min_gain_margin,
-                            'min_phase_margin_deg': self.min_phase_margin_deg},
+            'check': {name: getattr(self.check, name)
+                      for name in self.check.__dataclass_fields__},
+            'profile': self.profile,
+            'objective': self.objective,
             'max_force_error': self.max_force_error,
             'tangential_velocity': self.tangential_velocity,
             'predicted_error': self.predicted_error,
-            'check': {name: getattr(self.check, name)
-                      for name in self.check.__dataclass_fields__},
-            'evaluations': self.evaluations,
+            'min_gain_margin': self.min_gain_margin,
+            'min_phase_margin_deg': self.min_phase_margin_deg,
+            'discrete_meets_constraints': self.discrete_meets_constraints,
         }
 
 
