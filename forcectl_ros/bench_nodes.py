@@ -341,32 +341,28 @@ def _driver(options, ros_args):
     return 0
 
 
+def _host(node_factory, executor, ros_args):
+    """Run one node on the chosen executor until Ctrl-C or shutdown (the demos' pattern)."""
+    rclpy.init(args=ros_args)
+    node = node_factory()
+    try:
+        _spin(node, executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
 def _controller(options, ros_args):
     from .nodes import force_controller
 
-    rclpy.init(args=ros_args)
-    node = force_controller.ForceControllerNode()
-    try:
-        _spin(node, options.executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return _host(force_controller.ForceControllerNode, options.executor, ros_args)
 
 
 def _relay(options, ros_args):
-    rclpy.init(args=ros_args)
-    node = RelayNode(reuse=not options.no_reuse)
-    try:
-        _spin(node, options.executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return _host(lambda: RelayNode(reuse=not options.no_reuse), options.executor, ros_args)
 
 
 def _parser():
