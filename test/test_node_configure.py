@@ -35,7 +35,12 @@ def ros():
     harness.close()
 
 
-def test_disabled_change_is_bumpless_and_keeps_the_tare_bias(ros):
+def _node_and_reference(ros):
+    """
+    Start the node, a wrench publisher and a ``~/state`` recorder; build the offline twin.
+
+    Returns ``(node, publisher, answers by stamp [ns], params, reference Supervisor)``.
+    """
     overrides = {'sensor.tare_samples': 10, 'safety.wrench_timeout': 10.0}
     node = ros.add(ForceControllerNode(
         context=ros.context, parameter_overrides=[parameter(k, v) for k, v in overrides.items()]))
@@ -53,6 +58,11 @@ def test_disabled_change_is_bumpless_and_keeps_the_tare_bias(ros):
     params = resolve(overrides)
     reference = Supervisor(ForceControlLaw(ControlLawSettings.from_params(params)),
                            SafetySettings.from_params(params))
+    return node, pub, answers, params, reference
+
+
+def test_disabled_change_is_bumpless_and_keeps_the_tare_bias(ros):
+    node, pub, answers, params, reference = _node_and_reference(ros)
     k = 0
 
     def send(force):
@@ -110,23 +120,7 @@ def _within_bound(previous, command, max_acceleration, dt=0.001):
 
 
 def test_live_changes_in_contact_are_bumpless_and_keep_the_tare_bias(ros):
-    overrides = {'sensor.tare_samples': 10, 'safety.wrench_timeout': 10.0}
-    node = ros.add(ForceControllerNode(
-        context=ros.context, parameter_overrides=[parameter(k, v) for k, v in overrides.items()]))
-    client = ros.client_node
-    pub = client.create_publisher(WrenchStamped, 'wrench',
-                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
-    answers = {}
-
-    def on_state(msg):
-        answers[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = msg
-
-    client.create_subscription(Vector3Stamped, '/force_controller/state', on_state, STATE_QOS)
-    ros.spin_until(lambda: node._wrench_sub.get_publisher_count() > 0
-                   and pub.get_subscription_count() > 0, 10.0, 'matching')
-    params = resolve(overrides)
-    reference = Supervisor(ForceControlLaw(ControlLawSettings.from_params(params)),
-                           SafetySettings.from_params(params))
+    node, pub, answers, params, reference = _node_and_reference(ros)
     k = 0
     trace = []   # (command published, max_acceleration in force, state)
 
