@@ -7,19 +7,22 @@ Sections of the JSON document:
     CPU, cores, Python, rclpy and RMW, load average before and after.
 ``latency``
     A driver process (:mod:`forcectl_ros.bench_nodes`) publishes WrenchStamped at 1 kHz and
-    times the Twist coming back; the target is (a) the real ``force_controller`` console
-    script, (b) the bare relay (same topics, no computation), each in its own process, one
-    after the other in the same run.  ``latency.controller`` and ``latency.relay`` hold
-    ``p50_ms, p99_ms, max_ms, lost, cpu_percent`` (round trip; CPU share of one core of the
-    target from ``/proc/<pid>/stat``); ``latency.ratio_p99`` is controller / relay;
+    times the Twist coming back.  The targets are (a) the real ``force_controller`` console
+    script as deployed (nobody subscribes its ``~/state``), (b) the bare relay (same topics,
+    no computation) on the same executor, the floor; each in its own process, both alive
+    for the whole run, the driver sending to one at a time in interleaved 1 s slices.
+    ``latency.controller`` and ``latency.relay`` hold ``p50_ms, p99_ms, max_ms, lost,
+    cpu_percent`` (round trip; CPU share of one core of the target from
+    ``/proc/<pid>/stat``); ``latency.ratio_p99`` is controller / relay;
     ``latency.controller.node_latency_mean_us`` is the node's own receive -> publish time
     from its ``/diagnostics``.
 ``max_rate``
     Highest input rate of a sweep (250 Hz .. 8 kHz, up to two failures in a row) with no
     loss and p99 round trip < 2 ms, per target (0: none).
 ``experiments``
-    The same 1 kHz measurement with other rclpy set-ups: executors for the relay and for the
-    controller node class, a new Twist per sample instead of a reused one.
+    The same 1 kHz measurement with other rclpy set-ups (:data:`TARGETS`): the relay and
+    the controller node class on other executors, a new Twist per sample instead of a
+    reused one, the controller with a ``~/state`` subscriber.
 ``fidelity``
     sim_plant + force_controller (processes, real time at 1 kHz, over DDS) against the
     offline :func:`forcectl_ros.simulation.simulate` of the same supervised step:
@@ -47,6 +50,7 @@ from .jsonio import to_jsonable
 
 __all__ = [
     'machine',
+    'TARGETS',
     'measure_latency',
     'fidelity',
     'core_speed',
@@ -58,6 +62,11 @@ __all__ = [
 ]
 
 _VENV_BIN = os.path.dirname(sys.executable)
+_PAUSE_TIMEOUT = 30.0
+"""``safety.wrench_timeout`` of the measured controllers [s]: longer than the pauses while
+the other targets of an interleaved run take their turn (up to 6 targets x 1 s; the default,
+50 ms, would trip ``sensor_timeout`` in every pause and answer it with a 1 kHz
+zero-command stream)."""
 _SWEEP = (250.0, 500.0, 1000.0, 2000.0, 3000.0, 4000.0, 6000.0, 8000.0)
 
 
@@ -118,20 +127,17 @@ def machine():
     }
 
 
-def _driver(env, namespace, target_pid, rates, duration, sweep=(), sweep_duration=1.0,
-            tag=False, state=True):
+def _driver(env, targets, rates, duration, sweep=(), sweep_duration=1.0, slice_s=1.0):
+    """Run one driver process over ``targets`` ``(name, namespace, pid, pairing)``."""
     command = [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'driver',
-               '--target-pid', str(target_pid), '--duration', str(duration),
-               '--rates', *[str(r) for r in rates], '--warmup', str(min(1.0, duration / 3.0)),
+               '--duration', str(duration), '--rates', *[str(r) for r in rates],
+               '--warmup', str(min(1.0, duration / 3.0)), '--slice', str(slice_s),
                '--sweep-duration', str(sweep_duration)]
+    for name, namespace, pid, pairing in targets:
+        command += ['--target', name, namespace, str(pid), pairing]
     if sweep:
         command += ['--sweep', *[str(r) for r in sweep]]
-    if tag:
-        command.append('--tag')
-    elif state:
-        command += ['--state-topic', f'{namespace}/force_controller/state']
-    command += ['--ros-args', '-r', f'__ns:={namespace}']
-    timeout = 60.0 + duration * len(rates) + sweep_duration * len(sweep)
+    timeout = 60.0 + len(targets) * (duration * len(rates) + sweep_duration * len(sweep))
     done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=timeout)
     for line in reversed(done.stdout.splitlines()):
         if line.startswith('{'):
@@ -140,10 +146,31 @@ def _driver(env, namespace, target_pid, rates, duration, sweep=(), sweep_duratio
                        f'{done.stderr.strip()[-400:]}')
 
 
+TARGETS = {
+    'controller': ('controller', None, True, 'order'),
+    'relay': ('relay', 'events', True, 'tag'),
+    'relay_single': ('relay', 'single', True, 'tag'),
+    'relay_single_new_message': ('relay', 'single', False, 'tag'),
+    'relay_spin_once': ('relay', 'spin_once', True, 'tag'),
+    'relay_multi': ('relay', 'multi', True, 'tag'),
+    'controller_with_state_subscriber': ('controller', None, True, 'state'),
+    'controller_single': ('controller', 'single', True, 'order'),
+    'controller_spin_once': ('controller', 'spin_once', True, 'order'),
+    'controller_multi': ('controller', 'multi', True, 'order'),
+}
+"""The measured set-ups: ``(kind, executor, reuse, pairing)``.  ``controller`` is the
+``force_controller`` console script as deployed (EventsExecutor loop, nobody subscribes
+``~/state``, replies paired in arrival order); ``relay`` the bare relay on the same
+executor (the floor); the others are the rclpy set-ups compared in the experiments
+(executor None: the console script; ``single``, ``spin_once``, ``multi``: the same node
+class hosted by :mod:`forcectl_ros.bench_nodes` on another executor)."""
+
+
 def _target_command(kind, namespace, executor=None, reuse=True):
     ns = ['-r', f'__ns:={namespace}']
     if kind == 'controller':
-        params = ['-p', 'autostart:=true']
+        # The targets take turns: a 1 s pause of the samples must not be a sensor fault.
+        params = ['-p', 'autostart:=true', '-p', f'safety.wrench_timeout:={_PAUSE_TIMEOUT}']
         if executor is None:
             return [os.path.join(_VENV_BIN, 'force_controller'), '--ros-args', *ns, *params]
         return [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'controller', '--executor',
@@ -156,66 +183,71 @@ def _target_command(kind, namespace, executor=None, reuse=True):
 
 
 def _summary(phase):
-    keys = ('p50_ms', 'p99_ms', 'max_ms', 'lost', 'cpu_percent', 'sent', 'received',
+    keys = ('p50_ms', 'p99_ms', 'max_ms', 'lost', 'cpu_percent', 'sent', 'received', 'paired',
             'matching', 'achieved_rate_hz', 'driver_cpu_percent')
     out = {key: phase[key] for key in keys}
     out['lost'] = int(out['lost'])
+    own = phase['node_latency']   # the controller's /diagnostics; none from a relay
+    out['node_latency_mean_us'] = own['mean_us']
+    out['node_latency_max_us'] = own['max_us']
+    out['node_latency_windows'] = own['windows']
     return out
 
 
-def measure_latency(kind, window, *, sweep=(), sweep_duration=1.0, executor=None,
-                    reuse=True, env=None, state=True):
+def measure_latency(names, window, *, sweep=(), sweep_duration=1.0, env=None):
     """
-    Measure the 1 kHz round trip through one target process.
+    Measure the 1 kHz round trip through target processes, interleaved in 1 s slices.
+
+    Every target runs in its own process for the whole measurement; one driver process
+    sends to one target at a time, taking turns every second, so slow drifts of the
+    machine's load fall on all targets alike.
 
     Parameters
     ----------
-    kind : str
-        ``'controller'`` or ``'relay'``.
+    names : sequence of str
+        Keys of :data:`TARGETS`.
     window : float
-        Measurement time at 1 kHz [s].
+        Measurement time at 1 kHz per target [s].
     sweep : sequence of float
-        Rates [Hz] tried afterwards (up to the first that fails).
+        Rates [Hz] tried afterwards per target, up to two failures in a row.
     sweep_duration : float
         Time per sweep rate [s].
-    executor : str, optional
-        ``single``/``events``/``multi``/``spin_once``; None: the console script's own
-        (controller) or ``single`` (relay).
-    reuse : bool
-        Relay: publish one reused Twist (False: a new one per sample).
     env : dict, optional
         Process environment.
-    state : bool
-        Controller: subscribe its ``~/state`` to pair replies exactly (False: no subscriber,
-        so the node does not publish it, as in deployment; replies paired in arrival order).
 
     Returns
     -------
     dict
-        ``latency`` (the 1 kHz summary), ``sweep`` (per rate) and ``max_rate_hz``.
+        Per name: ``latency`` (the 1 kHz summary), ``sweep`` (per rate) and
+        ``max_rate_hz`` (highest rate with no loss and p99 < 2 ms, 0 for none).
     """
     env = env or _env()
-    namespace = f'/bench_{os.getpid()}_{kind}_{int(time.monotonic() * 1000) % 100000}'
-    proc = _start(_target_command(kind, namespace, executor, reuse), env)
+    tag = f'{os.getpid()}_{int(time.monotonic() * 1000) % 100000}'
+    procs = {}
+    targets = []
     try:
-        result = _driver(env, namespace, proc.pid, [1000.0], window, sweep, sweep_duration,
-                         tag=(kind == 'relay'), state=state)
+        for name in names:
+            kind, executor, reuse, pairing = TARGETS[name]
+            namespace = f'/bench_{tag}_{name}'
+            procs[name] = _start(_target_command(kind, namespace, executor, reuse), env)
+            targets.append((name, namespace, procs[name].pid, pairing))
+        result = _driver(env, targets, [1000.0], window, sweep, sweep_duration,
+                         slice_s=min(1.0, window))
     finally:
-        _stop(proc)
+        for proc in procs.values():
+            _stop(proc)
     if result.get('error'):
-        raise RuntimeError(f'{kind}: {result["error"]}')
-    phase = result['phases'][0]
-    summary = _summary(phase)
-    if kind == 'controller':
-        own = phase['node_latency']
-        summary['node_latency_mean_us'] = own['mean_us']
-        summary['node_latency_max_us'] = own['max_us']
-        summary['node_latency_windows'] = own['windows']
-    sustained = [p['rate_hz'] for p in result.get('sweep', [])
-                 if p['lost'] == 0 and p['p99_ms'] < 2.0]
-    return {'latency': summary,
-            'sweep': [_summary(p) | {'rate_hz': p['rate_hz']} for p in result.get('sweep', [])],
-            'max_rate_hz': max(sustained) if sustained else 0.0}
+        raise RuntimeError(result['error'])
+    out = {}
+    for name in names:
+        measured = result['targets'][name]
+        sustained = [p['rate_hz'] for p in measured['sweep']
+                     if p['lost'] == 0 and p['p99_ms'] < 2.0]
+        out[name] = {'latency': _summary(measured['phases'][0]),
+                     'sweep': [_summary(p) | {'rate_hz': p['rate_hz']}
+                               for p in measured['sweep']],
+                     'max_rate_hz': max(sustained) if sustained else 0.0}
+    return out
 
 
 # ------------------------------------------------------------------------------ fidelity
@@ -474,44 +506,38 @@ def run_bench(quick=False, window=None, progress=None):
     doc = {'machine': machine(), 'quick': bool(quick), 'window_s': window}
     sweep_duration = 0.5 if short or quick else 2.0
     sweep = _SWEEP[1:3] if short else _SWEEP
-    relay = measure_latency('relay', window, sweep=sweep, sweep_duration=sweep_duration,
-                            env=env)
-    say(f'relay: p99 {relay["latency"]["p99_ms"]:.3f} ms')
-    controller = measure_latency('controller', window, sweep=sweep,
-                                 sweep_duration=sweep_duration, env=env)
-    say(f'controller: p99 {controller["latency"]["p99_ms"]:.3f} ms')
-    ratio = controller['latency']['p99_ms'] / relay['latency']['p99_ms'] \
-        if relay['latency']['p99_ms'] > 0 else math.nan
-    doc['latency'] = {'rate_hz': 1000.0, 'controller': controller['latency'],
-                      'relay': relay['latency'], 'ratio_p99': ratio,
-                      'ratio_p50': controller['latency']['p50_ms'] / relay['latency']['p50_ms']
-                      if relay['latency']['p50_ms'] > 0 else math.nan}
+    main = measure_latency(('controller', 'relay'), window, sweep=sweep,
+                           sweep_duration=sweep_duration, env=env)
+    controller, relay = main['controller'], main['relay']
+    say(f'controller: p99 {controller["latency"]["p99_ms"]:.3f} ms, relay: p99 '
+        f'{relay["latency"]["p99_ms"]:.3f} ms')
+    doc['latency'] = {
+        'rate_hz': 1000.0, 'controller': controller['latency'], 'relay': relay['latency'],
+        'ratio_p99': _ratio(controller['latency']['p99_ms'], relay['latency']['p99_ms']),
+        'ratio_p50': _ratio(controller['latency']['p50_ms'], relay['latency']['p50_ms']),
+        'setup': {'controller': 'force_controller console script as deployed: EventsExecutor '
+                                'spin_once loop, no ~/state subscriber, replies paired in '
+                                'arrival order',
+                  'relay': 'bare relay on the same executor (EventsExecutor spin_once loop)',
+                  'interleaved_slice_s': min(1.0, window)}}
     doc['max_rate'] = {'controller_hz': controller['max_rate_hz'],
                        'relay_hz': relay['max_rate_hz'], 'criterion': 'no loss, p99 < 2 ms',
                        'controller_sweep': controller['sweep'], 'relay_sweep': relay['sweep']}
     experiments = {}
     if not short:
         exp_window = 1.5 if quick else 5.0
-        variants = [('relay', 'events', True), ('relay', 'single', False),
-                    ('controller', 'events', True), ('controller', None, 'no_state')]
+        groups = [('relay_single', 'relay_single_new_message',
+                   'controller_with_state_subscriber')]
         if not quick:
-            variants += [('relay', 'spin_once', True), ('controller', 'single', True),
-                         ('relay', 'multi', True), ('controller', 'spin_once', True),
-                         ('controller', 'multi', True)]
-        for kind, executor, reuse in variants:
-            if reuse == 'no_state':
-                # The console script as deployed: nobody subscribes ~/state, so it is not
-                # published (replies paired in arrival order).
-                name, reuse, state = 'controller_no_state_subscriber', True, False
-            else:
-                name = f'{kind}_{executor}' + ('' if reuse else '_new_message')
-                state = True
+            groups[0] += ('controller_single', 'relay_spin_once', 'controller_spin_once')
+            # Each alone: their backlog would spill into the other targets' slices.
+            groups += [('relay_multi',), ('controller_multi',)]
+        for group in groups:
             try:
-                result = measure_latency(kind, exp_window, executor=executor, reuse=reuse,
-                                         env=env, state=state)
-                experiments[name] = result['latency']
+                for name, result in measure_latency(group, exp_window, env=env).items():
+                    experiments[name] = result['latency']
             except (RuntimeError, subprocess.TimeoutExpired) as error:
-                experiments[name] = {'error': str(error)}
+                experiments.update({name: {'error': str(error)} for name in group})
         say(f'experiments: {len(experiments)}')
     doc['experiments'] = experiments
     doc['fidelity'] = fidelity(1.0 if short else (2.0 if quick else 3.0), env=env)
@@ -523,6 +549,10 @@ def run_bench(quick=False, window=None, progress=None):
     doc['machine']['load_average_after'] = list(os.getloadavg())
     doc['duration_s'] = time.monotonic() - started
     return doc
+
+
+def _ratio(numerator, denominator):
+    return numerator / denominator if denominator > 0 else math.nan
 
 
 def _fmt(value, digits=3):
@@ -550,12 +580,12 @@ def format_report(doc):
                  f'{doc["max_rate"]["controller_hz"]:g} Hz, relay '
                  f'{doc["max_rate"]["relay_hz"]:g} Hz')
     if doc['experiments']:
-        lines += ['', 'experiment (1 kHz)            p50 [ms]  p99 [ms]  lost  CPU [% core]']
+        lines += ['', 'experiment (1 kHz)                  p50 [ms]  p99 [ms]  lost  CPU [% core]']
         for name, r in doc['experiments'].items():
             if 'error' in r:
-                lines.append(f'{name:<28}  error: {r["error"][:60]}')
+                lines.append(f'{name:<34}  error: {r["error"][:60]}')
                 continue
-            lines.append(f'{name:<28}  {_fmt(r["p50_ms"]):>8}  {_fmt(r["p99_ms"]):>8}  '
+            lines.append(f'{name:<34}  {_fmt(r["p50_ms"]):>8}  {_fmt(r["p99_ms"]):>8}  '
                          f'{r["lost"]:>4}  {_fmt(r["cpu_percent"], 1):>12}')
     fid = doc['fidelity']
     core = doc['core']

@@ -4,10 +4,11 @@ Processes of ``forcectl bench``: the 1 kHz driver, the bare relay and a controll
 Run as ``python -m forcectl_ros.bench_nodes ROLE [options] [--ros-args ...]``:
 
 ``relay``
-    Subscribes ``wrench`` (geometry_msgs/WrenchStamped, sensor-data QoS, like the
-    force_controller) and publishes ``cmd_vel`` (geometry_msgs/Twist) for every sample with no
-    computation: the floor of what rclpy and DDS allow on the machine.  It copies ``force.z``
-    (the driver's sequence number) into ``angular.z`` so the driver pairs replies exactly.
+    Subscribes ``wrench`` (geometry_msgs/WrenchStamped, the force_controller's QoS: best
+    effort, keep last 100) and publishes ``cmd_vel`` (geometry_msgs/Twist) for every sample
+    with no computation: the floor of what rclpy and DDS allow on the machine.  It copies
+    ``force.z`` (the driver's sequence number) into ``angular.z`` so the driver pairs replies
+    exactly.
 ``controller``
     Hosts the real force_controller node class with a chosen executor (the node's own
     ``main()`` picks one; this lets the bench compare executors on the same node).
@@ -29,7 +30,7 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped, WrenchStamped
+from geometry_msgs.msg import Twist, Vector3Stamped, WrenchStamped
 from rclpy.executors import (
     ExternalShutdownException,
     MultiThreadedExecutor,
@@ -38,10 +39,15 @@ from rclpy.executors import (
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
+from .nodes.msgs import SENSOR_QOS
+
 __all__ = [
     'EXECUTORS',
+    'PAIRINGS',
     'RelayNode',
     'DriverNode',
+    'pair_replies',
+    'summarise',
     'cpu_seconds',
     'make_executor',
     'percentile',
@@ -132,8 +138,7 @@ class RelayNode(Node):
         self._reuse = reuse
         self._out = Twist()
         self._pub = self.create_publisher(Twist, 'cmd_vel', 10)
-        self.create_subscription(WrenchStamped, 'wrench', self._on_wrench,
-                                 qos_profile_sensor_data)
+        self.create_subscription(WrenchStamped, 'wrench', self._on_wrench, SENSOR_QOS)
 
     def _on_wrench(self, msg):
         out = self._out if self._reuse else Twist()
@@ -141,58 +146,145 @@ class RelayNode(Node):
         self._pub.publish(out)
 
 
+PAIRINGS = ('tag', 'state', 'order')
+"""How the driver pairs a reply with its sample: the sequence number copied back (``tag``,
+the relay), the stamp of the controller's ``~/state`` published with each command
+(``state``), or arrival order (``order``, the controller as deployed: exact while every
+sample is answered once, which the counts check)."""
+
+
+def pair_replies(pairing, send_ns, replies, state_stamps=(), stamp_index=None, windows=()):
+    """
+    Return the round trip of every sample [ms], NaN for a sample without a reply.
+
+    Parameters
+    ----------
+    pairing : str
+        One of :data:`PAIRINGS`.
+    send_ns : sequence of int
+        Send time of sample ``k`` [ns] (``perf_counter_ns``), every sample of the run.
+    replies : sequence of tuple
+        ``(receive_ns, seq)`` of every reply in arrival order; ``seq`` is the copied
+        sequence number (``tag``) or None.
+    state_stamps : sequence of tuple
+        ``state``: the ``(sec, nanosec)`` header stamps of ``~/state``, in arrival order;
+        the n-th state and the n-th reply leave the controller together.
+    stamp_index : dict, optional
+        ``state``: sample number of each header stamp sent.
+    windows : sequence of tuple
+        ``order``: ``(first, count, start_ns)`` of each sending window, in order.  The
+        replies received from one window's start to the next window's start answer that
+        window's samples, in order; a window with as many replies as samples is paired
+        exactly, one without is left unpaired (a loss shifts no other window).
+
+    Returns
+    -------
+    tuple
+        ``(latency_ms, unpaired)``: a list as long as ``send_ns``, and for ``order`` the
+        windows left unpaired as ``{first: replies received}`` (empty for ``tag`` and
+        ``state``, which are always exact).
+    """
+    latency = [math.nan] * len(send_ns)
+    unpaired = {}
+    if pairing == 'tag':
+        pairs = ((receive, seq) for receive, seq in replies)
+    elif pairing == 'state':
+        index = stamp_index or {}
+        pairs = ((receive, index.get(key)) for (receive, _), key in zip(replies, state_stamps))
+    elif pairing == 'order':
+        pairs = []
+        bounds = [start for _, _, start in windows[1:]] + [math.inf]
+        index = 0
+        for (first, count, start), end in zip(windows, bounds):
+            while index < len(replies) and replies[index][0] < start:
+                index += 1
+            answers = []
+            while index < len(replies) and replies[index][0] < end:
+                answers.append(replies[index][0])
+                index += 1
+            if len(answers) == count:
+                pairs += [(receive, first + k) for k, receive in enumerate(answers)]
+            else:
+                unpaired[first] = len(answers)
+    else:
+        raise ValueError(f'pairing: must be one of {", ".join(PAIRINGS)} (got {pairing!r})')
+    for receive, seq in pairs:
+        if seq is not None and 0 <= seq < len(send_ns) and math.isnan(latency[seq]):
+            latency[seq] = (receive - send_ns[seq]) * 1e-6
+    return latency, unpaired
+
+
 class DriverNode(Node):
     """
-    Fixed-rate WrenchStamped source that times the Twist replies.
+    Fixed-rate WrenchStamped source for one target that times the replies.
 
     The force on ``x`` is ``force + amplitude sin(2 pi 2 t)`` (a pressing force around the
-    set-point, so a controller stays in contact); with ``tag`` ``force.z`` carries the sequence
-    number + 1 (only for the relay: a controller may range-check every component).
-    Replies are paired with their sample exactly when they carry the sequence number
-    (``angular.z``, the relay) or the sample's stamp (TwistStamped), else in arrival order.
+    set-point, so a controller stays in contact); with ``pairing='tag'`` ``force.z`` carries
+    the sequence number + 1 (only for the relay: a controller may range-check every
+    component).  Several drivers (one per target namespace) share one process and executor.
+
+    Parameters
+    ----------
+    namespace : str
+        The target's namespace (``wrench`` and ``cmd_vel`` are relative to it).
+    pairing : str
+        One of :data:`PAIRINGS`.
+    pid : int
+        The target's process id (its CPU time is read from ``/proc``), 0 for none.
+    force, amplitude : float
+        Mean pressing force and 2 Hz sine amplitude [N].
+    **kwargs
+        Forwarded to :class:`rclpy.node.Node`.
     """
 
-    def __init__(self, *, stamped=False, tag=False, state_topic='', force=50.0, amplitude=1.0,
-                 **kwargs):
-        super().__init__('bench_driver', **kwargs)
+    def __init__(self, *, namespace, pairing, pid=0, force=50.0, amplitude=1.0, **kwargs):
+        if pairing not in PAIRINGS:
+            raise ValueError(f'pairing: must be one of {", ".join(PAIRINGS)} '
+                             f'(got {pairing!r})')
+        super().__init__('bench_driver', namespace=namespace, **kwargs)
+        self.pairing = pairing
+        self.pid = pid
         self._pub = self.create_publisher(WrenchStamped, 'wrench', qos_profile_sensor_data)
         reply_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        reply_type = TwistStamped if stamped else Twist
-        self._sub = self.create_subscription(reply_type, 'cmd_vel', self._on_reply, reply_qos)
+        self._sub = self.create_subscription(Twist, 'cmd_vel', self._on_reply, reply_qos)
         self.state_stamps = []   # header stamps of the controller's ~/state, in order
-        if state_topic:
-            self.create_subscription(Vector3Stamped, state_topic, self._on_state, reply_qos)
+        if pairing == 'state':
+            self.create_subscription(Vector3Stamped, 'force_controller/state', self._on_state,
+                                     reply_qos)
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
         self._msg = WrenchStamped()
         self._force = force
         self._amplitude = amplitude
-        self._stamped = stamped
-        self._tag = tag
         self.seq = 0
+        self.next_stamp_ns = None   # header stamps: one unbroken schedule across windows
         self.send_ns = []
         self.stamp_index = {}
-        self.replies = []        # (receive_ns, tag) with tag = seq, ('stamp', s, ns) or None
-        self.diagnostics = {}
+        self.replies = []        # (receive_ns, seq or None)
+        self.windows = []        # (first seq, count, start_ns) of each sending window
         self.diagnostics_log = []
 
-    def wait_for_peer(self, executor, timeout):
-        """Spin until the target's subscription and publisher are matched (or timeout)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self._pub.get_subscription_count() > 0 and self._sub.get_publisher_count() > 0:
-                return True
-            executor.spin_once(timeout_sec=0.02)
-        return False
+    def matched(self):
+        """Whether the target's subscription and publisher are matched."""
+        return self._pub.get_subscription_count() > 0 and self._sub.get_publisher_count() > 0
 
-    def send(self, stamp_ns):
-        """Publish the next sample with header stamp ``stamp_ns`` [ns]."""
+    def send(self, period_ns):
+        """
+        Publish the next sample, stamped ``period_ns`` after the previous one.
+
+        The stamps run on one unbroken ideal schedule, also across the pauses while other
+        targets are measured: the controller's law always sees ``dt = period``.
+        """
+        if self.next_stamp_ns is None:
+            self.next_stamp_ns = time.time_ns()
+        stamp_ns = self.next_stamp_ns
+        self.next_stamp_ns += period_ns
         msg = self._msg
         sec, nsec = divmod(stamp_ns, 1_000_000_000)
         msg.header.stamp.sec = sec
         msg.header.stamp.nanosec = nsec
         t = stamp_ns * 1e-9
         msg.wrench.force.x = self._force + self._amplitude * math.sin(4.0 * math.pi * t)
-        if self._tag:
+        if self.pairing == 'tag':
             msg.wrench.force.z = float(self.seq + 1)
         self.stamp_index[(sec, nsec)] = self.seq
         self.send_ns.append(time.perf_counter_ns())
@@ -201,10 +293,6 @@ class DriverNode(Node):
 
     def _on_reply(self, msg):
         now = time.perf_counter_ns()
-        if self._stamped:
-            key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-            self.replies.append((now, self.stamp_index.get(key)))
-            return
         tag = msg.angular.z
         self.replies.append((now, int(tag) - 1 if tag >= 1.0 else None))
 
@@ -213,129 +301,154 @@ class DriverNode(Node):
 
     def _on_diagnostics(self, msg):
         now = time.perf_counter_ns()
+        namespace = self.get_namespace()
         for status in msg.status:
-            values = {kv.key: kv.value for kv in status.values}
-            self.diagnostics[status.name] = values
-            self.diagnostics_log.append((now, status.name, values))
+            # /diagnostics is global: keep this target's (its fully qualified name).
+            if namespace == '/' or status.hardware_id.startswith(namespace + '/'):
+                values = {kv.key: kv.value for kv in status.values}
+                self.diagnostics_log.append((now, status.name, values))
+
+    def latencies(self):
+        """Round trip of every sample so far [ms] (NaN: no reply) and the unpaired windows."""
+        return pair_replies(self.pairing, self.send_ns, self.replies, self.state_stamps,
+                            self.stamp_index, self.windows)
 
 
-def _run_phase(node, executor, rate, duration, target_pid, drain=0.03):
+def _send_window(node, executor, rate, duration, drain=0.03):
+    """Publish ``duration`` s at ``rate`` Hz to one target; return the window's record."""
     period_ns = int(round(1e9 / rate))
     first = node.seq
-    node.replies.clear()
-    node.state_stamps.clear()
-    start_index = len(node.send_ns)
-    cpu0 = cpu_seconds(target_pid) if target_pid else math.nan
+    replies_before = len(node.replies)
+    cpu0 = cpu_seconds(node.pid) if node.pid else math.nan
     own0 = time.process_time()
     wall0 = time.perf_counter_ns()
-    stamp0 = time.time_ns()
     count = int(round(duration * rate))
+    node.windows.append((first, count, wall0))
     next_ns = wall0
-    for k in range(count):
+    for _ in range(count):
         while True:
             now = time.perf_counter_ns()
             if now >= next_ns:
                 break
             executor.spin_once(timeout_sec=(next_ns - now) * 1e-9)
-        node.send(stamp0 + k * period_ns)
+        node.send(period_ns)
         next_ns += period_ns
     wall1 = time.perf_counter_ns()
-    cpu1 = cpu_seconds(target_pid) if target_pid else math.nan
+    cpu1 = cpu_seconds(node.pid) if node.pid else math.nan
     own1 = time.process_time()
     drain_end = time.perf_counter_ns() + int(drain * 1e9)
     while time.perf_counter_ns() < drain_end:
         executor.spin_once(timeout_sec=0.005)
-    sends = node.send_ns[start_index:]
-    replies = list(node.replies)
-    latencies = []
-    tagged = [r for r in replies if r[1] is not None and first <= r[1] < first + count]
-    states = list(node.state_stamps)
-    received = len(replies)
-    if len(tagged) == len(replies) and replies:
-        matching = 'exact'
-        for receive_ns, seq in tagged:
-            latencies.append((receive_ns - sends[seq - first]) * 1e-6)
-    elif states and abs(len(states) - len(replies)) <= 1:
-        # cmd_vel and ~/state leave the controller together, both reliable: the n-th of
-        # each belong to the same sample, whose stamp names it (a watchdog command carries
-        # the node's clock and names none; the last state may still be in flight).
-        matching = 'exact_by_state_stamp'
-        answered = 0
-        for (receive_ns, _), key in zip(replies, states):
-            seq = node.stamp_index.get(key)
-            if seq is not None and first <= seq < first + count:
-                latencies.append((receive_ns - sends[seq - first]) * 1e-6)
-                answered += 1
-        received = answered
-    else:
-        matching = 'arrival_order'
-        for (receive_ns, _), send_ns in zip(replies, sends):
-            latencies.append((receive_ns - send_ns) * 1e-6)
-    wall = (wall1 - wall0) * 1e-9
-    gaps = [(b - a) * 1e-6 for a, b in zip(sends, sends[1:])]
-    # The controller's own receive -> publish time from its /diagnostics windows (1 Hz).
-    own = [v for t, name, v in node.diagnostics_log
-           if wall0 <= t <= drain_end and 'latency_mean_us' in v]
-    node_latency = {
-        'windows': len(own),
-        'mean_us': (sum(float(v['latency_mean_us']) for v in own) / len(own)) if own
-        else math.nan,
-        'max_us': max((float(v['latency_max_us']) for v in own), default=math.nan),
-    }
+    sends = node.send_ns[first:]
     return {
-        'rate_hz': rate,
+        'rate_hz': rate, 'first': first, 'count': count, 'wall_s': (wall1 - wall0) * 1e-9,
+        'cpu_s': cpu1 - cpu0, 'own_cpu_s': own1 - own0, 'start_ns': wall0, 'end_ns': drain_end,
+        'replies': len(node.replies) - replies_before,
+        'send_gaps_ms': [(b - a) * 1e-6 for a, b in zip(sends, sends[1:])],
+    }
+
+
+def summarise(node, windows):
+    """
+    Pool the windows of one target into one summary (percentiles over every sample).
+
+    ``lost`` counts the samples without a reply; ``extra`` the replies that answered no
+    sample of these windows (watchdog commands, replies of an earlier window).  A window
+    that arrival order cannot pair (replies missing or extra) adds no latency, and its
+    shortfall of replies to ``lost``.
+    """
+    latency, unpaired = node.latencies()
+    values = [latency[k] for w in windows for k in range(w['first'], w['first'] + w['count'])]
+    answered = [v for v in values if not math.isnan(v)]
+    sent = sum(w['count'] for w in windows)
+    partial = [w for w in windows if w['first'] in unpaired]
+    lost = sent - len(answered) - sum(min(w['count'], unpaired[w['first']]) for w in partial)
+    wall = sum(w['wall_s'] for w in windows)
+    replies = sum(w['replies'] for w in windows)
+    gaps = [g for w in windows for g in w['send_gaps_ms']]
+    matching = {'tag': 'exact', 'state': 'exact_by_state_stamp',
+                'order': 'arrival_order_partial' if partial else 'arrival_order'}[node.pairing]
+    own = [v for t, _, v in node.diagnostics_log
+           if 'latency_mean_us' in v and any(w['start_ns'] <= t <= w['end_ns'] for w in windows)]
+    return {
+        'rate_hz': windows[0]['rate_hz'],
         'duration_s': wall,
-        'sent': count,
-        'received': received,
-        'lost': max(0, count - received),
-        'extra': max(0, len(replies) - received),
+        'sent': sent,
+        'received': sent - lost,
+        'paired': len(answered),
+        'lost': lost,
+        'extra': max(0, replies - len(answered)),
         'matching': matching,
-        'p50_ms': percentile(latencies, 50),
-        'p99_ms': percentile(latencies, 99),
-        'max_ms': max(latencies) if latencies else math.nan,
-        'cpu_percent': 100.0 * (cpu1 - cpu0) / wall if wall > 0 else math.nan,
-        'driver_cpu_percent': 100.0 * (own1 - own0) / wall if wall > 0 else math.nan,
+        'p50_ms': percentile(answered, 50),
+        'p99_ms': percentile(answered, 99),
+        'max_ms': max(answered) if answered else math.nan,
+        'cpu_percent': 100.0 * sum(w['cpu_s'] for w in windows) / wall if wall > 0
+        else math.nan,
+        'driver_cpu_percent': 100.0 * sum(w['own_cpu_s'] for w in windows) / wall if wall > 0
+        else math.nan,
         'send_gap_p99_ms': percentile(gaps, 99),
-        'achieved_rate_hz': (count - 1) / wall if wall > 0 and count > 1 else math.nan,
-        'node_latency': node_latency,
+        'achieved_rate_hz': (sent - len(windows)) / wall if wall > 0 and sent > 1 else math.nan,
+        'node_latency': {
+            'windows': len(own),
+            'mean_us': (sum(float(v['latency_mean_us']) for v in own) / len(own)) if own
+            else math.nan,
+            'max_us': max((float(v['latency_max_us']) for v in own), default=math.nan),
+        },
     }
 
 
 def _driver(options, ros_args):
+    """Interleave 1 s slices of the targets at each rate, then sweep each target."""
     rclpy.init(args=ros_args)
-    node = DriverNode(stamped=options.stamped, tag=options.tag,
-                      state_topic=options.state_topic, force=options.force,
-                      amplitude=options.amplitude)
+    nodes = {}
+    for name, namespace, pid, pairing in options.target:
+        nodes[name] = DriverNode(namespace=namespace, pairing=pairing, pid=int(pid),
+                                 force=options.force, amplitude=options.amplitude)
     executor = make_executor(options.executor) or SingleThreadedExecutor()
-    executor.add_node(node)
-    result = {'target_pid': options.target_pid, 'phases': []}
+    for node in nodes.values():
+        executor.add_node(node)
+    result = {'targets': {}}
     try:
-        if not node.wait_for_peer(executor, options.discovery_timeout):
-            result['error'] = 'target not discovered within %.1f s' % options.discovery_timeout
-        else:
-            _run_phase(node, executor, options.rates[0], options.warmup, options.target_pid)
-            for rate in options.rates:
-                phase = _run_phase(node, executor, rate, options.duration, options.target_pid)
-                result['phases'].append(phase)
-            result['sweep'] = []
+        deadline = time.monotonic() + options.discovery_timeout
+        while time.monotonic() < deadline and not all(n.matched() for n in nodes.values()):
+            executor.spin_once(timeout_sec=0.02)
+        missing = [name for name, node in nodes.items() if not node.matched()]
+        if missing:
+            result['error'] = (f'{", ".join(missing)} not discovered within '
+                               f'{options.discovery_timeout:.1f} s')
+            return _emit(result)
+        for node in nodes.values():
+            _send_window(node, executor, options.rates[0], options.warmup)
+        slices = max(1, int(round(options.duration / options.slice)))
+        for name in nodes:
+            result['targets'][name] = {'phases': [], 'sweep': []}
+        for rate in options.rates:
+            windows = {name: [] for name in nodes}
+            for _ in range(slices):
+                for name, node in nodes.items():
+                    windows[name].append(_send_window(node, executor, rate,
+                                                      options.duration / slices))
+            for name, node in nodes.items():
+                result['targets'][name]['phases'].append(summarise(node, windows[name]))
+        for name, node in nodes.items():
             failures = 0
             for rate in options.sweep:
-                phase = _run_phase(node, executor, rate, options.sweep_duration,
-                                   options.target_pid)
-                result['sweep'].append(phase)
+                phase = summarise(node, [_send_window(node, executor, rate,
+                                                      options.sweep_duration)])
+                result['targets'][name]['sweep'].append(phase)
                 ok = phase['lost'] == 0 and phase['p99_ms'] < options.p99_limit_ms
                 failures = 0 if ok else failures + 1
                 if failures >= 2:  # two rates in a row missed the criterion: stop
                     break
-            # Let one more diagnostics message arrive (1 Hz default).
-            deadline = time.monotonic() + options.diagnostics_wait
-            while time.monotonic() < deadline and not node.diagnostics:
-                executor.spin_once(timeout_sec=0.05)
-        result['diagnostics'] = node.diagnostics
     finally:
         executor.shutdown()
-        node.destroy_node()
+        for node in nodes.values():
+            node.destroy_node()
         rclpy.try_shutdown()
+    return _emit(result)
+
+
+def _emit(result):
     json.dump(result, sys.stdout)
     sys.stdout.write('\n')
     return 0
@@ -374,15 +487,16 @@ def _parser():
     ctrl = sub.add_parser('controller', help='force_controller node with a chosen executor')
     ctrl.add_argument('--executor', choices=EXECUTORS, default='single')
     driver = sub.add_parser('driver', help='fixed-rate source and round-trip timer')
+    driver.add_argument('--target', nargs=4, action='append', required=True,
+                        metavar=('NAME', 'NAMESPACE', 'PID', 'PAIRING'),
+                        help=f'a target (pairing: {", ".join(PAIRINGS)}); several are '
+                        'measured in interleaved slices')
     driver.add_argument('--executor', choices=('single', 'events'), default='events')
     driver.add_argument('--rates', type=float, nargs='+', default=[1000.0])
-    driver.add_argument('--duration', type=float, default=5.0, help='per rate [s]')
+    driver.add_argument('--duration', type=float, default=5.0, help='per rate and target [s]')
+    driver.add_argument('--slice', type=float, default=1.0,
+                        help='interleaving slice [s]: the targets take turns')
     driver.add_argument('--warmup', type=float, default=0.5, help='[s]')
-    driver.add_argument('--target-pid', type=int, default=0)
-    driver.add_argument('--stamped', action='store_true', help='replies are TwistStamped')
-    driver.add_argument('--tag', action='store_true', help='sequence number in force.z')
-    driver.add_argument('--state-topic', default='',
-                        help="the controller's ~/state topic: pairs replies with samples")
     driver.add_argument('--force', type=float, default=50.0, help='mean force [N]')
     driver.add_argument('--amplitude', type=float, default=1.0, help='2 Hz sine [N]')
     driver.add_argument('--sweep', type=float, nargs='*', default=[],
@@ -391,7 +505,6 @@ def _parser():
     driver.add_argument('--p99-limit-ms', type=float, default=2.0,
                         help='sweep: a rate is sustained with no loss and p99 below this')
     driver.add_argument('--discovery-timeout', type=float, default=10.0)
-    driver.add_argument('--diagnostics-wait', type=float, default=0.0)
     return parser
 
 

@@ -43,11 +43,12 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from .jsonio import to_jsonable
+from .nodes.msgs import SENSOR_QOS
 from .params import resolve
 from .plant import PlantSimulator
 
@@ -296,8 +297,7 @@ class InjectorNode(Node):
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 100)
         self.create_subscription(Log, '/rosout', self._on_log, 1000)
         if not plant:
-            self.create_subscription(WrenchStamped, 'wrench', self._on_wrench,
-                                     qos_profile_sensor_data)
+            self.create_subscription(WrenchStamped, 'wrench', self._on_wrench, SENSOR_QOS)
         self.v_normal = 0.0
         self.v_tangential = 0.0
         self.commands = []     # dict(t, normal, tangential, state, fault)

@@ -41,11 +41,13 @@ def test_ratio_and_pairing(document):
     latency = document['latency']
     assert latency['ratio_p99'] == pytest.approx(
         latency['controller']['p99_ms'] / latency['relay']['p99_ms'])
-    # Replies are paired with their samples exactly (relay: sequence tag; controller:
-    # the ~/state stamp), never by arrival order.
+    # Replies are paired with their samples exactly: the relay by the sequence tag, the
+    # controller as deployed (no ~/state subscriber) in arrival order within each window,
+    # exact when the window has as many replies as samples ('arrival_order_partial' if not).
     assert latency['relay']['matching'] == 'exact'
-    assert latency['controller']['matching'] == 'exact_by_state_stamp'
+    assert latency['controller']['matching'] in ('arrival_order', 'arrival_order_partial')
     assert latency['controller']['node_latency_windows'] >= 0
+    assert latency['setup']['interleaved_slice_s'] == 0.5
 
 
 def test_other_sections(document):
@@ -62,6 +64,47 @@ def test_other_sections(document):
     assert core['design_service']['p50_ms'] <= core['design_service']['p99_ms']
     machine = document['machine']
     assert machine['cores'] >= 1 and machine['cpu'] and len(machine['load_average']) == 3
+
+
+MS = 1_000_000  # ns
+
+
+@pytest.mark.parametrize('pairing, replies, states, expected', [
+    # tag: the sequence number comes back; a reply without one (watchdog) answers nothing.
+    ('tag', [(1 * MS, 0), (3 * MS, 2), (4 * MS, None)], (), [1.0, math.nan, 1.0]),
+    # state: the n-th reply and the n-th ~/state stamp belong together.
+    ('state', [(2 * MS, None), (4 * MS, None)], [(0, 0), (0, 20)], [2.0, math.nan, 2.0]),
+])
+def test_pair_replies_by_tag_and_state(pairing, replies, states, expected):
+    import numpy as np
+
+    from forcectl_ros.bench_nodes import pair_replies
+
+    send_ns = [0, 1 * MS, 2 * MS]
+    stamp_index = {(0, 0): 0, (0, 10): 1, (0, 20): 2}
+    latency, unpaired = pair_replies(pairing, send_ns, replies, states, stamp_index)
+    assert unpaired == {}
+    assert np.allclose(latency, expected, equal_nan=True)
+
+
+def test_pair_replies_in_arrival_order_per_window():
+    from forcectl_ros.bench_nodes import pair_replies
+
+    # Two windows of 3 samples starting at 0 and 100 ms. The first has a reply short (a
+    # loss): it stays unpaired, and the second window is still paired exactly.
+    send_ns = [0, 1 * MS, 2 * MS, 100 * MS, 101 * MS, 102 * MS]
+    windows = [(0, 3, 0), (3, 3, 100 * MS)]
+    replies = [(1 * MS, None), (3 * MS, None),
+               (100 * MS + 500_000, None), (101 * MS + 700_000, None), (103 * MS, None)]
+    latency, unpaired = pair_replies('order', send_ns, replies, windows=windows)
+    assert unpaired == {0: 2}   # window 0 (first sample 0): 2 replies for 3 samples
+    assert all(math.isnan(v) for v in latency[:3])
+    assert latency[3:] == pytest.approx([0.5, 0.7, 1.0])
+    complete = replies[:1] + [(2 * MS, None)] + replies[1:]
+    latency, unpaired = pair_replies('order', send_ns, complete, windows=windows)
+    assert unpaired == {} and latency == pytest.approx([1.0, 1.0, 1.0, 0.5, 0.7, 1.0])
+    with pytest.raises(ValueError, match='pairing: must be one of tag, state, order'):
+        pair_replies('nearest', send_ns, replies)
 
 
 def test_percentile_matches_numpy():

@@ -17,7 +17,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
 from forcectl_ros.nodes.force_controller import ForceControllerNode
-from forcectl_ros.nodes.msgs import STATE_QOS
+from forcectl_ros.nodes.msgs import SENSOR_QUEUE_DEPTH, STATE_QOS
 from forcectl_ros.params import resolve
 from forcectl_ros.supervisor import SafetySettings, Supervisor
 
@@ -50,7 +50,8 @@ class Loop:
         client.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append, 10)
         ros.spin_until(lambda: self.node._wrench_sub.get_publisher_count() > 0
                        and self.wrench_pub.get_subscription_count() > 0, 10.0, 'matching')
-        params = resolve(overrides)
+        params = resolve({k: v for k, v in overrides.items()
+                          if not k.startswith('qos_overrides.')})
         self.law = ForceControlLaw(ControlLawSettings.from_params(params))
         self.reference = Supervisor(self.law, SafetySettings.from_params(params))
         if params['autostart']:
@@ -284,3 +285,32 @@ def test_stamp_discontinuities_are_counted_in_diagnostics(ros):
     assert values['stamp_discontinuities'] == '2'
     assert values['last_stamp_discontinuity_s'] == '30.000000'
     assert loop.reference.status().discontinuities == 2
+
+
+@pytest.mark.parametrize('depth_override, expected_kept', [
+    (None, 60),   # SENSOR_QOS keeps 100: a 60-sample burst waits whole (depth 5 kept 5)
+    (4, 4),       # qos_overrides./wrench.subscription.depth: the newest 4 only
+])
+def test_a_burst_waits_in_the_wrench_queue_and_is_processed_in_order(ros, depth_override,
+                                                                      expected_kept):
+    overrides = {'autostart': True, 'safety.wrench_timeout': 10.0}
+    if depth_override is not None:
+        overrides['qos_overrides./wrench.subscription.depth'] = depth_override
+    loop = Loop(ros, overrides)
+    assert loop.node._wrench_sub.qos_profile.depth == (depth_override or SENSOR_QUEUE_DEPTH)
+    burst = ros.client_node.create_publisher(
+        WrenchStamped, 'wrench', QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    ros.spin_until(lambda: burst.get_subscription_count() > 0, 10.0, 'the burst publisher')
+    msg = WrenchStamped()
+    msg.wrench.force.x = 10.0
+    stamps = [EPOCH_NS + k * 1_000_000 for k in range(60)]
+    for stamp in stamps:  # the node does not spin meanwhile: a 60 ms stall at 1 kHz
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+        burst.publish(msg)
+    ros.spin_until(lambda: stamps[-1] in loop.by_stamp, 10.0, 'the newest sample')
+    ros.spin_for(0.2)
+    kept = [s for s in stamps if s in loop.by_stamp]
+    assert kept == stamps[-expected_kept:]
+    assert [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+            for m in loop.states] == kept                   # once each, in stamp order
+    assert loop.node.supervisor.status().samples == expected_kept

@@ -8,8 +8,9 @@ uses, called in the same order, so a lockstep run over DDS equals
 
 Topics
 ------
-``wrench`` (in, geometry_msgs/WrenchStamped, sensor-data QoS: best effort, so
-reliable and best-effort publishers both match)
+``wrench`` (in, geometry_msgs/WrenchStamped, best effort, so reliable and
+best-effort publishers both match; keep last 100, so a stalled process loses no
+sample; ``qos_overrides./<ns>/wrench.subscription.*`` change it at start)
     The pressing force is ``force_sign * wrench.force.<axis.normal>``; with
     ``sensor.frame_id`` set, a sample in another frame raises the latched fault
     ``frame_mismatch``.  The filter and the derivative use the interval between
@@ -49,11 +50,14 @@ run time, in any state, through ``configure`` on the law and the supervisor
 (bumpless, tare bias kept).  An invalid value is refused with a reason.
 """
 
+import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from std_srvs.srv import SetBool, Trigger
 
 from ..control_law import ControlLawSettings, ForceControlLaw
@@ -99,6 +103,9 @@ the rate limit.  ``diagnostics.rate`` rebuilds only the diagnostics timer."""
 
 STATE_CODES = {'disabled': 0, 'approach': 1, 'contact': 2, 'fault': 3}
 """Numeric state in ``/diagnostics`` (``state_code``)."""
+
+_MIN_WATCHDOG_PERIOD_NS = 100_000
+"""Shortest re-arm of the event-mode watchdog [ns]: a tick due sooner waits 0.1 ms."""
 
 _MARGIN_KEYS = ('pid.kp', 'pid.kd', 'pid.ki', 'plant.robot_time_constant', 'plant.delay',
                 'plant.stiffness', 'filter.time_constant', 'design.min_gain_margin',
@@ -181,20 +188,26 @@ class ForceControllerNode(Node):
         self._cmd_pub = self.create_publisher(self._writer.msg_type, 'cmd_vel', COMMAND_QOS)
         self._state_pub = self.create_publisher(Vector3Stamped, '~/state', STATE_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._wrench_sub = self.create_subscription(WrenchStamped, 'wrench', self._on_wrench,
-                                                    SENSOR_QOS)
+        # qos_overrides./<ns>/wrench.subscription.{depth,history,reliability} may replace
+        # SENSOR_QOS at start (-p or --params-file), the standard ROS 2 way.
+        self._wrench_sub = self.create_subscription(
+            WrenchStamped, 'wrench', self._on_wrench, SENSOR_QOS,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies())
         self.create_service(SetBool, '~/enable', self._on_enable)
         self.create_service(Trigger, '~/tare', self._on_tare)
         self.create_service(Trigger, '~/reset', self._on_reset)
-        # Event mode: the watchdog timer is re-armed by every sample and fires only when
-        # none came for safety.wrench_timeout; then it ticks at control.rate (precise stale
-        # detection, the zero/retract stream) until samples return. A free-running 1 kHz
-        # tick cost 36 % of a core on its own (docs/benchmarks.md). Timer mode: control.rate.
+        # Event mode: the watchdog is due safety.wrench_timeout after the newest message. A
+        # sample only notes its receive time; the tick that finds a newer message re-arms the
+        # timer for newest + timeout (one tick per timeout at any input rate, no per-sample
+        # timer call). A tick that finds none trips the supervisor and ticks at control.rate
+        # (the zero/retract stream) until samples return. Steady clock: sim time cannot stop
+        # the watchdog. Timer mode: control.rate. (Costs measured in docs/benchmarks.md.)
         self._fast_period_ns = int(round(1e9 / p['control.rate']))
         self._tick_fast = self._timer_mode
+        self._last_message = -math.inf
         self._tick_timer = self.create_timer(
             1.0 / p['control.rate'] if self._timer_mode else p['safety.wrench_timeout'],
-            self._on_tick)
+            self._on_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._diag_timer = self.create_timer(1.0 / p['diagnostics.rate'], self._on_diagnostics)
         if p['autostart']:
             self.supervisor.enable(True, time.monotonic())
@@ -241,8 +254,7 @@ class ForceControllerNode(Node):
         if self._writer.stamped:
             self._writer.msg.header.frame_id = params['command.frame_id']
         if 'safety.wrench_timeout' in changed and not self._timer_mode and not self._tick_fast:
-            self._tick_timer.timer_period_ns = self._watchdog_period_ns()
-            self._tick_timer.reset()
+            self._arm_watchdog(time.monotonic())
         if 'diagnostics.rate' in changed:
             self.destroy_timer(self._diag_timer)
             self._diag_timer = self.create_timer(1.0 / params['diagnostics.rate'],
@@ -261,21 +273,19 @@ class ForceControllerNode(Node):
             self._stamp_epoch_ns = stamp_ns
         return (stamp_ns - self._stamp_epoch_ns) / 1e9
 
-    def _watchdog_period_ns(self):
-        return int(round(self.params['safety.wrench_timeout'] * 1e9))
-
-    def _rearm_watchdog(self):
-        # Event mode: a sample arrived, so the next watchdog tick is due one timeout from now.
-        if self._tick_fast:
-            self._tick_fast = False
-            self._tick_timer.timer_period_ns = self._watchdog_period_ns()
+    def _arm_watchdog(self, now):
+        """Event mode: make the next tick due one timeout after the newest message."""
+        due_ns = (self._last_message + self.params['safety.wrench_timeout'] - now) * 1e9
+        self._tick_timer.timer_period_ns = max(int(due_ns), _MIN_WATCHDOG_PERIOD_NS)
         self._tick_timer.reset()
 
     def _on_wrench(self, msg):
         start = time.perf_counter_ns()
         receive = time.monotonic()
-        if not self._timer_mode:
-            self._rearm_watchdog()
+        self._last_message = receive
+        if self._tick_fast and not self._timer_mode:
+            self._tick_fast = False  # samples are back after a timeout
+            self._arm_watchdog(receive)
         self._have_sample = True
         self._window_samples += 1
         header = msg.header
@@ -313,9 +323,13 @@ class ForceControllerNode(Node):
                 self._publish(command, header_stamp)
                 return
         if not self._tick_fast:
-            # A whole timeout without a sample: tick at control.rate until samples return.
+            if now - self._last_message < self.params['safety.wrench_timeout']:
+                self._arm_watchdog(now)  # a message came since the timer was armed
+                return
+            # A whole timeout without a message: tick at control.rate until samples return.
             self._tick_fast = True
             self._tick_timer.timer_period_ns = self._fast_period_ns
+            self._tick_timer.reset()
         if not self._have_sample:
             return  # before the first sample nothing is published (the robot holds still)
         command = supervisor.on_tick(now)

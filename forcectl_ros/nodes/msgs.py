@@ -14,11 +14,11 @@ from rclpy.qos import (
     HistoryPolicy,
     QoSProfile,
     ReliabilityPolicy,
-    qos_profile_sensor_data,
 )
 
 __all__ = [
     'AXES',
+    'SENSOR_QUEUE_DEPTH',
     'SENSOR_QOS',
     'COMMAND_QOS',
     'SENSOR_PUBLISHER_QOS',
@@ -33,9 +33,21 @@ __all__ = [
 
 AXES = ('x', 'y', 'z')
 
-SENSOR_QOS = qos_profile_sensor_data
-"""Subscriptions to ``wrench``: best effort, keep last 5; matches reliable and best-effort
-publishers alike."""
+SENSOR_QUEUE_DEPTH = 100
+"""Samples the ``wrench`` subscription holds while the process is busy (0.1 s at 1 kHz)."""
+
+SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SENSOR_QUEUE_DEPTH,
+                        reliability=ReliabilityPolicy.BEST_EFFORT,
+                        durability=DurabilityPolicy.VOLATILE)
+"""Subscriptions to ``wrench``: best effort like ``qos_profile_sensor_data``, which matches
+reliable and best-effort publishers alike, but keep last 100 instead of 5.
+
+With depth 5 a stall of the process longer than 5 ms at 1 kHz (the scheduler on a loaded
+2-core machine, a garbage collection) overwrote samples in the queue: 15-41 of 20000 lost in
+20 s, and the bare relay lost as many. With 100 the samples wait and are processed in stamp
+order when the process runs again (measured: 0 of 20000). Every sample counts for the law's
+integral and filter; the burst of commands after a stall ends with the freshest one.
+"""
 
 SENSOR_PUBLISHER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                                   reliability=ReliabilityPolicy.RELIABLE,
