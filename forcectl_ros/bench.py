@@ -244,6 +244,7 @@ def measure_latency(names, window, *, sweep=(), sweep_duration=1.0, env=None):
         sustained = [p['rate_hz'] for p in measured['sweep']
                      if p['lost'] == 0 and p['p99_ms'] < 2.0]
         out[name] = {'latency': _summary(measured['phases'][0]),
+                     'slice_p99_ms': measured['phases'][0]['slice_p99_ms'],
                      'sweep': [_summary(p) | {'rate_hz': p['rate_hz']}
                                for p in measured['sweep']],
                      'max_rate_hz': max(sustained) if sustained else 0.0}
@@ -515,11 +516,13 @@ def run_bench(quick=False, window=None, progress=None):
         'rate_hz': 1000.0, 'controller': controller['latency'], 'relay': relay['latency'],
         'ratio_p99': _ratio(controller['latency']['p99_ms'], relay['latency']['p99_ms']),
         'ratio_p50': _ratio(controller['latency']['p50_ms'], relay['latency']['p50_ms']),
+        'ratio_p99_slices': _slice_ratio(controller['slice_p99_ms'], relay['slice_p99_ms']),
         'setup': {'controller': 'force_controller console script as deployed: EventsExecutor '
                                 'spin_once loop, no ~/state subscriber, replies paired in '
                                 'arrival order',
                   'relay': 'bare relay on the same executor (EventsExecutor spin_once loop)',
-                  'interleaved_slice_s': min(1.0, window)}}
+                  'interleaved_slice_s': min(1.0, window),
+                  'slices': len(controller['slice_p99_ms'])}}
     doc['max_rate'] = {'controller_hz': controller['max_rate_hz'],
                        'relay_hz': relay['max_rate_hz'], 'criterion': 'no loss, p99 < 2 ms',
                        'controller_sweep': controller['sweep'], 'relay_sweep': relay['sweep']}
@@ -555,6 +558,13 @@ def _ratio(numerator, denominator):
     return numerator / denominator if denominator > 0 else math.nan
 
 
+def _slice_ratio(controller, relay):
+    """Median over the interleaved slice pairs of controller p99 / relay p99."""
+    ratios = [c / r for c, r in zip(controller, relay)
+              if math.isfinite(c) and math.isfinite(r) and r > 0]
+    return percentile(ratios, 50)
+
+
 def _fmt(value, digits=3):
     if isinstance(value, float):
         return '-' if not math.isfinite(value) else f'{value:.{digits}f}'
@@ -573,7 +583,9 @@ def format_report(doc):
         r = lat[name]
         lines.append(f'{name:<20}  {_fmt(r["p50_ms"]):>8}  {_fmt(r["p99_ms"]):>8}  '
                      f'{_fmt(r["max_ms"]):>8}  {r["lost"]:>4}  {_fmt(r["cpu_percent"], 1):>12}')
-    lines.append(f'ratio p99 controller/relay: {_fmt(lat["ratio_p99"])}; node receive->publish '
+    lines.append(f'ratio p99 controller/relay: {_fmt(lat["ratio_p99"])} (median of the '
+                 f'{lat["setup"]["slices"]} slice pairs: '
+                 f'{_fmt(lat["ratio_p99_slices"])}); node receive->publish '
                  f'mean {_fmt(lat["controller"]["node_latency_mean_us"], 1)} us, max '
                  f'{_fmt(lat["controller"]["node_latency_max_us"], 1)} us')
     lines.append(f'highest sustainable rate (no loss, p99 < 2 ms): controller '

@@ -429,7 +429,9 @@ def _driver(options, ros_args):
                     windows[name].append(_send_window(node, executor, rate,
                                                       options.duration / slices))
             for name, node in nodes.items():
-                result['targets'][name]['phases'].append(summarise(node, windows[name]))
+                phase = summarise(node, windows[name])
+                phase['slice_p99_ms'] = [summarise(node, [w])['p99_ms'] for w in windows[name]]
+                result['targets'][name]['phases'].append(phase)
         for name, node in nodes.items():
             failures = 0
             for rate in options.sweep:

@@ -7,6 +7,7 @@ same samples offline, so the node adds nothing to the control law but the plumbi
 """
 
 import math
+import time
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
@@ -18,7 +19,7 @@ from std_srvs.srv import SetBool, Trigger
 from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
 from forcectl_ros.nodes.force_controller import ForceControllerNode
 from forcectl_ros.nodes.msgs import SENSOR_QUEUE_DEPTH, STATE_QOS
-from forcectl_ros.params import resolve
+from forcectl_ros.params import SCHEMA, resolve
 from forcectl_ros.supervisor import SafetySettings, Supervisor
 
 pytestmark = pytest.mark.ros
@@ -50,8 +51,7 @@ class Loop:
         client.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append, 10)
         ros.spin_until(lambda: self.node._wrench_sub.get_publisher_count() > 0
                        and self.wrench_pub.get_subscription_count() > 0, 10.0, 'matching')
-        params = resolve({k: v for k, v in overrides.items()
-                          if not k.startswith('qos_overrides.')})
+        params = resolve({k: v for k, v in overrides.items() if k in SCHEMA})
         self.law = ForceControlLaw(ControlLawSettings.from_params(params))
         self.reference = Supervisor(self.law, SafetySettings.from_params(params))
         if params['autostart']:
@@ -213,6 +213,20 @@ def test_silent_sensor_trips_the_watchdog_on_receive_time(ros):
     # Fresh samples resume (not latched by default).
     state, _ = loop.send({'x': 10.0})
     assert loop.node.state == 'approach' and state.vector.z > 0.0
+
+
+def test_watchdog_runs_on_the_steady_clock_under_sim_time(ros):
+    # use_sim_time with nobody publishing /clock: ROS time stands still at 0. A watchdog
+    # timer on the node's (ROS) clock would never fire; on the steady clock it trips after
+    # safety.wrench_timeout of receive time like without sim time.
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 0.05, 'use_sim_time': True})
+    assert loop.node.get_clock().now().nanoseconds == 0
+    for _ in range(5):
+        loop.send({'x': 10.0})
+    silent_from = time.monotonic()
+    ros.spin_until(lambda: loop.node.supervisor.fault_name == 'sensor_timeout', 5.0,
+                   'sensor_timeout under sim time')
+    assert 0.05 <= time.monotonic() - silent_from < 1.0
 
 
 def test_timer_mode_runs_the_law_on_the_newest_sample_at_the_control_rate(ros):

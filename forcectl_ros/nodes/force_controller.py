@@ -205,10 +205,12 @@ class ForceControllerNode(Node):
         self._fast_period_ns = int(round(1e9 / p['control.rate']))
         self._tick_fast = self._timer_mode
         self._last_message = -math.inf
+        self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._tick_timer = self.create_timer(
             1.0 / p['control.rate'] if self._timer_mode else p['safety.wrench_timeout'],
-            self._on_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self._diag_timer = self.create_timer(1.0 / p['diagnostics.rate'], self._on_diagnostics)
+            self._on_tick, clock=self._steady_clock)
+        self._diag_timer = self.create_timer(1.0 / p['diagnostics.rate'], self._on_diagnostics,
+                                             clock=self._steady_clock)
         if p['autostart']:
             self.supervisor.enable(True, time.monotonic())
         self._log_transitions()
@@ -258,7 +260,7 @@ class ForceControllerNode(Node):
         if 'diagnostics.rate' in changed:
             self.destroy_timer(self._diag_timer)
             self._diag_timer = self.create_timer(1.0 / params['diagnostics.rate'],
-                                                 self._on_diagnostics)
+                                                 self._on_diagnostics, clock=self._steady_clock)
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{key}={params[key]!r}' for key in changed))
 
