@@ -21,6 +21,7 @@ import textwrap
 
 from . import __version__
 from .errors import ForceCtlError, InfeasibleDesignError, ParameterError
+from .textfmt import format_value
 
 __all__ = [
     'EXIT_OK',
@@ -121,16 +122,7 @@ def _json_text(document):
 
 
 def _fmt(value):
-    if isinstance(value, bool) or value is None:
-        return str(value).lower() if isinstance(value, bool) else '-'
-    if isinstance(value, (int, float)):
-        value = float(value)
-        if math.isnan(value):
-            return 'nan'
-        if math.isinf(value):
-            return 'inf' if value > 0 else '-inf'
-        return f'{value:.4g}'
-    return str(value)
+    return format_value(value, true='true', false='false')
 
 
 def format_table(rows, title=None):

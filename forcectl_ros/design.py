@@ -71,7 +71,7 @@ from scipy import optimize, signal
 
 from .disturbance import ramp_peak_error, sine_force_error_amplitude
 from .errors import InfeasibleDesignError, ParameterError
-from .margins import Margins, discrete_margins, stability_margins
+from .margins import MarginCache, Margins, discrete_margins
 from .model import PidGains, plant_from_params
 from .params import resolve
 from .speed import sine_omega_max
@@ -270,14 +270,8 @@ class _Task:
                 or (self.profile == 'sine' and self.amplitude == 0.0))
         self.kind = 'flat' if flat else ('sine' if self.profile == 'sine' else 'ramp')
         self.objective = 'max_sine_frequency' if self.kind == 'sine' else 'min_ramp_error'
-        self.margin_cache = {}
+        self.margins = MarginCache(self.plant)
         self.value_cache = {}
-
-    def margins(self, gains):
-        key = (gains.kp, gains.kd, gains.ki)
-        if key not in self.margin_cache:
-            self.margin_cache[key] = stability_margins(self.plant, gains)
-        return self.margin_cache[key]
 
     def slack(self, gains):
         """Relative constraint slacks ``(GM/GMmin - 1, PM/PMmin - 1)``; < 0 if violated."""

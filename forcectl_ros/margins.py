@@ -34,6 +34,7 @@ from .model import PidGains, Plant, loop_response
 __all__ = [
     'Margins',
     'stability_margins',
+    'MarginCache',
     'discrete_margins',
     'discrete_loop_response',
     'hold_approximation_margins',
@@ -562,3 +563,42 @@ def hold_approximation_margins(plant, gains, rate_hz=1000.0, extra_samples=0.5):
                    plant.stiffness, plant.filter_time_constant)
     margins = stability_margins(longer, gains)
     return dataclasses.replace(margins, stiffness_max=plant.stiffness * margins.gain_margin)
+
+
+class MarginCache:
+    """
+    Memoised :func:`stability_margins` of one plant, keyed by the gains.
+
+    The design and tuning searches meet the same gains more than once (a bracket, a
+    refinement, the final report); each distinct ``(kp, kd, ki)`` is analysed once.
+
+    Parameters
+    ----------
+    plant : forcectl_ros.model.Plant
+        The loop the margins belong to.
+
+    Examples
+    --------
+    >>> from forcectl_ros.model import PidGains, plant_from_params
+    >>> from forcectl_ros.params import resolve
+    >>> margins = MarginCache(plant_from_params(resolve({})))
+    >>> pd = PidGains(0.004211, 0.001111, 0.0)
+    >>> margins(pd) is margins(PidGains(0.004211, 0.001111, 0.0)), len(margins)
+    (True, 1)
+    """
+
+    def __init__(self, plant):
+        self.plant = plant
+        self._margins = {}
+
+    def __call__(self, gains):
+        """Return the :class:`Margins` of ``gains`` (a :class:`~forcectl_ros.model.PidGains`)."""
+        key = (gains.kp, gains.kd, gains.ki)
+        margins = self._margins.get(key)
+        if margins is None:
+            margins = self._margins[key] = stability_margins(self.plant, gains)
+        return margins
+
+    def __len__(self):
+        """Return the number of distinct gains analysed so far."""
+        return len(self._margins)

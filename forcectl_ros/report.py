@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from .errors import ForceCtlError
+from .textfmt import format_value
 
 __all__ = ['FIGURES', 'build_report', 'html_table', 'markdown_to_html', 'reproduction_rows']
 
@@ -61,21 +62,6 @@ code { background: #f4f4f4; padding: 0 3px; }
 """
 
 
-def _fmt(value, digits=4):
-    if value is None:
-        return '-'
-    if isinstance(value, bool):
-        return 'yes' if value else 'no'
-    if isinstance(value, (int, float, np.floating)):
-        value = float(value)
-        if math.isnan(value):
-            return 'nan'
-        if math.isinf(value):
-            return 'inf' if value > 0 else '-inf'
-        return f'{value:.{digits}g}'
-    return str(value)
-
-
 def html_table(header, rows):
     """
     Return an HTML table of ``rows`` (numbers right-aligned, 4 significant digits).
@@ -90,7 +76,7 @@ def html_table(header, rows):
     for row in rows:
         cells = []
         for cell in row:
-            text = html.escape(_fmt(cell))
+            text = html.escape(format_value(cell))
             numeric = isinstance(cell, (int, float, np.floating)) and not isinstance(cell, bool)
             cells.append(f'<td class="num">{text}</td>' if numeric else f'<td>{text}</td>')
         out.append('<tr>' + ''.join(cells) + '</tr>')
@@ -247,7 +233,7 @@ def _analysis_section(doc):
         ('gain crossover frequency', doc['gain_crossover_frequency'], 'rad/s'),
         ('stiffness max (K GM)', doc['stiffness_max'], 'N/m'),
         ('Kp-only gain margin', doc['kp_only_gain_margin'], '-'),
-        (f"discrete gain margin at {_fmt(doc['discrete']['rate'])} Hz",
+        (f"discrete gain margin at {format_value(doc['discrete']['rate'])} Hz",
          doc['discrete']['gain_margin'], '-'),
         ('discrete phase margin', doc['discrete']['phase_margin_deg'], 'deg'),
         ('step overshoot (measured force)', doc['step']['overshoot_percent'], '%'),
@@ -264,9 +250,10 @@ def _analysis_section(doc):
         ('sine v_max', doc['sine']['v_max'], 'm/s'),
     ]
     gains = doc['gains']
-    intro = (f"<p>Gains kp = {_fmt(gains['kp'])} (m/s)/N, kd = {_fmt(gains['kd'])} m/N, "
-             f"ki = {_fmt(gains['ki'])} (m/s^2)/N; e_max = "
-             f"{_fmt(doc['ramp']['max_force_error'])} N.</p>")
+    intro = (f"<p>Gains kp = {format_value(gains['kp'])} (m/s)/N, "
+             f"kd = {format_value(gains['kd'])} m/N, "
+             f"ki = {format_value(gains['ki'])} (m/s^2)/N; e_max = "
+             f"{format_value(doc['ramp']['max_force_error'])} N.</p>")
     return intro + html_table(('quantity', 'value', 'unit'), rows)
 
 
@@ -498,8 +485,9 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
         f'<style>{_CSS}</style></head><body>\n'
         '<h1>forcectl report: direct force control on uneven surfaces</h1>\n'
         f'<p class="note">Parameters: <code>{source}</code>; plant tau = '
-        f'{_fmt(plant.robot_time_constant)} s, T = {_fmt(plant.delay)} s, K = '
-        f'{_fmt(plant.stiffness)} N/m, tau_LP = {_fmt(plant.filter_time_constant)} s. '
+        f'{format_value(plant.robot_time_constant)} s, T = {format_value(plant.delay)} s, K = '
+        f'{format_value(plant.stiffness)} N/m, '
+        f'tau_LP = {format_value(plant.filter_time_constant)} s. '
         f'Built in {elapsed:.1f} s.</p>\n'
         + '\n'.join(sections) + '\n</body></html>\n')
     index = os.path.join(out_dir, 'index.html')

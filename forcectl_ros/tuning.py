@@ -60,7 +60,7 @@ from scipy import optimize, signal
 from scipy.linalg import expm
 
 from .errors import InfeasibleDesignError, ParameterError, ParameterTypeError
-from .margins import Margins, stability_margins
+from .margins import MarginCache, Margins
 from .model import PidGains, Plant, delay_free_polynomials
 from .stepmetrics import StepMetrics, closed_loop_step, step_metrics
 
@@ -284,7 +284,7 @@ class _Problem:
         self.settling_tolerance = settling_tolerance
         self.duration = 2.5 * settling_time + 0.5
         self.cache = {}
-        self.margin_cache = {}
+        self.margins = MarginCache(plant)
 
     def evaluate(self, gains):
         key = (gains.kp, gains.kd, gains.ki)
@@ -293,12 +293,6 @@ class _Problem:
             point = self._evaluate(gains)
             self.cache[key] = point
         return point
-
-    def margins(self, gains):
-        key = (gains.kp, gains.kd, gains.ki)
-        if key not in self.margin_cache:
-            self.margin_cache[key] = stability_margins(self.plant, gains)
-        return self.margin_cache[key]
 
     def _evaluate(self, gains):
         t, y = measured_step(self.plant, gains, self.duration)
