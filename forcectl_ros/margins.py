@@ -83,6 +83,15 @@ class Margins:
     kp_only_gain_margin: float
     stable: bool
 
+    def to_dict(self):
+        """Return the margins as the JSON documents carry them (every field but ``stable``)."""
+        return {name: getattr(self, name) for name in _MARGIN_FIELDS}
+
+
+_MARGIN_FIELDS = ('gain_margin', 'gain_margin_db', 'phase_crossover_frequency',
+                  'phase_margin_deg', 'gain_crossover_frequency', 'stiffness_max',
+                  'kp_only_gain_margin')
+
 
 def frequency_grid(plant, gains=None, *, points_per_decade=120):
     """
