@@ -729,9 +729,13 @@ def scenario_stale_sensor_latched(quick=False):
     with Loop({'safety.latch_sensor_timeout': True}) as loop:
         bound = _bound(loop, loop.params['safety.wrench_timeout'])
         reaction = _stale(loop, 0.1)
+        trip = len(loop.injector.commands)
         loop.run(0.1)
         still = loop.controller.supervisor.fault_name == 'sensor_timeout'
-        zero_after = all(c['normal'] == 0.0 for c in loop.injector.commands[-50:])
+        # Every command from the end of the silence on (the fault's zero stream, then the
+        # answers to the fresh samples while latched) is zero.
+        zero_after = trip < len(loop.injector.commands) and all(
+            c['normal'] == 0.0 for c in loop.injector.commands[trip:])
         ok, message = loop.reset()
         loop.run(0.1)
         checks = {'latched_while_fresh': still, 'zero_while_latched': zero_after,
@@ -979,8 +983,8 @@ def scenario_oscillation(quick=False):
         loop.run(0.1)
         checks = {'fault_is_oscillation': fault == 'oscillation',
                   'before_force_limit': worst < p.force_limit,
-                  'zero_after_trip': all(c['normal'] == 0.0 for c in
-                                         loop.injector.commands[-50:]),
+                  'zero_after_trip': rec is not None and all(
+                      c['normal'] == 0.0 for c in loop.injector.commands if c['t'] >= trip_t),
                   'logged_once': _logged(loop, 'fault oscillation') == 1}
         details = {'fault': fault, 'time_to_trip_s': trip_t - start,
                    'max_force_error_before_trip_n': worst, 'force_limit_n': p.force_limit}
