@@ -30,10 +30,11 @@ EPOCH_NS = 1_797_000_000 * 1_000_000_000  # an epoch-sized stamp: 1.8e9 s
 class Loop:
     """The test's sensor and robot around one force_controller node."""
 
-    def __init__(self, ros, overrides, *, stamped=False, reliable_sensor=False):
+    def __init__(self, ros, overrides, *, stamped=False, reliable_sensor=False,
+                 node_class=ForceControllerNode):
         self.ros = ros
         self.values = dict(overrides)
-        self.node = ros.add(ForceControllerNode(
+        self.node = ros.add(node_class(
             context=ros.context,
             parameter_overrides=[parameter(k, v) for k, v in overrides.items()]))
         client = ros.client_node
@@ -227,6 +228,34 @@ def test_watchdog_runs_on_the_steady_clock_under_sim_time(ros):
     ros.spin_until(lambda: loop.node.supervisor.fault_name == 'sensor_timeout', 5.0,
                    'sensor_timeout under sim time')
     assert 0.05 <= time.monotonic() - silent_from < 1.0
+
+
+class _TickCounter(ForceControllerNode):
+    """The node with its watchdog ticks counted (the timer is created with this method)."""
+
+    ticks = 0
+
+    def _on_tick(self):
+        self.ticks += 1
+        super()._on_tick()
+
+
+def test_event_mode_watchdog_ticks_about_once_per_timeout_while_samples_flow(ros):
+    # The watchdog re-arms itself for one timeout after the newest sample: while samples
+    # flow it ticks about once per safety.wrench_timeout, neither per sample nor at
+    # control.rate (a free-running 1 kHz tick cost a third of a core).
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 0.02},
+                node_class=_TickCounter)
+    loop.send({'x': 10.0})
+    start, ticks0 = time.monotonic(), loop.node.ticks
+    while time.monotonic() - start < 0.3:
+        loop.send({'x': 10.0})   # one sample every few ms, each answered
+    elapsed = time.monotonic() - start
+    samples = loop.k - 1
+    assert loop.node.supervisor.fault_name == ''
+    assert samples > 30
+    assert 1 <= loop.node.ticks - ticks0 <= elapsed / 0.02 + 2 < samples / 2, \
+        (loop.node.ticks - ticks0, samples, elapsed)
 
 
 def test_timer_mode_runs_the_law_on_the_newest_sample_at_the_control_rate(ros):
