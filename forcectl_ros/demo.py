@@ -229,14 +229,20 @@ class _Recorder:
         self.design = self.node.create_client(Trigger, '/force_design/design')
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
+        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     def _spin(self):
+        # spin_once in a loop that close() ends: the executor and the node are torn down
+        # only after this thread has left them. Executor.shutdown() from the main thread
+        # while spin() still waits here races on the wait set; the demo once died with
+        # SIGSEGV that way in a full test run (a node process killed under it).
         from rclpy.executors import ExternalShutdownException
 
         try:
-            self.executor.spin()
+            while not self._stop.is_set():
+                self.executor.spin_once(timeout_sec=0.05)
         except (ExternalShutdownException, KeyboardInterrupt):
             pass
 
@@ -349,8 +355,9 @@ class _Recorder:
                         max(10.0, 6.0 * duration), what)
 
     def close(self):
+        self._stop.set()
+        self._thread.join(timeout=5.0)
         self.executor.shutdown(timeout_sec=1.0)
-        self._thread.join(timeout=2.0)
         self.node.destroy_node()
 
 
