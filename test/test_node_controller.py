@@ -230,6 +230,20 @@ def test_watchdog_runs_on_the_steady_clock_under_sim_time(ros):
     assert 0.05 <= time.monotonic() - silent_from < 1.0
 
 
+def test_wrench_timeout_changes_before_the_first_sample(ros):
+    # The watchdog counts from the start until a sample comes: re-arming it for a new
+    # timeout before any sample must work too (not only after one).
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 5.0})
+    results = ros.set_parameters('force_controller', {'safety.wrench_timeout': 0.2})
+    assert [r.successful for r in results] == [True]
+    ros.spin_for(0.05)
+    # Re-armed for the new timeout, counted from the start (not left at the old 5 s).
+    assert 0 < loop.node._tick_timer.timer_period_ns <= 200_000_000
+    state, _ = loop.send({'x': 10.0})
+    assert loop.node.params['safety.wrench_timeout'] == 0.2
+    assert state.vector.z > 0.0
+
+
 class _TickCounter(ForceControllerNode):
     """The node with its watchdog ticks counted (the timer is created with this method)."""
 

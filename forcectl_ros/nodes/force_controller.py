@@ -50,7 +50,6 @@ run time, in any state, through ``configure`` on the law and the supervisor
 (bumpless, tare bias kept).  An invalid value is refused with a reason.
 """
 
-import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -204,7 +203,7 @@ class ForceControllerNode(Node):
         # the watchdog. Timer mode: control.rate. (Costs measured in docs/benchmarks.md.)
         self._fast_period_ns = int(round(1e9 / p['control.rate']))
         self._tick_fast = self._timer_mode
-        self._last_message = -math.inf
+        self._last_message = time.monotonic()   # until a sample comes: counted from start
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._tick_timer = self.create_timer(
             1.0 / p['control.rate'] if self._timer_mode else p['safety.wrench_timeout'],
