@@ -348,16 +348,19 @@ def _send_window(node, executor, rate, duration, drain=0.03):
     }
 
 
-def summarise(node, windows):
+def summarise(node, windows, paired=None):
     """
     Pool the windows of one target into one summary (percentiles over every sample).
+
+    ``paired`` is ``node.latencies()`` when the caller already has it (several summaries
+    of the same run pair the replies once).
 
     ``lost`` counts the samples without a reply; ``extra`` the replies that answered no
     sample of these windows (watchdog commands, replies of an earlier window).  A window
     that arrival order cannot pair (replies missing or extra) adds no latency, and its
     shortfall of replies to ``lost``.
     """
-    latency, unpaired = node.latencies()
+    latency, unpaired = paired if paired is not None else node.latencies()
     values = [latency[k] for w in windows for k in range(w['first'], w['first'] + w['count'])]
     answered = [v for v in values if not math.isnan(v)]
     sent = sum(w['count'] for w in windows)
@@ -429,8 +432,10 @@ def _driver(options, ros_args):
                     windows[name].append(_send_window(node, executor, rate,
                                                       options.duration / slices))
             for name, node in nodes.items():
-                phase = summarise(node, windows[name])
-                phase['slice_p99_ms'] = [summarise(node, [w])['p99_ms'] for w in windows[name]]
+                paired = node.latencies()
+                phase = summarise(node, windows[name], paired)
+                phase['slice_p99_ms'] = [summarise(node, [w], paired)['p99_ms']
+                                         for w in windows[name]]
                 result['targets'][name]['phases'].append(phase)
         for name, node in nodes.items():
             failures = 0
