@@ -729,13 +729,13 @@ def scenario_stale_sensor_latched(quick=False):
     with Loop({'safety.latch_sensor_timeout': True}) as loop:
         bound = _bound(loop, loop.params['safety.wrench_timeout'])
         reaction = _stale(loop, 0.1)
-        trip = len(loop.injector.commands)
+        silence_end = len(loop.injector.commands)
         loop.run(0.1)
         still = loop.controller.supervisor.fault_name == 'sensor_timeout'
         # Every command from the end of the silence on (the fault's zero stream, then the
         # answers to the fresh samples while latched) is zero.
-        zero_after = trip < len(loop.injector.commands) and all(
-            c['normal'] == 0.0 for c in loop.injector.commands[trip:])
+        zero_after = silence_end < len(loop.injector.commands) and all(
+            c['normal'] == 0.0 for c in loop.injector.commands[silence_end:])
         ok, message = loop.reset()
         loop.run(0.1)
         checks = {'latched_while_fresh': still, 'zero_while_latched': zero_after,
