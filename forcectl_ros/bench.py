@@ -45,8 +45,8 @@ import sys
 import tempfile
 import time
 
+from .base.jsonio import to_jsonable
 from .bench_nodes import percentile
-from .jsonio import to_jsonable
 
 __all__ = [
     'machine',
@@ -332,7 +332,7 @@ def fidelity(duration=3.0, env=None):
         offline fit, parabolic refinement between whole samples), ``rms_percent_at_fit``,
         ``samples`` compared and ``missing`` samples of the DDS trace.
     """
-    from .params import resolve
+    from .base.params import resolve
     from .simulation import simulate
 
     env = env or _env()
@@ -406,9 +406,9 @@ def core_speed(quick=False):
     """
     import numpy as np
 
+    from .base.params import resolve
     from .margins import stability_margins
     from .model import gains_from_params, plant_from_params, sensitivity_force_response
-    from .params import resolve
     from .simulation import simulate, simulate_linear
 
     params = resolve({'surface.profile': 'flat'})
@@ -632,7 +632,7 @@ def add_arguments(parser):
 def run(args):
     """Run ``forcectl bench``; print the tables or the JSON document; return 0."""
     if args.window is not None and not args.window > 0:
-        from .errors import ParameterError
+        from .base.errors import ParameterError
         raise ParameterError('--window', f'must be > 0 (got {args.window!r})')
     quiet = args.json
     doc = run_bench(args.quick, args.window,

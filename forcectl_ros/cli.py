@@ -2,7 +2,7 @@
 The ``forcectl`` command line: analyze, design, tune, simulate, report, demo, faults, bench.
 
 Every sub-command that computes reads the one parameter schema
-(:mod:`forcectl_ros.params`): ``--params FILE`` (default ``config/paper.yaml``)
+(:mod:`forcectl_ros.base.params`): ``--params FILE`` (default ``config/paper.yaml``)
 and then the repeated ``--set KEY=VALUE`` on top of it.  ``--json`` prints one
 JSON document on stdout and nothing else; without it a compact table is printed.
 
@@ -20,8 +20,8 @@ import sys
 import textwrap
 
 from . import __version__
-from .errors import ForceCtlError, InfeasibleDesignError, ParameterError
-from .textfmt import format_value
+from .base.errors import ForceCtlError, InfeasibleDesignError, ParameterError
+from .base.textfmt import format_value
 
 __all__ = [
     'EXIT_OK',
@@ -100,7 +100,7 @@ def load_parameters(params_file=None, assignments=()):
 
     Returns
     -------
-    forcectl_ros.params.ParameterSet
+    forcectl_ros.base.params.ParameterSet
         Every schema key with a valid typed value.
 
     Raises
@@ -108,7 +108,7 @@ def load_parameters(params_file=None, assignments=()):
     ParamsFileError, ParameterError, ParameterTypeError, UnknownParameterError
         For a missing file or the first bad key.
     """
-    from .params import default_params_path, load_params_file, parse_assignments, resolve
+    from .base.params import default_params_path, load_params_file, parse_assignments, resolve
 
     values = load_params_file(params_file or default_params_path())
     values.update(parse_assignments(assignments))
@@ -116,7 +116,7 @@ def load_parameters(params_file=None, assignments=()):
 
 
 def _json_text(document):
-    from .jsonio import to_json
+    from .base.jsonio import to_json
 
     return to_json(document, indent=2)
 

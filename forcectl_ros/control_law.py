@@ -56,7 +56,7 @@ use the ``dt`` passed (the supervisor passes a capped one).
 import math
 from dataclasses import dataclass
 
-from .errors import ParameterError
+from .base.errors import ParameterError
 
 __all__ = ['ControlLawSettings', 'ForceControlLaw', 'ANTIWINDUP_STRATEGIES', 'DERIVATIVE_ON']
 
@@ -161,7 +161,7 @@ class ControlLawSettings:
         Parameters
         ----------
         params : Mapping
-            A :class:`~forcectl_ros.params.ParameterSet` (or any mapping holding
+            A :class:`~forcectl_ros.base.params.ParameterSet` (or any mapping holding
             ``force_setpoint``, ``filter.time_constant``, ``pid.*``,
             ``command.max_velocity`` and ``command.max_acceleration``).
         **overrides

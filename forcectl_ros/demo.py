@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ForceCtlError
+from .base.errors import ForceCtlError
 
 __all__ = ['DemoError', 'DemoTiming', 'NodeProcess', 'stop_all', 'run_demo', 'demo_domain_id']
 
@@ -728,9 +728,9 @@ def run_demo(args):
     ForceCtlError
         For bad parameters (exit status 2 from the CLI).
     """
+    from .base.params import default_params_path
     from .cli import load_parameters
     from .model import PidGains
-    from .params import default_params_path
 
     params_file = os.path.abspath(args.params or default_params_path())
     params = load_parameters(params_file)
@@ -790,7 +790,7 @@ def run_demo(args):
                 'lockstep': bool(args.lockstep), 'phases': marks,
                 'sine_periods': facts.get('sine_periods'),
                 'elapsed': time.monotonic() - started}
-    from .jsonio import to_json
+    from .base.jsonio import to_json
 
     with open(os.path.join(out_dir, 'demo.json'), 'w', encoding='utf-8') as stream:
         stream.write(to_json(document, indent=2) + '\n')

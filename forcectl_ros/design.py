@@ -57,7 +57,7 @@ nonlinear loop the nodes run) on the configured surface at the designed speed
 keeps contact with a peak error at most ``(1 + CHECK_TOLERANCE) e_max``.  On a flat surface
 the set-point step is simulated and its steady error must be within ``e_max``.
 
-:class:`~forcectl_ros.errors.InfeasibleDesignError` is raised (one line naming the
+:class:`~forcectl_ros.base.errors.InfeasibleDesignError` is raised (one line naming the
 constraint) when no gains of the structure meet the margins, or when
 ``task.tangential_velocity`` exceeds the largest feasible ``v_max`` (the task as configured
 cannot be done within ``e_max``).
@@ -69,11 +69,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, signal
 
+from .base.errors import InfeasibleDesignError, ParameterError
+from .base.params import resolve
 from .disturbance import ramp_peak_error, sine_force_error_amplitude
-from .errors import InfeasibleDesignError, ParameterError
 from .margins import MarginCache, Margins, discrete_margins
 from .model import PidGains, plant_from_params
-from .params import resolve
 from .speed import sine_omega_max
 from .tuning import loop_filter
 
@@ -206,7 +206,7 @@ class DesignResult:
         """
         Return the JSON-ready document of ``forcectl design`` and the design service.
 
-        Non-finite numbers stay floats (``inf``); :mod:`forcectl_ros.jsonio` writes them as
+        Non-finite numbers stay floats (``inf``); :mod:`forcectl_ros.base.jsonio` writes them as
         ``"inf"``.
 
         Returns
@@ -512,7 +512,7 @@ def design(params):
     Parameters
     ----------
     params : Mapping
-        Resolved parameters (:func:`forcectl_ros.params.resolve`, all keys): the plant,
+        Resolved parameters (:func:`forcectl_ros.base.params.resolve`, all keys): the plant,
         ``design.structure``, ``design.min_gain_margin``, ``design.min_phase_margin_deg``,
         ``task.max_force_error``, ``task.tangential_velocity``, ``surface.*``,
         ``control.rate``, ``pid.derivative_on``, ``command.max_velocity`` and what the

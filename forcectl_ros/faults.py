@@ -47,9 +47,9 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from .jsonio import to_jsonable
+from .base.jsonio import to_jsonable
+from .base.params import resolve
 from .nodes.msgs import SENSOR_QOS
-from .params import resolve
 from .plant import PlantSimulator
 
 __all__ = [
@@ -430,7 +430,7 @@ class Loop:
         self.nodes = []
         try:
             if controller:
-                from .params import specs_for
+                from .base.params import specs_for
                 keys = specs_for('force_controller')
                 overrides_list = [Parameter(k, value=self.params[k]) for k in values
                                   if k in keys]

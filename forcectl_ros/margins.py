@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
-from .errors import ParameterError
+from .base.errors import ParameterError
 from .model import PidGains, Plant, loop_response
 
 __all__ = [
@@ -589,7 +589,7 @@ class MarginCache:
     Examples
     --------
     >>> from forcectl_ros.model import PidGains, plant_from_params
-    >>> from forcectl_ros.params import resolve
+    >>> from forcectl_ros.base.params import resolve
     >>> margins = MarginCache(plant_from_params(resolve({})))
     >>> pd = PidGains(0.004211, 0.001111, 0.0)
     >>> margins(pd) is margins(PidGains(0.004211, 0.001111, 0.0)), len(margins)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ParameterError
+from .base.errors import ParameterError
 
 __all__ = [
     'Plant',
@@ -153,7 +153,7 @@ def plant_from_params(params):
     Parameters
     ----------
     params : Mapping
-        A :func:`forcectl_ros.params.resolve` result (reads ``plant.robot_time_constant``,
+        A :func:`forcectl_ros.base.params.resolve` result (reads ``plant.robot_time_constant``,
         ``plant.delay``, ``plant.stiffness``, ``filter.time_constant``).
     """
     return Plant(robot_time_constant=params['plant.robot_time_constant'],
@@ -168,7 +168,7 @@ def gains_from_params(params):
     Parameters
     ----------
     params : Mapping
-        A :func:`forcectl_ros.params.resolve` result (reads ``pid.kp``, ``pid.kd``,
+        A :func:`forcectl_ros.base.params.resolve` result (reads ``pid.kp``, ``pid.kd``,
         ``pid.ki``).
     """
     return PidGains(kp=params['pid.kp'], kd=params['pid.kd'], ki=params['pid.ki'])

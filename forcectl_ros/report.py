@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from .errors import ForceCtlError
-from .textfmt import format_value
+from .base.errors import ForceCtlError
+from .base.textfmt import format_value
 
 __all__ = ['FIGURES', 'build_report', 'html_table', 'markdown_to_html', 'reproduction_rows']
 
@@ -412,7 +412,7 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
 
     Parameters
     ----------
-    params : forcectl_ros.params.ParameterSet
+    params : forcectl_ros.base.params.ParameterSet
         The resolved parameters (the configured loop, surface and task).
     out_dir : str
         Output folder (created).

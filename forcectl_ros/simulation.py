@@ -44,8 +44,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .base.errors import ParameterError
 from .control_law import ControlLawSettings, ForceControlLaw
-from .errors import ParameterError
 from .plant import PlantSimulator, Surface
 from .stepmetrics import step_metrics
 

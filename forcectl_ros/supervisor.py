@@ -70,8 +70,8 @@ A stop or a tightened bound is immediate because standing still is always safe
 import math
 from dataclasses import dataclass, field
 
+from .base.errors import ParameterError
 from .control_law import _finite
-from .errors import ParameterError
 
 __all__ = [
     'STATES',

@@ -59,7 +59,7 @@ import numpy as np
 from scipy import optimize, signal
 from scipy.linalg import expm
 
-from .errors import InfeasibleDesignError, ParameterError, ParameterTypeError
+from .base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
 from .margins import MarginCache, Margins
 from .model import PidGains, Plant, delay_free_polynomials
 from .stepmetrics import StepMetrics, closed_loop_step, step_metrics

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """
-Write the parameter tables of docs/nodes.md from the one schema (forcectl_ros.params).
+Write the parameter tables of docs/nodes.md from the one schema (forcectl_ros.base.params).
 
 Each table sits between ``<!-- BEGIN PARAMS <node> -->`` and ``<!-- END PARAMS <node> -->``
 and is replaced in place.  ``--check`` only compares and exits 1 if a table is stale
@@ -17,7 +17,7 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
-from forcectl_ros.params import CONTROLLER, DESIGN, PLANT, specs_for  # noqa: E402
+from forcectl_ros.base.params import CONTROLLER, DESIGN, PLANT, specs_for  # noqa: E402
 
 DEFAULT_DOC = os.path.join(os.path.dirname(HERE), 'docs', 'nodes.md')
 

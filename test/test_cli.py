@@ -258,7 +258,7 @@ def test_output_path_that_cannot_be_written_is_bad_input(capsys):
 
 
 def test_debug_shows_the_exception_instead_of_one_line():
-    from forcectl_ros.errors import ParameterError
+    from forcectl_ros.base.errors import ParameterError
 
     with pytest.raises(ParameterError, match=r'plant\.stiffness: must be > 0'):
         main(['--debug', 'analyze', '--set', 'plant.stiffness=-1'])

@@ -6,9 +6,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from forcectl_ros.base.errors import ParameterError
+from forcectl_ros.base.params import default_params_path, load_params_file, resolve
 from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
-from forcectl_ros.errors import ParameterError
-from forcectl_ros.params import default_params_path, load_params_file, resolve
 
 DT = 0.001
 FREE = dict(max_velocity=1e6, max_acceleration=1e12)  # no saturation, no rate limit

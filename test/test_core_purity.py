@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-CORE = ['model', 'margins', 'disturbance', 'speed', 'rootlocus', 'stepmetrics', 'params',
-        'errors', 'tuning', 'design', 'control_law', 'supervisor', 'plant', 'simulation']
+CORE = ['model', 'margins', 'disturbance', 'speed', 'rootlocus', 'stepmetrics', 'base.params',
+        'base.errors', 'tuning', 'design', 'control_law', 'supervisor', 'plant', 'simulation']
 FORBIDDEN = ('rclpy', 'matplotlib')
 
 # One fresh interpreter imports the present core modules one after the other and records,
@@ -38,7 +38,7 @@ def loaded():
 def test_the_analysis_modules_exist():
     present = _present()
     for name in ('model', 'margins', 'disturbance', 'speed', 'rootlocus', 'stepmetrics',
-                 'params', 'errors'):
+                 'base.params', 'base.errors'):
         assert name in present
 
 

@@ -6,13 +6,13 @@ import math
 
 import pytest
 
+from forcectl_ros.base.errors import InfeasibleDesignError, ParameterError
+from forcectl_ros.base.jsonio import to_json
+from forcectl_ros.base.params import default_params_path, load_params_file, resolve
 from forcectl_ros.design import CHECK_TOLERANCE, design
 from forcectl_ros.disturbance import ramp_peak_error
-from forcectl_ros.errors import InfeasibleDesignError, ParameterError
-from forcectl_ros.jsonio import to_json
 from forcectl_ros.margins import discrete_margins, stability_margins
 from forcectl_ros.model import PidGains, plant_from_params
-from forcectl_ros.params import default_params_path, load_params_file, resolve
 from forcectl_ros.speed import sine_omega_max
 
 PAPER_VALUES = load_params_file(default_params_path())

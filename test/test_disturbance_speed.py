@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from forcectl_ros.base.errors import ParameterError
+from forcectl_ros.base.params import resolve
 from forcectl_ros.disturbance import (
     ramp_error_grid,
     ramp_error_trace,
@@ -17,7 +19,6 @@ from forcectl_ros.disturbance import (
     sine_force_error_amplitude,
     sine_force_error_amplitude_paper,
 )
-from forcectl_ros.errors import ParameterError
 from forcectl_ros.model import (
     PidGains,
     Plant,
@@ -25,7 +26,6 @@ from forcectl_ros.model import (
     loop_transfer_function,
     plant_from_params,
 )
-from forcectl_ros.params import resolve
 from forcectl_ros.speed import (
     TaskSpeed,
     analyze_task,

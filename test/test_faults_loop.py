@@ -15,7 +15,7 @@ import math
 import pytest
 
 from forcectl_ros import faults
-from forcectl_ros.params import resolve
+from forcectl_ros.base.params import resolve
 
 pytestmark = pytest.mark.ros
 

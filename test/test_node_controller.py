@@ -16,10 +16,10 @@ from node_harness import RosHarness, parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import SetBool, Trigger
 
+from forcectl_ros.base.params import SCHEMA, resolve
 from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
 from forcectl_ros.nodes.force_controller import ForceControllerNode
 from forcectl_ros.nodes.msgs import SENSOR_QUEUE_DEPTH, STATE_QOS
-from forcectl_ros.params import SCHEMA, resolve
 from forcectl_ros.supervisor import SafetySettings, Supervisor
 
 pytestmark = pytest.mark.ros

@@ -14,13 +14,13 @@ from node_harness import PAPER_YAML, RosHarness, parameter
 from rcl_interfaces.srv import GetParameters
 from std_srvs.srv import Trigger
 
+from forcectl_ros.base.jsonio import to_json
+from forcectl_ros.base.params import load_params_file, resolve
 from forcectl_ros.cli import design_summary
-from forcectl_ros.jsonio import to_json
 from forcectl_ros.margins import stability_margins
 from forcectl_ros.model import PidGains, plant_from_params
 from forcectl_ros.nodes.design_service import DesignServiceNode
 from forcectl_ros.nodes.force_controller import ForceControllerNode
-from forcectl_ros.params import load_params_file, resolve
 
 pytestmark = pytest.mark.ros
 
@@ -78,7 +78,7 @@ def test_infeasible_request_answers_false_with_the_reason(ros):
     assert reply.message.startswith('infeasible: ')
     assert 'margin' in reply.message
     # The same parameters are infeasible for the CLI too.
-    from forcectl_ros.errors import InfeasibleDesignError
+    from forcectl_ros.base.errors import InfeasibleDesignError
     with pytest.raises(InfeasibleDesignError):
         design_summary(resolve(values))
 

@@ -14,10 +14,10 @@ from geometry_msgs.msg import Vector3Stamped
 from node_harness import PAPER_YAML, RosHarness, parameter
 from std_msgs.msg import Float64MultiArray
 
+from forcectl_ros.base.params import load_params_file, resolve
 from forcectl_ros.nodes.force_controller import ForceControllerNode
 from forcectl_ros.nodes.msgs import STATE_QOS
 from forcectl_ros.nodes.sim_plant import TRUTH_FIELDS, SimPlantNode
-from forcectl_ros.params import load_params_file, resolve
 from forcectl_ros.simulation import simulate
 
 pytestmark = pytest.mark.ros

@@ -12,9 +12,9 @@ from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
 from node_harness import RosHarness, parameter
 from std_msgs.msg import Float64MultiArray
 
+from forcectl_ros.base.params import resolve
 from forcectl_ros.nodes.msgs import SENSOR_QOS, STATE_QOS
 from forcectl_ros.nodes.sim_plant import TRUTH_FIELDS, SimPlantNode
-from forcectl_ros.params import resolve
 from forcectl_ros.plant import PlantSimulator
 
 pytestmark = pytest.mark.ros

@@ -5,13 +5,13 @@ import os
 
 import pytest
 
-from forcectl_ros.errors import (
+from forcectl_ros.base.errors import (
     ParameterError,
     ParameterTypeError,
     ParamsFileError,
     UnknownParameterError,
 )
-from forcectl_ros.params import (
+from forcectl_ros.base.params import (
     SCHEMA,
     default_params_path,
     load_params_file,

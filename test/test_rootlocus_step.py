@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from forcectl_ros.errors import ParameterError
+from forcectl_ros.base.errors import ParameterError
 from forcectl_ros.margins import stability_margins
 from forcectl_ros.model import PidGains, Plant, loop_transfer_function
 from forcectl_ros.rootlocus import (

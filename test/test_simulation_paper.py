@@ -10,10 +10,10 @@ a finer step converges to the paper.
 import numpy as np
 import pytest
 
+from forcectl_ros.base.params import default_params_path, load_params_file, resolve
 from forcectl_ros.disturbance import ramp_peak_error
 from forcectl_ros.margins import discrete_margins, stability_margins
 from forcectl_ros.model import PidGains, Plant
-from forcectl_ros.params import default_params_path, load_params_file, resolve
 from forcectl_ros.simulation import closed_loop_poles, simulate, simulate_linear
 
 PAPER = Plant(robot_time_constant=0.05, delay=0.008, stiffness=3000.0, filter_time_constant=0.05)

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from forcectl_ros.base.errors import ParameterError
+from forcectl_ros.base.params import default_params_path, load_params_file, resolve
 from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
-from forcectl_ros.errors import ParameterError
-from forcectl_ros.params import default_params_path, load_params_file, resolve
 from forcectl_ros.plant import PlantSimulator
 from forcectl_ros.simulation import simulate
 from forcectl_ros.supervisor import Command, SafetySettings, Supervisor

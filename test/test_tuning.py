@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from forcectl_ros.base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
+from forcectl_ros.base.jsonio import to_json
 from forcectl_ros.disturbance import ramp_error_trace
-from forcectl_ros.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
-from forcectl_ros.jsonio import to_json
 from forcectl_ros.margins import stability_margins
 from forcectl_ros.model import PidGains, Plant
 from forcectl_ros.stepmetrics import closed_loop_step, step_metrics

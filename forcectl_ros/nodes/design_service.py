@@ -27,10 +27,10 @@ from rclpy.parameter import Parameter
 from rclpy.task import Future
 from std_srvs.srv import Trigger
 
+from ..base.errors import ForceCtlError, InfeasibleDesignError
+from ..base.jsonio import to_json
+from ..base.params import DESIGN, resolve
 from ..cli import design_summary
-from ..errors import ForceCtlError, InfeasibleDesignError
-from ..jsonio import to_json
-from ..params import DESIGN, resolve
 from .ros_params import NodeParameters
 from .runner import run
 
@@ -69,7 +69,7 @@ class DesignServiceNode(Node):
 
     @property
     def params(self):
-        """The node's current parameters (:class:`forcectl_ros.params.ParameterSet`)."""
+        """The node's current parameters (:class:`forcectl_ros.base.params.ParameterSet`)."""
         return self._schema.params
 
     async def _on_design(self, request, response):

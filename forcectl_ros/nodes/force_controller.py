@@ -59,11 +59,11 @@ from rclpy.node import Node
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from std_srvs.srv import SetBool, Trigger
 
+from ..base.errors import ParameterError
+from ..base.params import CONTROLLER, specs_for
 from ..control_law import ControlLawSettings, ForceControlLaw
-from ..errors import ParameterError
 from ..margins import stability_margins
 from ..model import gains_from_params, plant_from_params
-from ..params import CONTROLLER, specs_for
 from ..supervisor import SafetySettings, Supervisor
 from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, axis_reader, set_stamp
 from .ros_params import NodeParameters
@@ -227,7 +227,7 @@ class ForceControllerNode(Node):
 
     @property
     def params(self):
-        """The node's current parameters (:class:`forcectl_ros.params.ParameterSet`)."""
+        """The node's current parameters (:class:`forcectl_ros.base.params.ParameterSet`)."""
         return self._schema.params
 
     @property

@@ -3,7 +3,7 @@ The parameter schema on an rclpy node: declare, read and validate at run time.
 
 :class:`NodeParameters` declares every schema key of a scope with a
 ``ParameterDescriptor`` (description, type, range, read-only), reads the
-start values through :func:`forcectl_ros.params.resolve` (so ``-p``,
+start values through :func:`forcectl_ros.base.params.resolve` (so ``-p``,
 ``--params-file`` and ``parameter_overrides=`` get the CLI's checks and
 messages), and guards later changes with the schema's own rules in an
 on-set callback that returns ``SetParametersResult(successful=False,
@@ -22,8 +22,8 @@ from rcl_interfaces.msg import (
 )
 from rclpy.parameter import Parameter
 
-from ..errors import ForceCtlError, UnknownParameterError
-from ..params import SCHEMA, coerce_value, resolve, specs_for, validate_value
+from ..base.errors import ForceCtlError, UnknownParameterError
+from ..base.params import SCHEMA, coerce_value, resolve, specs_for, validate_value
 
 __all__ = ['NodeParameters', 'descriptor_for', 'ROS_BUILTIN_PARAMETERS']
 
@@ -49,7 +49,7 @@ def descriptor_for(spec, *, read_only=False):
 
     Parameters
     ----------
-    spec : forcectl_ros.params.ParamSpec
+    spec : forcectl_ros.base.params.ParamSpec
         The key's schema entry.
     read_only : bool
         Whether the key can only be set at start.
@@ -96,7 +96,7 @@ class NodeParameters:
         Keys that cannot change after start (e.g. the message type of a topic).
     check : callable, optional
         ``check(params, changed)`` with the candidate :class:`ParameterSet` and the
-        tuple of changed keys; raises :class:`forcectl_ros.errors.ParameterError`
+        tuple of changed keys; raises :class:`forcectl_ros.base.errors.ParameterError`
         to refuse (e.g. gains with a low gain margin).  Also called at start with
         every key as changed.
     on_change : callable, optional
@@ -147,7 +147,7 @@ class NodeParameters:
 
     @property
     def params(self):
-        """The current validated values (:class:`forcectl_ros.params.ParameterSet`)."""
+        """The current validated values (:class:`forcectl_ros.base.params.ParameterSet`)."""
         return self._params
 
     def __getitem__(self, key):

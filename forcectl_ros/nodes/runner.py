@@ -14,7 +14,7 @@ import sys
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-from ..errors import ForceCtlError
+from ..base.errors import ForceCtlError
 
 __all__ = ['run', 'EXECUTOR_ENV']
 

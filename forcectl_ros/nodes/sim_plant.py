@@ -33,7 +33,7 @@ from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from ..params import PLANT
+from ..base.params import PLANT
 from ..plant import PlantSimulator, Surface
 from .msgs import COMMAND_QOS, SENSOR_PUBLISHER_QOS, STATE_QOS, WrenchWriter, twist_reader
 from .ros_params import NodeParameters
@@ -132,7 +132,7 @@ class SimPlantNode(Node):
     # --------------------------------------------------------------- parameters
     @property
     def params(self):
-        """The node's current parameters (:class:`forcectl_ros.params.ParameterSet`)."""
+        """The node's current parameters (:class:`forcectl_ros.base.params.ParameterSet`)."""
         return self._schema.params
 
     @staticmethod

@@ -586,9 +586,9 @@ def default_params_path():
 
     Looks next to the source tree first, then in the installed share directory.
     """
-    here = os.path.dirname(os.path.abspath(__file__))
-    candidates = [os.path.join(here, '..', 'config', 'paper.yaml'),
-                  os.path.join(here, 'config', 'paper.yaml')]
+    package_dir = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    candidates = [os.path.join(package_dir, '..', 'config', 'paper.yaml'),
+                  os.path.join(package_dir, 'config', 'paper.yaml')]
     try:
         from ament_index_python.packages import get_package_share_directory
         candidates.append(os.path.join(get_package_share_directory('forcectl_ros'),
