@@ -406,9 +406,9 @@ def core_speed(quick=False):
     """
     import numpy as np
 
+    from .analysis.margins import stability_margins
+    from .analysis.model import gains_from_params, plant_from_params, sensitivity_force_response
     from .base.params import resolve
-    from .margins import stability_margins
-    from .model import gains_from_params, plant_from_params, sensitivity_force_response
     from .simulation import simulate, simulate_linear
 
     params = resolve({'surface.profile': 'flat'})

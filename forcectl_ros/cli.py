@@ -211,7 +211,7 @@ def _margin_rows(doc):
 
 def _step_metrics(plant, gains, setpoint, stable=True):
     """Measured- and true-force step metrics of the continuous loop (longer if unsettled)."""
-    from .stepmetrics import loop_simulation, step_metrics
+    from .analysis.stepmetrics import loop_simulation, step_metrics
 
     if not setpoint > 0.0 or not stable:  # no step, or a diverging one: no metrics
         nan = float('nan')
@@ -240,16 +240,16 @@ def analysis_summary(params):
     dict
         The ``forcectl analyze --json`` document.
     """
-    from .disturbance import (
+    from .analysis.disturbance import (
         ramp_peak_error,
         ramp_steady_state_error,
         sine_force_error_amplitude,
         sine_force_error_amplitude_paper,
     )
-    from .margins import discrete_margins, stability_margins
-    from .model import gains_from_params, plant_from_params
-    from .rootlocus import damping_gain
-    from .speed import ramp_v_max, sine_omega_max, sine_v_max
+    from .analysis.margins import discrete_margins, stability_margins
+    from .analysis.model import gains_from_params, plant_from_params
+    from .analysis.rootlocus import damping_gain
+    from .analysis.speed import ramp_v_max, sine_omega_max, sine_v_max
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)
@@ -404,7 +404,7 @@ def tuning_summary(params, structure, settling_time, overshoot):
     dict
         The ``forcectl tune --json`` document.
     """
-    from .model import plant_from_params
+    from .analysis.model import plant_from_params
     from .tuning import tune
 
     result = tune(plant_from_params(params), structure, settling_time, overshoot)

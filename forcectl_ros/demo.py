@@ -378,10 +378,10 @@ def _state_time(truth, state):
 
 def _step_predictions(params, low_force):
     """Step metrics of the linear model and of the offline twin (same law, 1 ms)."""
-    from .model import gains_from_params, plant_from_params
+    from .analysis.model import gains_from_params, plant_from_params
+    from .analysis.stepmetrics import step_metrics, step_response_metrics
     from .plant import Surface
     from .simulation import Scenario, simulate
-    from .stepmetrics import step_metrics, step_response_metrics
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)
@@ -429,12 +429,12 @@ class _Background(threading.Thread):
 
 
 def _predictions(params, gains_designed, omega, amplitude, step):
-    from .disturbance import (
+    from .analysis.disturbance import (
         ramp_steady_state_error,
         sine_force_error_amplitude,
         sine_force_error_amplitude_paper,
     )
-    from .model import gains_from_params, plant_from_params
+    from .analysis.model import gains_from_params, plant_from_params
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)
@@ -563,7 +563,7 @@ def _scenario(recorder, params, timing, marks, facts, on_design=None):
 
 
 def _measure(truth, state_t, state, facts, f_d, low_force, v_y, timing):
-    from .stepmetrics import step_metrics
+    from .analysis.stepmetrics import step_metrics
 
     measured = {}
     # Step: the first controller sample whose error jumps above half the step.
@@ -728,9 +728,9 @@ def run_demo(args):
     ForceCtlError
         For bad parameters (exit status 2 from the CLI).
     """
+    from .analysis.model import PidGains
     from .base.params import default_params_path
     from .cli import load_parameters
-    from .model import PidGains
 
     params_file = os.path.abspath(args.params or default_params_path())
     params = load_parameters(params_file)

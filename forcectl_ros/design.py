@@ -13,13 +13,13 @@ Objective per ``surface.profile``
     The loop is linear, so the worst true-force error after a ramp onset is
     ``M u(gains)`` with ``u`` the peak of ``|f_d - f|`` per unit ramp rate: the larger of
     the steady-state error ``1/Kp`` (P, PD; 0 with integral action) and the transient
-    peak right after the onset (:func:`forcectl_ros.disturbance.ramp_peak_error`).
+    peak right after the onset (:func:`forcectl_ros.analysis.disturbance.ramp_peak_error`).
     ``v_max = e_max/(|slope| u)``; the design minimises ``u``.  The trapezoid uses the
     same bound (a flank of finite height never errs more than the endless ramp).
 ``sine`` (``w = 2 pi v_y/lambda``)
     The exact error amplitude ``|K/(1 + L(j w))| A``;
     ``v_max = lambda w_max/(2 pi)`` with ``w_max`` the lowest frequency where it reaches
-    ``e_max`` (:func:`forcectl_ros.speed.sine_omega_max`); the design maximises ``w_max``.
+    ``e_max`` (:func:`forcectl_ros.analysis.speed.sine_omega_max`); the design maximises ``w_max``.
 ``flat`` (or a zero slope / amplitude)
     The tangential speed causes no normal disturbance: ``v_max = inf``.  The gains are
     those of the ramp design (the smallest error per unit ramp rate, i.e. the steepest
@@ -30,10 +30,10 @@ Objective per ``surface.profile``
 Constraints and search
 ----------------------
 The constraints are the continuous exact-delay margins
-(:func:`forcectl_ros.margins.stability_margins`), the model of the paper and of
+(:func:`forcectl_ros.analysis.margins.stability_margins`), the model of the paper and of
 ``forcectl analyze``: ``GM >= design.min_gain_margin``, ``PM >= design.min_phase_margin_deg``
 and a stable loop.  The discrete margins at ``control.rate``
-(:func:`forcectl_ros.margins.discrete_margins`, the law as it runs) are reported beside
+(:func:`forcectl_ros.analysis.margins.discrete_margins`, the law as it runs) are reported beside
 them with ``discrete_meets_constraints``; they are not constraints: at 1 kHz the sampled
 PD of Table 1 has GM 3.38 instead of 3.58, a difference the check simulation (sampled,
 nonlinear) covers.  Requiring them would make Table 1's PD (PM 45.03 deg continuous,
@@ -44,7 +44,7 @@ The search is in log-gain space: a coarse grid (``Kp`` by the shape ratios ``Kd/
 :func:`scipy.optimize.minimize` (SLSQP, margins as inequality constraints), and the best
 feasible point visited is kept.  The ramp objective runs on the vectorised fine-step loop
 (:func:`forcectl_ros.tuning.loop_filter`, 0.4 ms step); the reported ``v_max`` is
-recomputed with :mod:`forcectl_ros.disturbance`.  ``binding_constraint`` names the margins
+recomputed with :mod:`forcectl_ros.analysis.disturbance`.  ``binding_constraint`` names the margins
 within 1 % of their minimum at the optimum: ``'gain_margin'``, ``'phase_margin'``,
 ``'both'`` or ``'none'`` (an interior optimum).
 
@@ -69,12 +69,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, signal
 
+from .analysis.disturbance import ramp_peak_error, sine_force_error_amplitude
+from .analysis.margins import MarginCache, Margins, discrete_margins
+from .analysis.model import PidGains, plant_from_params
+from .analysis.speed import sine_omega_max
 from .base.errors import InfeasibleDesignError, ParameterError
 from .base.params import resolve
-from .disturbance import ramp_peak_error, sine_force_error_amplitude
-from .margins import MarginCache, Margins, discrete_margins
-from .model import PidGains, plant_from_params
-from .speed import sine_omega_max
 from .tuning import loop_filter
 
 __all__ = ['CHECK_TOLERANCE', 'BINDING_TOLERANCE', 'DesignCheck', 'DesignResult', 'design']
@@ -348,7 +348,7 @@ def _fast_ramp_transient(plant, gains, margins):
 
     Runs the vectorised fine-step loop (:func:`forcectl_ros.tuning.loop_filter`) for
     ``20/w_c`` (at least 1 s; ``10 Kp/Ki`` more with an integral term), the horizon of
-    :func:`forcectl_ros.disturbance.ramp_peak_error`.
+    :func:`forcectl_ros.analysis.disturbance.ramp_peak_error`.
     """
     w_c = margins.gain_crossover_frequency
     duration = 20.0 / w_c if math.isfinite(w_c) and w_c > 0.0 else 2.0

@@ -4,7 +4,7 @@ Figures of the paper's analysis and design method (matplotlib, Agg, no pyplot).
 Each function takes result objects or arrays from the core (and calls the core
 for the curves it draws) and returns a :class:`matplotlib.figure.Figure`;
 :func:`save_figure` writes it.  No control quantity is computed here beyond
-calling :mod:`forcectl_ros.disturbance`, :mod:`forcectl_ros.model` and the other
+calling :mod:`forcectl_ros.analysis.disturbance`, :mod:`forcectl_ros.analysis.model` and the other
 core modules: this module only draws.
 """
 
@@ -86,7 +86,7 @@ def ramp_design_figure(gains, rates, *, e_max=None, kp_bounds=(), kp_selected=No
     Draw ramp steady-state error ``e_ss`` against ``Kp`` for several ramp rates ``M``.
 
     The paper's Figs. 5, 6, 7, 13 and 20: ``e_ss = M/Kp`` curves (computed by
-    :func:`forcectl_ros.disturbance.ramp_steady_state_error`), the gain-margin bound(s)
+    :func:`forcectl_ros.analysis.disturbance.ramp_steady_state_error`), the gain-margin bound(s)
     on ``Kp`` and, with ``e_max``, the acceptable region ``e_ss <= e_max``,
     ``Kp <= bound``.
 
@@ -115,7 +115,7 @@ def ramp_design_figure(gains, rates, *, e_max=None, kp_bounds=(), kp_selected=No
     -------
     matplotlib.figure.Figure
     """
-    from .disturbance import ramp_steady_state_error
+    from .analysis.disturbance import ramp_steady_state_error
 
     bounds = [(label, float(kp)) for label, kp in kp_bounds if math.isfinite(kp)]
     if kp_range is None:
@@ -164,7 +164,7 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
     The paper's Figs. 16, 18 and 21: for each ``(omega, amplitude)`` case, the exact
     true-force error ``|K/(1+L(j w))| A`` (solid, with all gains scaled by ``K_GM``)
     and the paper's Eq. (6) approximation ``A/(|Gc||G|)`` (dashed), computed by
-    :mod:`forcectl_ros.disturbance`.
+    :mod:`forcectl_ros.analysis.disturbance`.
 
     Parameters
     ----------
@@ -189,7 +189,7 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
     -------
     matplotlib.figure.Figure
     """
-    from .disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
+    from .analysis.disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
 
     if k_gm is None:
         top = 1.1 * k_gm_max if k_gm_max and math.isfinite(k_gm_max) else 7.0
@@ -242,7 +242,7 @@ def bode_figure(loops, *, omega=None, title=None):
     Parameters
     ----------
     loops : sequence of (str, Plant, PidGains, Margins)
-        Each loop's label, model and its :func:`forcectl_ros.margins.stability_margins`.
+        Each loop's label, model and its :func:`forcectl_ros.analysis.margins.stability_margins`.
     omega : array_like, optional
         Frequencies [rad/s] (default 0.1 .. 1000 rad/s, log-spaced).
     title : str, optional
@@ -251,7 +251,7 @@ def bode_figure(loops, *, omega=None, title=None):
     -------
     matplotlib.figure.Figure
     """
-    from .model import loop_response
+    from .analysis.model import loop_response
 
     omega = np.logspace(-1, 2.7, 2000) if omega is None else np.asarray(omega, dtype=float)
     figure, axes = new_figure(2, 1, size=(7.0, 6.0), sharex=True, margins={'hspace': 0.08})
@@ -310,7 +310,7 @@ def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None)
     ----------
     branches : ndarray of complex, shape (n_gains, n_poles)
         Closed-loop poles for each gain of ``gain_values``, one continuous branch per
-        column (:func:`forcectl_ros.rootlocus.root_locus`).
+        column (:func:`forcectl_ros.analysis.rootlocus.root_locus`).
     gain_values : ndarray of float
         The multipliers ``k`` of the whole loop [-].
     marks : sequence of (str, ndarray of complex)

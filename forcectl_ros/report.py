@@ -144,8 +144,8 @@ def markdown_to_html(text):
 
 
 def _paper_loops(plant):
+    from .analysis.model import PidGains
     from .cli import TABLE1
-    from .model import PidGains
 
     return {name: PidGains(row['kp'], row['kd'], row['ki']) for name, row in TABLE1.items()}
 
@@ -164,11 +164,11 @@ def reproduction_rows(plant):
     list of tuple
         ``(quantity, paper, ours, note)``.
     """
+    from .analysis.disturbance import ramp_steady_state_error, sine_force_error_amplitude
+    from .analysis.margins import stability_margins
+    from .analysis.rootlocus import damping_gain
+    from .analysis.speed import ramp_v_max, sine_omega_max
     from .cli import TABLE1
-    from .disturbance import ramp_steady_state_error, sine_force_error_amplitude
-    from .margins import stability_margins
-    from .rootlocus import damping_gain
-    from .speed import ramp_v_max, sine_omega_max
 
     loops = _paper_loops(plant)
     rows = []
@@ -211,7 +211,7 @@ def reproduction_rows(plant):
 
 
 def _step(plant, gains, setpoint=50.0):
-    from .stepmetrics import step_response_metrics
+    from .analysis.stepmetrics import step_response_metrics
 
     return step_response_metrics(plant, gains, setpoint=setpoint, duration=3.0)
 
@@ -332,8 +332,8 @@ def _reproduction_section(plant, root):
 
 def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
     from . import plots
-    from .margins import stability_margins
-    from .rootlocus import damping_gain, root_locus
+    from .analysis.margins import stability_margins
+    from .analysis.rootlocus import damping_gain, root_locus
 
     loops = _paper_loops(plant)
     pd, pid = loops['PD'], loops['PID']
@@ -364,7 +364,7 @@ def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
     responses = []
     table = []
     for name, loop_gains in loops.items():
-        from .stepmetrics import closed_loop_step, step_metrics
+        from .analysis.stepmetrics import closed_loop_step, step_metrics
 
         t, y = closed_loop_step(plant, loop_gains, 50.0, 3.0, signal='measured')
         metrics = step_metrics(t, y, final=50.0)
@@ -432,9 +432,9 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
     str
         Path of ``index.html``.
     """
+    from .analysis.margins import stability_margins
+    from .analysis.model import gains_from_params, plant_from_params
     from .cli import analysis_summary, design_summary
-    from .margins import stability_margins
-    from .model import gains_from_params, plant_from_params
     from .simulation import simulate
 
     start = time.perf_counter()

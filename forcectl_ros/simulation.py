@@ -44,10 +44,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .analysis.stepmetrics import step_metrics
 from .base.errors import ParameterError
 from .control_law import ControlLawSettings, ForceControlLaw
 from .plant import PlantSimulator, Surface
-from .stepmetrics import step_metrics
 
 __all__ = [
     'SCENARIOS',

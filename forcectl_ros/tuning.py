@@ -4,7 +4,7 @@ Spec-based tuning: PID gains from a settling time and an overshoot (the paper's 
 The paper tuned its three controllers with MATLAB's ``pidTuner`` to a 2 % settling time
 of about 0.8 s and an overshoot of about 15 % of the *measured* force step response
 (after the filter and the delay).  :func:`tune` does the same job on the continuous
-exact-delay model of :mod:`forcectl_ros.stepmetrics` (ideal derivative on the error,
+exact-delay model of :mod:`forcectl_ros.analysis.stepmetrics` (ideal derivative on the error,
 zero-order hold on the error over a 0.1 ms fine step, delay as a sample buffer).
 
 Algorithm
@@ -43,10 +43,10 @@ and ``r_ts = (ts - ts*)/(settling_tolerance ts*)``; ``max |r| <= 1`` means met.
     candidate visited inside the band is kept and the best returned).
 
 Unstable candidates (growing or unsettled responses) never match; the result is
-checked with :func:`forcectl_ros.margins.stability_margins` and its metrics are
-recomputed with :func:`forcectl_ros.stepmetrics.closed_loop_step`.  The search runs on
+checked with :func:`forcectl_ros.analysis.margins.stability_margins` and its metrics are
+recomputed with :func:`forcectl_ros.analysis.stepmetrics.closed_loop_step`.  The search runs on
 :func:`measured_step` - the same discrete recursion as
-:func:`~forcectl_ros.stepmetrics.loop_simulation`, written as a closed-loop transfer
+:func:`~forcectl_ros.analysis.stepmetrics.loop_simulation`, written as a closed-loop transfer
 function in ``z^-1`` through :func:`scipy.signal.lfilter` (about ten times faster; a test
 locks the agreement).  Fixed grids and starts make every result repeatable.
 """
@@ -59,10 +59,10 @@ import numpy as np
 from scipy import optimize, signal
 from scipy.linalg import expm
 
+from .analysis.margins import MarginCache, Margins
+from .analysis.model import PidGains, Plant, delay_free_polynomials
+from .analysis.stepmetrics import StepMetrics, closed_loop_step, step_metrics
 from .base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
-from .margins import MarginCache, Margins
-from .model import PidGains, Plant, delay_free_polynomials
-from .stepmetrics import StepMetrics, closed_loop_step, step_metrics
 
 __all__ = ['STRUCTURES', 'TuningResult', 'tune', 'measured_step', 'loop_filter']
 
@@ -89,7 +89,7 @@ class TuningResult:
     step : StepMetrics
         Achieved metrics of the measured-force step response (``overshoot_percent`` [%],
         ``settling_time`` [s], 2 % band), from
-        :func:`~forcectl_ros.stepmetrics.closed_loop_step`.
+        :func:`~forcectl_ros.analysis.stepmetrics.closed_loop_step`.
     target_settling_time : float
         Requested 2 % settling time [s].
     target_overshoot_percent : float
@@ -154,7 +154,7 @@ def loop_filter(plant, gains, *, step=_STEP):
     """
     Return the fine-step loop as ``z^-1`` polynomials: ``(h, b, a)``.
 
-    The loop of :func:`forcectl_ros.stepmetrics.loop_simulation` (zero-order hold on the
+    The loop of :func:`forcectl_ros.analysis.stepmetrics.loop_simulation` (zero-order hold on the
     error over the fine step ``h``, the delay ``T`` a buffer of ``T/h`` samples) is
     linear and time invariant: with ``P(z)`` the ZOH discretisation of ``K Gc G G_LP``
     and ``n = T/h``, ``b/a = z^-n P(z)`` is the open loop, so ``b/(a + b)`` is the
@@ -175,7 +175,7 @@ def loop_filter(plant, gains, *, step=_STEP):
 
     Notes
     -----
-    Accuracy against :func:`~forcectl_ros.stepmetrics.loop_simulation`: 1e-7 of a unit
+    Accuracy against :func:`~forcectl_ros.analysis.stepmetrics.loop_simulation`: 1e-7 of a unit
     step without integral action.  With it, four poles lie within 0.2 % of ``z = 1`` and
     the direct form loses digits: 1.5e-4 of a unit step, and a ramp-driven error drifts
     by about 1 % of its peak after seconds.  Good for a search; report with the
@@ -205,7 +205,7 @@ def measured_step(plant, gains, duration, *, step=_STEP):
     """
     Return the unit step response of the measured force, vectorised.
 
-    The same loop as :func:`forcectl_ros.stepmetrics.closed_loop_step` (see
+    The same loop as :func:`forcectl_ros.analysis.stepmetrics.closed_loop_step` (see
     :func:`loop_filter`), run through :func:`scipy.signal.lfilter`.
 
     Parameters
@@ -310,7 +310,7 @@ class _Problem:
 def _check_inputs(plant, structure, settling_time, overshoot_percent, overshoot_tolerance,
                   settling_tolerance):
     if not isinstance(plant, Plant):
-        raise ParameterTypeError('plant', 'must be a forcectl_ros.model.Plant '
+        raise ParameterTypeError('plant', 'must be a forcectl_ros.analysis.model.Plant '
                                  f'(got {type(plant).__name__})')
     if not isinstance(structure, str) or structure.strip().upper() not in STRUCTURES:
         raise ParameterError('design.structure',
@@ -587,7 +587,7 @@ def tune(plant, structure, settling_time, overshoot_percent, *, overshoot_tolera
 
     Examples
     --------
-    >>> from forcectl_ros.model import Plant
+    >>> from forcectl_ros.analysis.model import Plant
     >>> result = tune(Plant(0.05, 0.008, 3000.0, 0.05), 'PD', 0.71, 14.4)
     >>> round(result.gains.kp, 4), round(result.gains.kd, 4)
     (0.0042, 0.0011)

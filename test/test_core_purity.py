@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-CORE = ['model', 'margins', 'disturbance', 'speed', 'rootlocus', 'stepmetrics', 'base.params',
+CORE = ['analysis.model', 'analysis.margins', 'analysis.disturbance', 'analysis.speed',
+        'analysis.rootlocus', 'analysis.stepmetrics', 'base.params',
         'base.errors', 'tuning', 'design', 'control_law', 'supervisor', 'plant', 'simulation']
 FORBIDDEN = ('rclpy', 'matplotlib')
 
@@ -37,7 +38,7 @@ def loaded():
 
 def test_the_analysis_modules_exist():
     present = _present()
-    for name in ('model', 'margins', 'disturbance', 'speed', 'rootlocus', 'stepmetrics',
+    for name in ('analysis.model', 'analysis.margins', 'analysis.disturbance',
                  'base.params', 'base.errors'):
         assert name in present
 

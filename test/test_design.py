@@ -6,14 +6,14 @@ import math
 
 import pytest
 
+from forcectl_ros.analysis.disturbance import ramp_peak_error
+from forcectl_ros.analysis.margins import discrete_margins, stability_margins
+from forcectl_ros.analysis.model import PidGains, plant_from_params
+from forcectl_ros.analysis.speed import sine_omega_max
 from forcectl_ros.base.errors import InfeasibleDesignError, ParameterError
 from forcectl_ros.base.jsonio import to_json
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
 from forcectl_ros.design import CHECK_TOLERANCE, design
-from forcectl_ros.disturbance import ramp_peak_error
-from forcectl_ros.margins import discrete_margins, stability_margins
-from forcectl_ros.model import PidGains, plant_from_params
-from forcectl_ros.speed import sine_omega_max
 
 PAPER_VALUES = load_params_file(default_params_path())
 TABLE1_PD = PidGains(0.004211, 0.001111)

@@ -7,9 +7,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from forcectl_ros.base.errors import ParameterError
-from forcectl_ros.base.params import resolve
-from forcectl_ros.disturbance import (
+from forcectl_ros.analysis.disturbance import (
     ramp_error_grid,
     ramp_error_trace,
     ramp_peak_error,
@@ -19,14 +17,14 @@ from forcectl_ros.disturbance import (
     sine_force_error_amplitude,
     sine_force_error_amplitude_paper,
 )
-from forcectl_ros.model import (
+from forcectl_ros.analysis.model import (
     PidGains,
     Plant,
     gains_from_params,
     loop_transfer_function,
     plant_from_params,
 )
-from forcectl_ros.speed import (
+from forcectl_ros.analysis.speed import (
     TaskSpeed,
     analyze_task,
     ramp_rate,
@@ -37,7 +35,9 @@ from forcectl_ros.speed import (
     sine_omega_max,
     sine_v_max,
 )
-from forcectl_ros.stepmetrics import loop_simulation
+from forcectl_ros.analysis.stepmetrics import loop_simulation
+from forcectl_ros.base.errors import ParameterError
+from forcectl_ros.base.params import resolve
 
 PAPER = Plant(0.05, 0.008, 3000.0, 0.05)
 P = PidGains(0.002229)

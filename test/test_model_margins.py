@@ -8,16 +8,14 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.signal import cont2discrete
 
-from forcectl_ros.base.errors import ParameterError
-from forcectl_ros.base.params import resolve
-from forcectl_ros.margins import (
+from forcectl_ros.analysis.margins import (
     discrete_loop_response,
     discrete_margins,
     hold_approximation_margins,
     is_stable,
     stability_margins,
 )
-from forcectl_ros.model import (
+from forcectl_ros.analysis.model import (
     PidGains,
     Plant,
     gains_from_params,
@@ -27,6 +25,8 @@ from forcectl_ros.model import (
     plant_from_params,
     sensitivity_force_response,
 )
+from forcectl_ros.base.errors import ParameterError
+from forcectl_ros.base.params import resolve
 
 PAPER = Plant(robot_time_constant=0.05, delay=0.008, stiffness=3000.0, filter_time_constant=0.05)
 TABLE1 = {

@@ -14,9 +14,9 @@ from node_harness import REPO, VENV_BIN, RosHarness, parameter, run_to_exit
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters
 
+from forcectl_ros.analysis.margins import stability_margins
+from forcectl_ros.analysis.model import PidGains, Plant
 from forcectl_ros.base.params import CONTROLLER, DESIGN, PLANT, specs_for
-from forcectl_ros.margins import stability_margins
-from forcectl_ros.model import PidGains, Plant
 from forcectl_ros.nodes import force_controller, sim_plant
 from forcectl_ros.nodes.design_service import DesignServiceNode
 from forcectl_ros.nodes.force_controller import ForceControllerNode

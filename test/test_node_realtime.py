@@ -19,9 +19,9 @@ from geometry_msgs.msg import Vector3Stamped
 from node_harness import PAPER_YAML, Processes, RosHarness
 from std_msgs.msg import Float64MultiArray
 
-from forcectl_ros.model import PidGains, Plant
+from forcectl_ros.analysis.model import PidGains, Plant
+from forcectl_ros.analysis.stepmetrics import closed_loop_step, step_metrics
 from forcectl_ros.nodes.msgs import STATE_QOS
-from forcectl_ros.stepmetrics import closed_loop_step, step_metrics
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from forcectl_ros.analysis.model import PidGains, Plant
 from forcectl_ros.base.errors import ParameterError
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
-from forcectl_ros.model import PidGains, Plant
 from forcectl_ros.plant import PlantSimulator, Surface
 from forcectl_ros.simulation import (
     Scenario,

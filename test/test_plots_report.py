@@ -11,12 +11,15 @@ import numpy as np
 import pytest
 
 from forcectl_ros import plots
+from forcectl_ros.analysis.disturbance import (
+    sine_force_error_amplitude,
+    sine_force_error_amplitude_paper,
+)
+from forcectl_ros.analysis.margins import stability_margins
+from forcectl_ros.analysis.model import PidGains, Plant, loop_response
+from forcectl_ros.analysis.rootlocus import damping_gain, root_locus
 from forcectl_ros.cli import main
-from forcectl_ros.disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
-from forcectl_ros.margins import stability_margins
-from forcectl_ros.model import PidGains, Plant, loop_response
 from forcectl_ros.report import FIGURES, markdown_to_html
-from forcectl_ros.rootlocus import damping_gain, root_locus
 
 PLANT = Plant(0.05, 0.008, 3000.0, 0.05)
 PD = PidGains(0.004211, 0.001111)

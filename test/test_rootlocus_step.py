@@ -7,22 +7,22 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from forcectl_ros.base.errors import ParameterError
-from forcectl_ros.margins import stability_margins
-from forcectl_ros.model import PidGains, Plant, loop_transfer_function
-from forcectl_ros.rootlocus import (
+from forcectl_ros.analysis.margins import stability_margins
+from forcectl_ros.analysis.model import PidGains, Plant, loop_transfer_function
+from forcectl_ros.analysis.rootlocus import (
     closed_loop_poles,
     damping_gain,
     dominant_damping,
     pade_loop_polynomials,
     root_locus,
 )
-from forcectl_ros.stepmetrics import (
+from forcectl_ros.analysis.stepmetrics import (
     closed_loop_step,
     loop_simulation,
     step_metrics,
     step_response_metrics,
 )
+from forcectl_ros.base.errors import ParameterError
 
 PAPER = Plant(0.05, 0.008, 3000.0, 0.05)
 TABLE1 = {

@@ -10,10 +10,10 @@ a finer step converges to the paper.
 import numpy as np
 import pytest
 
+from forcectl_ros.analysis.disturbance import ramp_peak_error
+from forcectl_ros.analysis.margins import discrete_margins, stability_margins
+from forcectl_ros.analysis.model import PidGains, Plant
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
-from forcectl_ros.disturbance import ramp_peak_error
-from forcectl_ros.margins import discrete_margins, stability_margins
-from forcectl_ros.model import PidGains, Plant
 from forcectl_ros.simulation import closed_loop_poles, simulate, simulate_linear
 
 PAPER = Plant(robot_time_constant=0.05, delay=0.008, stiffness=3000.0, filter_time_constant=0.05)
@@ -71,7 +71,7 @@ def test_step_converges_to_table1_with_a_finer_step(name):
     gains, settling, overshoot = TABLE1[name]
     rate = 10000.0
     linear = simulate_linear(PAPER, gains, 3.0, rate=rate, setpoint=50.0)
-    from forcectl_ros.stepmetrics import step_metrics
+    from forcectl_ros.analysis.stepmetrics import step_metrics
 
     metrics = step_metrics(linear.t, linear.filtered_force, 50.0)
     assert metrics.overshoot_percent == pytest.approx(overshoot, abs=0.25)

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from forcectl_ros.analysis.disturbance import ramp_error_trace
+from forcectl_ros.analysis.margins import stability_margins
+from forcectl_ros.analysis.model import PidGains, Plant
+from forcectl_ros.analysis.stepmetrics import closed_loop_step, step_metrics
 from forcectl_ros.base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
 from forcectl_ros.base.jsonio import to_json
-from forcectl_ros.disturbance import ramp_error_trace
-from forcectl_ros.margins import stability_margins
-from forcectl_ros.model import PidGains, Plant
-from forcectl_ros.stepmetrics import closed_loop_step, step_metrics
 from forcectl_ros.tuning import loop_filter, measured_step, tune
 
 PAPER = Plant(robot_time_constant=0.05, delay=0.008, stiffness=3000.0,

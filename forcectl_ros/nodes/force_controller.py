@@ -59,11 +59,11 @@ from rclpy.node import Node
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from std_srvs.srv import SetBool, Trigger
 
+from ..analysis.margins import stability_margins
+from ..analysis.model import gains_from_params, plant_from_params
 from ..base.errors import ParameterError
 from ..base.params import CONTROLLER, specs_for
 from ..control_law import ControlLawSettings, ForceControlLaw
-from ..margins import stability_margins
-from ..model import gains_from_params, plant_from_params
 from ..supervisor import SafetySettings, Supervisor
 from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, axis_reader, set_stamp
 from .ros_params import NodeParameters

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
-from .base.errors import ParameterError
+from ..base.errors import ParameterError
 from .model import delay_free_polynomials
 
 __all__ = [

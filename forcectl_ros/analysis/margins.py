@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
-from .base.errors import ParameterError
+from ..base.errors import ParameterError
 from .model import PidGains, Plant, loop_response
 
 __all__ = [
@@ -329,7 +329,7 @@ def stability_margins(plant, gains):
 
     Examples
     --------
-    >>> from forcectl_ros.model import Plant, PidGains
+    >>> from forcectl_ros.analysis.model import Plant, PidGains
     >>> m = stability_margins(Plant(0.05, 0.008, 3000.0, 0.05), PidGains(0.004211, 0.001111))
     >>> round(m.gain_margin, 3), round(m.gain_margin_db, 2)
     (3.581, 11.08)
@@ -583,12 +583,12 @@ class MarginCache:
 
     Parameters
     ----------
-    plant : forcectl_ros.model.Plant
+    plant : forcectl_ros.analysis.model.Plant
         The loop the margins belong to.
 
     Examples
     --------
-    >>> from forcectl_ros.model import PidGains, plant_from_params
+    >>> from forcectl_ros.analysis.model import PidGains, plant_from_params
     >>> from forcectl_ros.base.params import resolve
     >>> margins = MarginCache(plant_from_params(resolve({})))
     >>> pd = PidGains(0.004211, 0.001111, 0.0)
@@ -601,7 +601,7 @@ class MarginCache:
         self._margins = {}
 
     def __call__(self, gains):
-        """Return the :class:`Margins` of ``gains`` (a :class:`~forcectl_ros.model.PidGains`)."""
+        """Return the :class:`Margins` of ``gains`` (a :class:`PidGains`)."""
         key = (gains.kp, gains.kd, gains.ki)
         margins = self._margins.get(key)
         if margins is None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base.errors import ParameterError
+from ..base.errors import ParameterError
 
 __all__ = [
     'StepMetrics',

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from .base.errors import ParameterError
+from ..base.errors import ParameterError
 from .model import controller_response, loop_response, robot_response
 from .stepmetrics import loop_simulation
 
