@@ -25,7 +25,7 @@ Sections of the JSON document:
     reused one, the controller with a ``~/state`` subscriber.
 ``fidelity``
     sim_plant + force_controller (processes, real time at 1 kHz, over DDS) against the
-    offline :func:`forcectl_ros.simulation.simulate` of the same supervised step:
+    offline :func:`forcectl_ros.runtime.simulation.simulate` of the same supervised step:
     ``rms_percent`` of f_d, and the extra effective delay (the extra plant delay with which
     the offline run fits the DDS run best).
 ``core``
@@ -333,7 +333,7 @@ def fidelity(duration=3.0, env=None):
         ``samples`` compared and ``missing`` samples of the DDS trace.
     """
     from .base.params import resolve
-    from .simulation import simulate
+    from .runtime.simulation import simulate
 
     env = env or _env()
     namespace = f'/bench_{os.getpid()}_fidelity'
@@ -409,7 +409,7 @@ def core_speed(quick=False):
     from .analysis.margins import stability_margins
     from .analysis.model import gains_from_params, plant_from_params, sensitivity_force_response
     from .base.params import resolve
-    from .simulation import simulate, simulate_linear
+    from .runtime.simulation import simulate, simulate_linear
 
     params = resolve({'surface.profile': 'flat'})
     plant = plant_from_params(params)

@@ -435,7 +435,7 @@ def _tuning_rows(doc):
 
 def simulation_summary(params, result):
     """
-    Summarise a :class:`~forcectl_ros.simulation.SimulationResult` as a JSON-ready dict.
+    Summarise a :class:`~forcectl_ros.runtime.simulation.SimulationResult` as a JSON-ready dict.
 
     Returns
     -------
@@ -512,7 +512,7 @@ def _cmd_tune(args):
 
 
 def _cmd_simulate(args):
-    from .simulation import simulate
+    from .runtime.simulation import simulate
 
     params = load_parameters(args.params, args.set)
     if args.duration is not None:

@@ -380,8 +380,8 @@ def _step_predictions(params, low_force):
     """Step metrics of the linear model and of the offline twin (same law, 1 ms)."""
     from .analysis.model import gains_from_params, plant_from_params
     from .analysis.stepmetrics import step_metrics, step_response_metrics
-    from .plant import Surface
-    from .simulation import Scenario, simulate
+    from .runtime.plant import Surface
+    from .runtime.simulation import Scenario, simulate
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)

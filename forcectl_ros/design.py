@@ -50,7 +50,7 @@ within 1 % of their minimum at the optimum: ``'gain_margin'``, ``'phase_margin'`
 
 Check and infeasibility
 -----------------------
-The design is checked with :func:`forcectl_ros.simulation.simulate` (the sampled
+The design is checked with :func:`forcectl_ros.runtime.simulation.simulate` (the sampled
 nonlinear loop the nodes run) on the configured surface at the designed speed
 ``v_check = min(v_max, command.max_velocity)``: the error there should just reach
 ``e_max``, the sharpest test of the prediction.  ``check.passed`` requires a stable run that
@@ -94,7 +94,9 @@ _TI_RANGE = (0.005, 2.0)     # integral time Kp/Ki [s]
 @dataclass(frozen=True)
 class DesignCheck:
     """
-    Closed-loop simulation of the designed gains (:func:`forcectl_ros.simulation.simulate`).
+    Closed-loop simulation of the designed gains.
+
+    Run by :func:`forcectl_ros.runtime.simulation.simulate`.
 
     Attributes
     ----------
@@ -478,7 +480,7 @@ def _binding(task, gains):
 
 
 def _check(params, task, gains, v_max):
-    from .simulation import simulate  # local: the simulator is only needed here
+    from .runtime.simulation import simulate  # local: the simulator is only needed here
 
     params = resolve(dict(params))  # every key the simulator reads, also from a scoped set
     if task.kind == 'flat':

@@ -4,7 +4,7 @@ Fault-injection campaign against the real force_controller node: ``forcectl faul
 Each scenario starts a closed loop in a private rclpy context (real DDS, no
 mocks): the real :class:`~forcectl_ros.nodes.force_controller.ForceControllerNode`
 and an :class:`InjectorNode` that simulates the robot and the surface with the
-core's :class:`~forcectl_ros.plant.PlantSimulator` at the sensor rate in real
+core's :class:`~forcectl_ros.runtime.plant.PlantSimulator` at the sensor rate in real
 time and publishes the sensor samples, with the fault applied to them or to the
 plant.  The process-death scenarios run ``sim_plant`` or ``force_controller``
 as the venv's console scripts and kill them.
@@ -50,7 +50,7 @@ from std_srvs.srv import SetBool, Trigger
 from .base.jsonio import to_jsonable
 from .base.params import resolve
 from .nodes.msgs import SENSOR_QOS
-from .plant import PlantSimulator
+from .runtime.plant import PlantSimulator
 
 __all__ = [
     'SCENARIOS',
@@ -183,7 +183,7 @@ class ShiftedSurface:
 
     Parameters
     ----------
-    base : forcectl_ros.plant.Surface
+    base : forcectl_ros.runtime.plant.Surface
         The surface before the shift.
     offset : float
         Added to ``base.height(y)`` [m].

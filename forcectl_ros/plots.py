@@ -397,7 +397,7 @@ def step_responses_figure(responses, *, setpoint=None, title=None, table=None):
 
 def simulation_figure(result, *, title=None):
     """
-    Draw a :class:`forcectl_ros.simulation.SimulationResult`: forces and surface vs time.
+    Draw a :class:`forcectl_ros.runtime.simulation.SimulationResult`: forces and surface vs time.
 
     Parameters
     ----------

@@ -435,7 +435,7 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
     from .analysis.margins import stability_margins
     from .analysis.model import gains_from_params, plant_from_params
     from .cli import analysis_summary, design_summary
-    from .simulation import simulate
+    from .runtime.simulation import simulate
 
     start = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)

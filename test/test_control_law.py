@@ -1,4 +1,4 @@
-"""Tests of forcectl_ros.control_law: discretisation, PID terms, limits, bumpless gains."""
+"""Tests of forcectl_ros.runtime.control_law: discretisation, PID terms, limits, bumpless gains."""
 
 import math
 
@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from forcectl_ros.base.errors import ParameterError
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
-from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
+from forcectl_ros.runtime.control_law import ControlLawSettings, ForceControlLaw
 
 DT = 0.001
 FREE = dict(max_velocity=1e6, max_acceleration=1e12)  # no saturation, no rate limit

@@ -9,7 +9,8 @@ import pytest
 
 CORE = ['analysis.model', 'analysis.margins', 'analysis.disturbance', 'analysis.speed',
         'analysis.rootlocus', 'analysis.stepmetrics', 'base.params',
-        'base.errors', 'tuning', 'design', 'control_law', 'supervisor', 'plant', 'simulation']
+        'base.errors', 'tuning', 'design', 'runtime.control_law', 'runtime.supervisor',
+        'runtime.plant', 'runtime.simulation']
 FORBIDDEN = ('rclpy', 'matplotlib')
 
 # One fresh interpreter imports the present core modules one after the other and records,

@@ -21,7 +21,8 @@ WITH_EXAMPLES = [name for name in MODULES if _examples(name)]
 
 
 def test_the_core_has_examples():
-    assert {'forcectl_ros.analysis.margins', 'forcectl_ros.control_law'} <= set(WITH_EXAMPLES)
+    assert {'forcectl_ros.analysis.margins',
+            'forcectl_ros.runtime.control_law'} <= set(WITH_EXAMPLES)
 
 
 @pytest.mark.parametrize('name', WITH_EXAMPLES)

@@ -294,8 +294,8 @@ def test_discrete_margin_rejects_bad_options():
 
 
 def _simulated_error(factor):
-    from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
-    from forcectl_ros.plant import PlantSimulator
+    from forcectl_ros.runtime.control_law import ControlLawSettings, ForceControlLaw
+    from forcectl_ros.runtime.plant import PlantSimulator
 
     gains = TABLE1['PD'].scaled(factor)
     law = ForceControlLaw(ControlLawSettings(
@@ -311,8 +311,8 @@ def _simulated_error(factor):
 
 
 def test_euler_robot_margin_is_the_simulators_instability_boundary():
-    pytest.importorskip('forcectl_ros.control_law')
-    pytest.importorskip('forcectl_ros.plant')
+    pytest.importorskip('forcectl_ros.runtime.control_law')
+    pytest.importorskip('forcectl_ros.runtime.plant')
     gm = discrete_margins(PAPER, TABLE1['PD'], 1000.0, robot='euler').gain_margin
     assert gm == pytest.approx(3.183, abs=0.002)
     middle, late = _simulated_error(0.97 * gm)

@@ -18,10 +18,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import SetBool, Trigger
 
 from forcectl_ros.base.params import resolve
-from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
 from forcectl_ros.nodes.force_controller import ForceControllerNode
 from forcectl_ros.nodes.msgs import STATE_QOS
-from forcectl_ros.supervisor import SafetySettings, Supervisor
+from forcectl_ros.runtime.control_law import ControlLawSettings, ForceControlLaw
+from forcectl_ros.runtime.supervisor import SafetySettings, Supervisor
 
 pytestmark = pytest.mark.ros
 

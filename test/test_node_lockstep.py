@@ -4,7 +4,7 @@ Lockstep over DDS equals the offline simulation, sample for sample.
 sim_plant (``lockstep: true``) and force_controller run in-process in one private context;
 the test records ``/sim_plant/truth`` (true and sensor force per sample) and
 ``/force_controller/state`` (filtered force, error and command per sample) and compares them
-with ``forcectl_ros.simulation.simulate(params, 'step', supervised=True)`` for the same
+with ``forcectl_ros.runtime.simulation.simulate(params, 'step', supervised=True)`` for the same
 parameters: the same PlantSimulator, ForceControlLaw and Supervisor in the same order.
 """
 
@@ -18,7 +18,7 @@ from forcectl_ros.base.params import load_params_file, resolve
 from forcectl_ros.nodes.force_controller import ForceControllerNode
 from forcectl_ros.nodes.msgs import STATE_QOS
 from forcectl_ros.nodes.sim_plant import TRUTH_FIELDS, SimPlantNode
-from forcectl_ros.simulation import simulate
+from forcectl_ros.runtime.simulation import simulate
 
 pytestmark = pytest.mark.ros
 

@@ -15,7 +15,7 @@ from std_msgs.msg import Float64MultiArray
 from forcectl_ros.base.params import resolve
 from forcectl_ros.nodes.msgs import SENSOR_QOS, STATE_QOS
 from forcectl_ros.nodes.sim_plant import TRUTH_FIELDS, SimPlantNode
-from forcectl_ros.plant import PlantSimulator
+from forcectl_ros.runtime.plant import PlantSimulator
 
 pytestmark = pytest.mark.ros
 

@@ -1,4 +1,4 @@
-"""Tests of forcectl_ros.plant and forcectl_ros.simulation (nonlinear loop vs linear path)."""
+"""Tests of runtime.plant and runtime.simulation (nonlinear loop vs linear path)."""
 
 import math
 
@@ -8,8 +8,8 @@ import pytest
 from forcectl_ros.analysis.model import PidGains, Plant
 from forcectl_ros.base.errors import ParameterError
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
-from forcectl_ros.plant import PlantSimulator, Surface
-from forcectl_ros.simulation import (
+from forcectl_ros.runtime.plant import PlantSimulator, Surface
+from forcectl_ros.runtime.simulation import (
     Scenario,
     closed_loop_poles,
     loop_polynomials,
@@ -231,8 +231,8 @@ def test_surface_scenario_over_a_trapezoid(params):
 
 def test_supervised_simulation_is_the_documented_sample_loop(params):
     # the order the nodes follow in lockstep: sample k (stamp k dt) -> command -> plant.step
-    from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
-    from forcectl_ros.supervisor import SafetySettings, Supervisor
+    from forcectl_ros.runtime.control_law import ControlLawSettings, ForceControlLaw
+    from forcectl_ros.runtime.supervisor import SafetySettings, Supervisor
 
     q = params.replace(**{'sensor.noise_std': 0.3, 'sensor.seed': 5})
     result = simulate(q, 'ramp', 2.0, supervised=True)

@@ -1,5 +1,5 @@
 """
-Reproduction of the paper's simulations (Section 4) with forcectl_ros.simulation.
+Reproduction of the paper's simulations (Section 4) with forcectl_ros.runtime.simulation.
 
 The simulator is the discrete loop the ROS node runs (1 ms, forward-Euler robot,
 8-sample delay, filter and PID as in control_law.py).  Where the 1 ms loop and the
@@ -14,7 +14,7 @@ from forcectl_ros.analysis.disturbance import ramp_peak_error
 from forcectl_ros.analysis.margins import discrete_margins, stability_margins
 from forcectl_ros.analysis.model import PidGains, Plant
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
-from forcectl_ros.simulation import closed_loop_poles, simulate, simulate_linear
+from forcectl_ros.runtime.simulation import closed_loop_poles, simulate, simulate_linear
 
 PAPER = Plant(robot_time_constant=0.05, delay=0.008, stiffness=3000.0, filter_time_constant=0.05)
 TABLE1 = {  # gains, settling time [s], overshoot [%] of the paper's Table 1

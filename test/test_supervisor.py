@@ -1,4 +1,4 @@
-"""Tests of forcectl_ros.supervisor: the safety state machine (issue 4) and its command bounds."""
+"""Tests of forcectl_ros.runtime.supervisor: the safety state machine and its command bounds."""
 
 import math
 
@@ -9,10 +9,10 @@ from hypothesis import strategies as st
 
 from forcectl_ros.base.errors import ParameterError
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
-from forcectl_ros.control_law import ControlLawSettings, ForceControlLaw
-from forcectl_ros.plant import PlantSimulator
-from forcectl_ros.simulation import simulate
-from forcectl_ros.supervisor import Command, SafetySettings, Supervisor
+from forcectl_ros.runtime.control_law import ControlLawSettings, ForceControlLaw
+from forcectl_ros.runtime.plant import PlantSimulator
+from forcectl_ros.runtime.simulation import simulate
+from forcectl_ros.runtime.supervisor import Command, SafetySettings, Supervisor
 
 DT = 0.001
 PD = np.array([0.004211, 0.001111, 0.0])

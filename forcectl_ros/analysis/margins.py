@@ -360,7 +360,7 @@ def _check_rate(rate_hz):
 ROBOT_MODELS = ('zoh', 'euler')
 """Robot discretisations of :func:`discrete_margins`: ``'zoh'`` the physical continuous
 robot behind the command's zero-order hold (exact), ``'euler'`` the forward-Euler robot of
-:class:`forcectl_ros.plant.PlantSimulator` (``x[k+1] = x[k] + dt v[k]``)."""
+:class:`forcectl_ros.runtime.plant.PlantSimulator` (``x[k+1] = x[k] + dt v[k]``)."""
 
 
 def _robot_sampled(plant, period, robot):
@@ -412,7 +412,7 @@ def _sampled_controller(plant, gains, period, derivative_filter):
     """
     Return ``(num, den, integrators)`` in ``z`` of the control law: filter then PID.
 
-    As :mod:`forcectl_ros.control_law` runs it: filter on the newest sample
+    As :mod:`forcectl_ros.runtime.control_law` runs it: filter on the newest sample
     ``y[k] = y[k-1] + alpha (f[k] - y[k-1])`` (``alpha = 1 - e^(-Ts/tau_LP)``),
     ``u[k] = Kp e[k] + I[k-1] + Kd rate[k]`` with
     ``rate[k] = (T_f rate[k-1] + e[k] - e[k-1])/(T_f + Ts)`` (backward difference for
@@ -509,7 +509,7 @@ def discrete_margins(plant, gains, rate_hz=1000.0, derivative_on='error', *, rob
     ``w`` in ``(0, pi/Ts]`` (``Ts = 1/rate_hz``): the robot behind the command's
     zero-order hold (exact discretisation; or the simulator's forward-Euler robot),
     the contact force sampled ``T`` late (modified z-transform for a fractional
-    number of samples), then :mod:`forcectl_ros.control_law` exactly as it runs:
+    number of samples), then :mod:`forcectl_ros.runtime.control_law` exactly as it runs:
     the filter on the newest sample ``y[k] = y[k-1] + (1 - e^(-Ts/tau_LP)) (f[k] - y[k-1])``,
     ``Kp e[k]``, the backward-difference derivative and the forward-Euler integral.
 

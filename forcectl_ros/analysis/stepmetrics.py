@@ -8,7 +8,7 @@ number of steps): the delay-free part ``[Gc G, G_LP]`` is discretised exactly
 and the delay is a buffer of ``T/h`` samples.  The only approximation is the
 hold on the error over one fine step (an extra lag of ``h/2`` = 50 us beside
 ``T`` = 8 ms).  This is the reference the tuner and Table 1 use; the plant
-simulator of :mod:`forcectl_ros.simulation` is the sampled, nonlinear twin.
+simulator of :mod:`forcectl_ros.runtime.simulation` is the sampled, nonlinear twin.
 """
 
 import math

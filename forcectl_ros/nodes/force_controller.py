@@ -1,8 +1,8 @@
 """
 The ``force_controller`` node: force in (WrenchStamped), velocity out (Twist).
 
-A thin shell around the core: the very :class:`~forcectl_ros.control_law.ForceControlLaw`
-and :class:`~forcectl_ros.supervisor.Supervisor` objects the offline simulator
+A thin shell around the core: the very :class:`~forcectl_ros.runtime.control_law.ForceControlLaw`
+and :class:`~forcectl_ros.runtime.supervisor.Supervisor` objects the offline simulator
 uses, called in the same order, so a lockstep run over DDS equals
 ``forcectl simulate`` sample for sample.
 
@@ -63,8 +63,8 @@ from ..analysis.margins import stability_margins
 from ..analysis.model import gains_from_params, plant_from_params
 from ..base.errors import ParameterError
 from ..base.params import CONTROLLER, specs_for
-from ..control_law import ControlLawSettings, ForceControlLaw
-from ..supervisor import SafetySettings, Supervisor
+from ..runtime.control_law import ControlLawSettings, ForceControlLaw
+from ..runtime.supervisor import SafetySettings, Supervisor
 from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, axis_reader, set_stamp
 from .ros_params import NodeParameters
 from .runner import run

@@ -2,7 +2,7 @@
 The ``sim_plant`` node: robot, uneven surface and force sensor closing the loop over DDS.
 
 Subscribes ``cmd_vel`` (geometry_msgs/Twist, or TwistStamped when
-``command.stamped``), steps :class:`forcectl_ros.plant.PlantSimulator` (the
+``command.stamped``), steps :class:`forcectl_ros.runtime.plant.PlantSimulator` (the
 object the offline simulator uses) and publishes ``wrench``
 (geometry_msgs/WrenchStamped, ``sensor.frame_id``, the pressing force times
 ``force_sign`` on ``axis.normal``) and ``~/truth`` (std_msgs/Float64MultiArray,
@@ -34,7 +34,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ..base.params import PLANT
-from ..plant import PlantSimulator, Surface
+from ..runtime.plant import PlantSimulator, Surface
 from .msgs import COMMAND_QOS, SENSOR_PUBLISHER_QOS, STATE_QOS, WrenchWriter, twist_reader
 from .ros_params import NodeParameters
 from .runner import run

@@ -29,7 +29,7 @@ import math
 import random
 from collections import deque
 
-from .base.errors import ParameterError
+from ..base.errors import ParameterError
 
 __all__ = ['Surface', 'PlantSimulator', 'PROFILES']
 

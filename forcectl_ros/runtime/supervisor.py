@@ -70,7 +70,7 @@ A stop or a tightened bound is immediate because standing still is always safe
 import math
 from dataclasses import dataclass, field
 
-from .base.errors import ParameterError
+from ..base.errors import ParameterError
 from .control_law import _finite
 
 __all__ = [
@@ -440,7 +440,7 @@ class OscillationDetector:
 
 class Supervisor:
     """
-    The safety state machine around a :class:`~forcectl_ros.control_law.ForceControlLaw`.
+    The safety state machine around a :class:`~forcectl_ros.runtime.control_law.ForceControlLaw`.
 
     Parameters
     ----------

@@ -2,9 +2,9 @@
 Closed-loop simulation of the force loop: nonlinear sample loop and linear fast path.
 
 :func:`simulate` runs the very objects the ROS nodes run
-(:class:`~forcectl_ros.control_law.ForceControlLaw`, optionally inside the
-:class:`~forcectl_ros.supervisor.Supervisor`, and
-:class:`~forcectl_ros.plant.PlantSimulator`) at the fixed step
+(:class:`~forcectl_ros.runtime.control_law.ForceControlLaw`, optionally inside the
+:class:`~forcectl_ros.runtime.supervisor.Supervisor`, and
+:class:`~forcectl_ros.runtime.plant.PlantSimulator`) at the fixed step
 ``1/control.rate``, in the order of the lockstep run over DDS: the plant's
 sample ``k`` (stamp ``k dt``) goes to the controller, its command drives
 ``plant.step`` to sample ``k + 1``.  The robot is Euler-integrated like the
@@ -44,8 +44,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .analysis.stepmetrics import step_metrics
-from .base.errors import ParameterError
+from ..analysis.stepmetrics import step_metrics
+from ..base.errors import ParameterError
 from .control_law import ControlLawSettings, ForceControlLaw
 from .plant import PlantSimulator, Surface
 
@@ -280,7 +280,7 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
     duration : float, optional
         Simulated time [s]; default the scenario's own.
     supervised : bool
-        Put the :class:`~forcectl_ros.supervisor.Supervisor` in the loop
+        Put the :class:`~forcectl_ros.runtime.supervisor.Supervisor` in the loop
         (enabled at ``t = 0``; approach first).  A dropped sample holds the
         previous command.
     gains : PidGains or (kp, kd, ki), optional

@@ -56,7 +56,7 @@ use the ``dt`` passed (the supervisor passes a capped one).
 import math
 from dataclasses import dataclass
 
-from .base.errors import ParameterError
+from ..base.errors import ParameterError
 
 __all__ = ['ControlLawSettings', 'ForceControlLaw', 'ANTIWINDUP_STRATEGIES', 'DERIVATIVE_ON']
 
