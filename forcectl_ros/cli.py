@@ -367,7 +367,7 @@ def design_summary(params):
     InfeasibleDesignError
         When no gains meet the constraints.
     """
-    from .design import design
+    from .design.speed_design import design
 
     return design(params).to_dict()
 
@@ -405,7 +405,7 @@ def tuning_summary(params, structure, settling_time, overshoot):
         The ``forcectl tune --json`` document.
     """
     from .analysis.model import plant_from_params
-    from .tuning import tune
+    from .design.tuning import tune
 
     result = tune(plant_from_params(params), structure, settling_time, overshoot)
     document = result.to_dict()

@@ -275,7 +275,7 @@ def _design_section(doc):
 
 def _tuning_section(plant):
     from .cli import TABLE1
-    from .tuning import tune
+    from .design.tuning import tune
 
     rows = []
     for name, row in TABLE1.items():

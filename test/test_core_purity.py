@@ -9,7 +9,8 @@ import pytest
 
 CORE = ['analysis.model', 'analysis.margins', 'analysis.disturbance', 'analysis.speed',
         'analysis.rootlocus', 'analysis.stepmetrics', 'base.params',
-        'base.errors', 'tuning', 'design', 'runtime.control_law', 'runtime.supervisor',
+        'base.errors', 'design.tuning',
+        'design.speed_design', 'runtime.control_law', 'runtime.supervisor',
         'runtime.plant', 'runtime.simulation']
 FORBIDDEN = ('rclpy', 'matplotlib')
 

@@ -13,7 +13,7 @@ from forcectl_ros.analysis.speed import sine_omega_max
 from forcectl_ros.base.errors import InfeasibleDesignError, ParameterError
 from forcectl_ros.base.jsonio import to_json
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
-from forcectl_ros.design import CHECK_TOLERANCE, design
+from forcectl_ros.design.speed_design import CHECK_TOLERANCE, design
 
 PAPER_VALUES = load_params_file(default_params_path())
 TABLE1_PD = PidGains(0.004211, 0.001111)

@@ -13,7 +13,7 @@ from forcectl_ros.analysis.model import PidGains, Plant
 from forcectl_ros.analysis.stepmetrics import closed_loop_step, step_metrics
 from forcectl_ros.base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
 from forcectl_ros.base.jsonio import to_json
-from forcectl_ros.tuning import loop_filter, measured_step, tune
+from forcectl_ros.design.tuning import loop_filter, measured_step, tune
 
 PAPER = Plant(robot_time_constant=0.05, delay=0.008, stiffness=3000.0,
               filter_time_constant=0.05)

@@ -43,7 +43,7 @@ The search is in log-gain space: a coarse grid (``Kp`` by the shape ratios ``Kd/
 ``Ki/Kp``) finds the feasible region, the best feasible points start
 :func:`scipy.optimize.minimize` (SLSQP, margins as inequality constraints), and the best
 feasible point visited is kept.  The ramp objective runs on the vectorised fine-step loop
-(:func:`forcectl_ros.tuning.loop_filter`, 0.4 ms step); the reported ``v_max`` is
+(:func:`forcectl_ros.design.tuning.loop_filter`, 0.4 ms step); the reported ``v_max`` is
 recomputed with :mod:`forcectl_ros.analysis.disturbance`.  ``binding_constraint`` names the margins
 within 1 % of their minimum at the optimum: ``'gain_margin'``, ``'phase_margin'``,
 ``'both'`` or ``'none'`` (an interior optimum).
@@ -69,12 +69,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, signal
 
-from .analysis.disturbance import ramp_peak_error, sine_force_error_amplitude
-from .analysis.margins import MarginCache, Margins, discrete_margins
-from .analysis.model import PidGains, plant_from_params
-from .analysis.speed import sine_omega_max
-from .base.errors import InfeasibleDesignError, ParameterError
-from .base.params import resolve
+from ..analysis.disturbance import ramp_peak_error, sine_force_error_amplitude
+from ..analysis.margins import MarginCache, Margins, discrete_margins
+from ..analysis.model import PidGains, plant_from_params
+from ..analysis.speed import sine_omega_max
+from ..base.errors import InfeasibleDesignError, ParameterError
+from ..base.params import resolve
 from .tuning import loop_filter
 
 __all__ = ['CHECK_TOLERANCE', 'BINDING_TOLERANCE', 'DesignCheck', 'DesignResult', 'design']
@@ -348,7 +348,7 @@ def _fast_ramp_transient(plant, gains, margins):
     """
     Peak ``|f_d - f|`` per unit ramp rate over the transient (search model) [N s/m].
 
-    Runs the vectorised fine-step loop (:func:`forcectl_ros.tuning.loop_filter`) for
+    Runs the vectorised fine-step loop (:func:`forcectl_ros.design.tuning.loop_filter`) for
     ``20/w_c`` (at least 1 s; ``10 Kp/Ki`` more with an integral term), the horizon of
     :func:`forcectl_ros.analysis.disturbance.ramp_peak_error`.
     """
@@ -480,7 +480,7 @@ def _binding(task, gains):
 
 
 def _check(params, task, gains, v_max):
-    from .runtime.simulation import simulate  # local: the simulator is only needed here
+    from ..runtime.simulation import simulate  # local: the simulator is only needed here
 
     params = resolve(dict(params))  # every key the simulator reads, also from a scoped set
     if task.kind == 'flat':

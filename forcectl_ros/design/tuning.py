@@ -59,10 +59,10 @@ import numpy as np
 from scipy import optimize, signal
 from scipy.linalg import expm
 
-from .analysis.margins import MarginCache, Margins
-from .analysis.model import PidGains, Plant, delay_free_polynomials
-from .analysis.stepmetrics import StepMetrics, closed_loop_step, step_metrics
-from .base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
+from ..analysis.margins import MarginCache, Margins
+from ..analysis.model import PidGains, Plant, delay_free_polynomials
+from ..analysis.stepmetrics import StepMetrics, closed_loop_step, step_metrics
+from ..base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
 
 __all__ = ['STRUCTURES', 'TuningResult', 'tune', 'measured_step', 'loop_filter']
 
