@@ -25,7 +25,7 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'forcectl = forcectl_ros.cli:main',
+            'forcectl = forcectl_ros.tools.cli:main',
             'force_controller = forcectl_ros.nodes.force_controller:main',
             'sim_plant = forcectl_ros.nodes.sim_plant:main',
             'design_service = forcectl_ros.nodes.design_service:main',

@@ -78,7 +78,7 @@ MS = 1_000_000  # ns
 def test_pair_replies_by_tag_and_state(pairing, replies, states, expected):
     import numpy as np
 
-    from forcectl_ros.bench_nodes import pair_replies
+    from forcectl_ros.tools.bench_nodes import pair_replies
 
     send_ns = [0, 1 * MS, 2 * MS]
     stamp_index = {(0, 0): 0, (0, 10): 1, (0, 20): 2}
@@ -88,7 +88,7 @@ def test_pair_replies_by_tag_and_state(pairing, replies, states, expected):
 
 
 def test_pair_replies_in_arrival_order_per_window():
-    from forcectl_ros.bench_nodes import pair_replies
+    from forcectl_ros.tools.bench_nodes import pair_replies
 
     # Two windows of 3 samples starting at 0 and 100 ms. The first has a reply short (a
     # loss): it stays unpaired, and the second window is still paired exactly.
@@ -112,7 +112,7 @@ def test_percentile_matches_numpy():
 
     import numpy as np
 
-    from forcectl_ros.bench_nodes import percentile
+    from forcectl_ros.tools.bench_nodes import percentile
 
     rng = random.Random(3)
     data = [rng.expovariate(2.0) for _ in range(1001)]
@@ -124,7 +124,7 @@ def test_percentile_matches_numpy():
 def test_cpu_seconds_reads_proc_stat():
     import time
 
-    from forcectl_ros.bench_nodes import cpu_seconds
+    from forcectl_ros.tools.bench_nodes import cpu_seconds
 
     before, own_before = cpu_seconds(os.getpid()), time.process_time()
     end = time.process_time() + 0.3

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from forcectl_ros.cli import main
+from forcectl_ros.tools.cli import main
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, 'config', 'paper.yaml')
@@ -23,7 +23,7 @@ PID_SET = ['--set', 'pid.kp=0.0053947', '--set', 'pid.kd=0.0005154', '--set', 'p
 
 def _forcectl(*argv):
     command = [FORCECTL] if os.path.exists(FORCECTL) else [sys.executable, '-m',
-                                                          'forcectl_ros.cli']
+                                                          'forcectl_ros.tools.cli']
     return subprocess.run(command + list(argv), cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
 
@@ -275,10 +275,10 @@ def test_plugin_subcommands_are_wired_lazily(capsys, command):
 
 
 def test_analysis_commands_do_not_import_the_plugins():
-    code = ('import sys; from forcectl_ros.cli import build_parser; '
+    code = ('import sys; from forcectl_ros.tools.cli import build_parser; '
             "build_parser(['analyze']); "
-            "print(sorted(m for m in ('forcectl_ros.faults', 'forcectl_ros.bench', 'rclpy', "
-            "'matplotlib') if m in sys.modules))")
+            "print(sorted(m for m in ('forcectl_ros.tools.faults', 'forcectl_ros.tools.bench', "
+            "'rclpy', 'matplotlib') if m in sys.modules))")
     result = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
                             text=True, timeout=60)
     assert result.returncode == 0, result.stderr

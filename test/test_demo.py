@@ -20,7 +20,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 def _command(*argv):
     if os.path.exists(FORCECTL):
         return [FORCECTL, *argv]
-    return [sys.executable, '-m', 'forcectl_ros.cli', *argv]
+    return [sys.executable, '-m', 'forcectl_ros.tools.cli', *argv]
 
 
 def _gone(pid):
@@ -142,7 +142,7 @@ def test_a_dead_node_is_named_with_its_last_lines(tmp_path):
 @pytest.mark.parametrize(('pid', 'caller', 'expected'), [
     (7, '50', 8), (7, '8', 9), (99, '100', 1), (100, None, 1), (12345, None, 46)])
 def test_private_domain_from_the_pid_avoids_the_callers(monkeypatch, pid, caller, expected):
-    from forcectl_ros.demo import demo_domain_id
+    from forcectl_ros.tools.demo import demo_domain_id
 
     monkeypatch.delenv('FORCECTL_DEMO_DOMAIN', raising=False)
     if caller is None:

@@ -1,8 +1,8 @@
 """
-Fault injection into a running closed loop (scenarios of ``forcectl_ros.faults``).
+Fault injection into a running closed loop (scenarios of ``forcectl_ros.tools.faults``).
 
 Fault injection into a running closed loop: the real force_controller node in a private
-context, the core plant in the injector, real DDS (scenarios of ``forcectl_ros.faults``).
+context, the core plant in the injector, real DDS (scenarios of ``forcectl_ros.tools.faults``).
 
 Each test asserts the reaction, its time, every check of the scenario and zero unsafe
 commands.  Reaction times are compared with the bound ``timeout + 2 command periods`` plus
@@ -14,8 +14,8 @@ import math
 
 import pytest
 
-from forcectl_ros import faults
 from forcectl_ros.base.params import resolve
+from forcectl_ros.tools import faults
 
 pytestmark = pytest.mark.ros
 

@@ -2,12 +2,12 @@
 Process death of the plant or the controller in a running loop.
 
 Process death: the venv's ``sim_plant`` and ``force_controller`` console scripts are killed
-in a running loop (scenarios of ``forcectl_ros.faults``; real DDS, no mocks).
+in a running loop (scenarios of ``forcectl_ros.tools.faults``; real DDS, no mocks).
 """
 
 import pytest
 
-from forcectl_ros import faults
+from forcectl_ros.tools import faults
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

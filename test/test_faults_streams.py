@@ -4,7 +4,7 @@ Property tests through the node: random input streams give bounded commands.
 Property tests through the node: random input streams (NaN, Inf, huge values, zero and
 negative stamp steps, bursts, gaps) from an in-process publisher into the real
 force_controller node; every published command must be finite, within
-``command.max_velocity`` and the documented rate limit (``forcectl_ros.faults``).
+``command.max_velocity`` and the documented rate limit (``forcectl_ros.tools.faults``).
 """
 
 import math
@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from forcectl_ros import faults
+from forcectl_ros.tools import faults
 
 pytestmark = pytest.mark.ros
 

@@ -10,7 +10,6 @@ import re
 import numpy as np
 import pytest
 
-from forcectl_ros import plots
 from forcectl_ros.analysis.disturbance import (
     sine_force_error_amplitude,
     sine_force_error_amplitude_paper,
@@ -18,8 +17,9 @@ from forcectl_ros.analysis.disturbance import (
 from forcectl_ros.analysis.margins import stability_margins
 from forcectl_ros.analysis.model import PidGains, Plant, loop_response
 from forcectl_ros.analysis.rootlocus import damping_gain, root_locus
-from forcectl_ros.cli import main
-from forcectl_ros.report import FIGURES, markdown_to_html
+from forcectl_ros.tools import plots
+from forcectl_ros.tools.cli import main
+from forcectl_ros.tools.report import FIGURES, markdown_to_html
 
 PLANT = Plant(0.05, 0.008, 3000.0, 0.05)
 PD = PidGains(0.004211, 0.001111)
@@ -157,7 +157,7 @@ def test_report_shows_the_numbers(report_dir):
 
 
 def test_computed_reproduction_rows_hold_the_papers_numbers():
-    from forcectl_ros.report import reproduction_rows
+    from forcectl_ros.tools.report import reproduction_rows
 
     rows = {quantity: (paper, ours) for quantity, paper, ours, _ in reproduction_rows(PLANT)}
     paper, ours = rows['PD gain margin [dB]']

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base.errors import ForceCtlError
+from ..base.errors import ForceCtlError
 
 __all__ = ['DemoError', 'DemoTiming', 'NodeProcess', 'stop_all', 'run_demo', 'demo_domain_id']
 
@@ -211,7 +211,7 @@ class _Recorder:
         from std_msgs.msg import Float64MultiArray
         from std_srvs.srv import SetBool, Trigger
 
-        from .nodes.msgs import STATE_QOS
+        from ..nodes.msgs import STATE_QOS
 
         self.processes = processes
         self.node = Node('forcectl_demo', context=context)
@@ -378,10 +378,10 @@ def _state_time(truth, state):
 
 def _step_predictions(params, low_force):
     """Step metrics of the linear model and of the offline twin (same law, 1 ms)."""
-    from .analysis.model import gains_from_params, plant_from_params
-    from .analysis.stepmetrics import step_metrics, step_response_metrics
-    from .runtime.plant import Surface
-    from .runtime.simulation import Scenario, simulate
+    from ..analysis.model import gains_from_params, plant_from_params
+    from ..analysis.stepmetrics import step_metrics, step_response_metrics
+    from ..runtime.plant import Surface
+    from ..runtime.simulation import Scenario, simulate
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)
@@ -429,12 +429,12 @@ class _Background(threading.Thread):
 
 
 def _predictions(params, gains_designed, omega, amplitude, step):
-    from .analysis.disturbance import (
+    from ..analysis.disturbance import (
         ramp_steady_state_error,
         sine_force_error_amplitude,
         sine_force_error_amplitude_paper,
     )
-    from .analysis.model import gains_from_params, plant_from_params
+    from ..analysis.model import gains_from_params, plant_from_params
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)
@@ -563,7 +563,7 @@ def _scenario(recorder, params, timing, marks, facts, on_design=None):
 
 
 def _measure(truth, state_t, state, facts, f_d, low_force, v_y, timing):
-    from .analysis.stepmetrics import step_metrics
+    from ..analysis.stepmetrics import step_metrics
 
     measured = {}
     # Step: the first controller sample whose error jumps above half the step.
@@ -728,8 +728,8 @@ def run_demo(args):
     ForceCtlError
         For bad parameters (exit status 2 from the CLI).
     """
-    from .analysis.model import PidGains
-    from .base.params import default_params_path
+    from ..analysis.model import PidGains
+    from ..base.params import default_params_path
     from .cli import load_parameters
 
     params_file = os.path.abspath(args.params or default_params_path())
@@ -790,7 +790,7 @@ def run_demo(args):
                 'lockstep': bool(args.lockstep), 'phases': marks,
                 'sine_periods': facts.get('sine_periods'),
                 'elapsed': time.monotonic() - started}
-    from .base.jsonio import to_json
+    from ..base.jsonio import to_json
 
     with open(os.path.join(out_dir, 'demo.json'), 'w', encoding='utf-8') as stream:
         stream.write(to_json(document, indent=2) + '\n')

@@ -115,7 +115,7 @@ def ramp_design_figure(gains, rates, *, e_max=None, kp_bounds=(), kp_selected=No
     -------
     matplotlib.figure.Figure
     """
-    from .analysis.disturbance import ramp_steady_state_error
+    from ..analysis.disturbance import ramp_steady_state_error
 
     bounds = [(label, float(kp)) for label, kp in kp_bounds if math.isfinite(kp)]
     if kp_range is None:
@@ -189,7 +189,7 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
     -------
     matplotlib.figure.Figure
     """
-    from .analysis.disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
+    from ..analysis.disturbance import sine_force_error_amplitude, sine_force_error_amplitude_paper
 
     if k_gm is None:
         top = 1.1 * k_gm_max if k_gm_max and math.isfinite(k_gm_max) else 7.0
@@ -251,7 +251,7 @@ def bode_figure(loops, *, omega=None, title=None):
     -------
     matplotlib.figure.Figure
     """
-    from .analysis.model import loop_response
+    from ..analysis.model import loop_response
 
     omega = np.logspace(-1, 2.7, 2000) if omega is None else np.asarray(omega, dtype=float)
     figure, axes = new_figure(2, 1, size=(7.0, 6.0), sharex=True, margins={'hspace': 0.08})

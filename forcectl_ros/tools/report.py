@@ -1,7 +1,7 @@
 """
 The HTML report: the paper's figures and the numbers behind them, in one folder.
 
-:func:`build_report` writes PNG figures (via :mod:`forcectl_ros.plots`) and an
+:func:`build_report` writes PNG figures (via :mod:`forcectl_ros.tools.plots`) and an
 ``index.html`` that shows them beside the analysis of the configured loop, the
 design, the tuning of Table 1, the simulation checks and the reproduction table
 (read from ``docs/reproduction.md`` when present, else computed here from the core).
@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from .base.errors import ForceCtlError
-from .base.textfmt import format_value
+from ..base.errors import ForceCtlError
+from ..base.textfmt import format_value
 
 __all__ = ['FIGURES', 'build_report', 'html_table', 'markdown_to_html', 'reproduction_rows']
 
@@ -144,7 +144,7 @@ def markdown_to_html(text):
 
 
 def _paper_loops(plant):
-    from .analysis.model import PidGains
+    from ..analysis.model import PidGains
     from .cli import TABLE1
 
     return {name: PidGains(row['kp'], row['kd'], row['ki']) for name, row in TABLE1.items()}
@@ -164,10 +164,10 @@ def reproduction_rows(plant):
     list of tuple
         ``(quantity, paper, ours, note)``.
     """
-    from .analysis.disturbance import ramp_steady_state_error, sine_force_error_amplitude
-    from .analysis.margins import stability_margins
-    from .analysis.rootlocus import damping_gain
-    from .analysis.speed import ramp_v_max, sine_omega_max
+    from ..analysis.disturbance import ramp_steady_state_error, sine_force_error_amplitude
+    from ..analysis.margins import stability_margins
+    from ..analysis.rootlocus import damping_gain
+    from ..analysis.speed import ramp_v_max, sine_omega_max
     from .cli import TABLE1
 
     loops = _paper_loops(plant)
@@ -211,7 +211,7 @@ def reproduction_rows(plant):
 
 
 def _step(plant, gains, setpoint=50.0):
-    from .analysis.stepmetrics import step_response_metrics
+    from ..analysis.stepmetrics import step_response_metrics
 
     return step_response_metrics(plant, gains, setpoint=setpoint, duration=3.0)
 
@@ -274,8 +274,8 @@ def _design_section(doc):
 
 
 def _tuning_section(plant):
+    from ..design.tuning import tune
     from .cli import TABLE1
-    from .design.tuning import tune
 
     rows = []
     for name, row in TABLE1.items():
@@ -331,9 +331,9 @@ def _reproduction_section(plant, root):
 
 
 def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
+    from ..analysis.margins import stability_margins
+    from ..analysis.rootlocus import damping_gain, root_locus
     from . import plots
-    from .analysis.margins import stability_margins
-    from .analysis.rootlocus import damping_gain, root_locus
 
     loops = _paper_loops(plant)
     pd, pid = loops['PD'], loops['PID']
@@ -364,7 +364,7 @@ def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
     responses = []
     table = []
     for name, loop_gains in loops.items():
-        from .analysis.stepmetrics import closed_loop_step, step_metrics
+        from ..analysis.stepmetrics import closed_loop_step, step_metrics
 
         t, y = closed_loop_step(plant, loop_gains, 50.0, 3.0, signal='measured')
         metrics = step_metrics(t, y, final=50.0)
@@ -432,14 +432,14 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
     str
         Path of ``index.html``.
     """
-    from .analysis.margins import stability_margins
-    from .analysis.model import gains_from_params, plant_from_params
+    from ..analysis.margins import stability_margins
+    from ..analysis.model import gains_from_params, plant_from_params
+    from ..runtime.simulation import simulate
     from .cli import analysis_summary, design_summary
-    from .runtime.simulation import simulate
 
     start = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     plant = plant_from_params(params)
     gains = gains_from_params(params)
     margins = stability_margins(plant, gains)

@@ -6,7 +6,7 @@ Sections of the JSON document:
 ``machine``
     CPU, cores, Python, rclpy and RMW, load average before and after.
 ``latency``
-    A driver process (:mod:`forcectl_ros.bench_nodes`) publishes WrenchStamped at 1 kHz and
+    A driver process (:mod:`forcectl_ros.tools.bench_nodes`) publishes WrenchStamped at 1 kHz and
     times the Twist coming back.  The targets are (a) the real ``force_controller`` console
     script as deployed (nobody subscribes its ``~/state``), (b) the bare relay (same topics,
     no computation) on the same executor, the floor; each in its own process, both alive
@@ -45,7 +45,7 @@ import sys
 import tempfile
 import time
 
-from .base.jsonio import to_jsonable
+from ..base.jsonio import to_jsonable
 from .bench_nodes import percentile
 
 __all__ = [
@@ -129,7 +129,7 @@ def machine():
 
 def _driver(env, targets, rates, duration, sweep=(), sweep_duration=1.0, slice_s=1.0):
     """Run one driver process over ``targets`` ``(name, namespace, pid, pairing)``."""
-    command = [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'driver',
+    command = [sys.executable, '-m', 'forcectl_ros.tools.bench_nodes', 'driver',
                '--duration', str(duration), '--rates', *[str(r) for r in rates],
                '--warmup', str(min(1.0, duration / 3.0)), '--slice', str(slice_s),
                '--sweep-duration', str(sweep_duration)]
@@ -163,7 +163,7 @@ TARGETS = {
 ``~/state``, replies paired in arrival order); ``relay`` the bare relay on the same
 executor (the floor); the others are the rclpy set-ups compared in the experiments
 (executor None: the console script; ``single``, ``spin_once``, ``multi``: the same node
-class hosted by :mod:`forcectl_ros.bench_nodes` on another executor)."""
+class hosted by :mod:`forcectl_ros.tools.bench_nodes` on another executor)."""
 
 
 def _target_command(kind, namespace, executor=None, reuse=True):
@@ -173,9 +173,9 @@ def _target_command(kind, namespace, executor=None, reuse=True):
         params = ['-p', 'autostart:=true', '-p', f'safety.wrench_timeout:={_PAUSE_TIMEOUT}']
         if executor is None:
             return [os.path.join(_VENV_BIN, 'force_controller'), '--ros-args', *ns, *params]
-        return [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'controller', '--executor',
+        return [sys.executable, '-m', 'forcectl_ros.tools.bench_nodes', 'controller', '--executor',
                 executor, '--ros-args', *ns, *params]
-    command = [sys.executable, '-m', 'forcectl_ros.bench_nodes', 'relay',
+    command = [sys.executable, '-m', 'forcectl_ros.tools.bench_nodes', 'relay',
                '--executor', executor or 'single']
     if not reuse:
         command.append('--no-reuse')
@@ -332,8 +332,8 @@ def fidelity(duration=3.0, env=None):
         offline fit, parabolic refinement between whole samples), ``rms_percent_at_fit``,
         ``samples`` compared and ``missing`` samples of the DDS trace.
     """
-    from .base.params import resolve
-    from .runtime.simulation import simulate
+    from ..base.params import resolve
+    from ..runtime.simulation import simulate
 
     env = env or _env()
     namespace = f'/bench_{os.getpid()}_fidelity'
@@ -406,10 +406,10 @@ def core_speed(quick=False):
     """
     import numpy as np
 
-    from .analysis.margins import stability_margins
-    from .analysis.model import gains_from_params, plant_from_params, sensitivity_force_response
-    from .base.params import resolve
-    from .runtime.simulation import simulate, simulate_linear
+    from ..analysis.margins import stability_margins
+    from ..analysis.model import gains_from_params, plant_from_params, sensitivity_force_response
+    from ..base.params import resolve
+    from ..runtime.simulation import simulate, simulate_linear
 
     params = resolve({'surface.profile': 'flat'})
     plant = plant_from_params(params)
@@ -632,7 +632,7 @@ def add_arguments(parser):
 def run(args):
     """Run ``forcectl bench``; print the tables or the JSON document; return 0."""
     if args.window is not None and not args.window > 0:
-        from .base.errors import ParameterError
+        from ..base.errors import ParameterError
         raise ParameterError('--window', f'must be > 0 (got {args.window!r})')
     quiet = args.json
     doc = run_bench(args.quick, args.window,

@@ -19,9 +19,9 @@ import os
 import sys
 import textwrap
 
-from . import __version__
-from .base.errors import ForceCtlError, InfeasibleDesignError, ParameterError
-from .base.textfmt import format_value
+from .. import __version__
+from ..base.errors import ForceCtlError, InfeasibleDesignError, ParameterError
+from ..base.textfmt import format_value
 
 __all__ = [
     'EXIT_OK',
@@ -52,9 +52,10 @@ TABLE1 = {
 """The paper's Table 1: gains and the step metrics of the measured force."""
 
 _PLUGINS = {
-    'faults': ('forcectl_ros.faults',
+    'faults': ('forcectl_ros.tools.faults',
                'fault-injection scenarios against the supervised controller'),
-    'bench': ('forcectl_ros.bench', '1 kHz latency vs a bare relay, loop fidelity, core speed'),
+    'bench': ('forcectl_ros.tools.bench',
+              '1 kHz latency vs a bare relay, loop fidelity, core speed'),
 }
 
 _STEP_DURATION = 3.0  # [s] the Table 1 loops settle within 1 s; retried 4x longer if not
@@ -108,7 +109,7 @@ def load_parameters(params_file=None, assignments=()):
     ParamsFileError, ParameterError, ParameterTypeError, UnknownParameterError
         For a missing file or the first bad key.
     """
-    from .base.params import default_params_path, load_params_file, parse_assignments, resolve
+    from ..base.params import default_params_path, load_params_file, parse_assignments, resolve
 
     values = load_params_file(params_file or default_params_path())
     values.update(parse_assignments(assignments))
@@ -116,7 +117,7 @@ def load_parameters(params_file=None, assignments=()):
 
 
 def _json_text(document):
-    from .base.jsonio import to_json
+    from ..base.jsonio import to_json
 
     return to_json(document, indent=2)
 
@@ -211,7 +212,7 @@ def _margin_rows(doc):
 
 def _step_metrics(plant, gains, setpoint, stable=True):
     """Measured- and true-force step metrics of the continuous loop (longer if unsettled)."""
-    from .analysis.stepmetrics import loop_simulation, step_metrics
+    from ..analysis.stepmetrics import loop_simulation, step_metrics
 
     if not setpoint > 0.0 or not stable:  # no step, or a diverging one: no metrics
         nan = float('nan')
@@ -240,16 +241,16 @@ def analysis_summary(params):
     dict
         The ``forcectl analyze --json`` document.
     """
-    from .analysis.disturbance import (
+    from ..analysis.disturbance import (
         ramp_peak_error,
         ramp_steady_state_error,
         sine_force_error_amplitude,
         sine_force_error_amplitude_paper,
     )
-    from .analysis.margins import discrete_margins, stability_margins
-    from .analysis.model import gains_from_params, plant_from_params
-    from .analysis.rootlocus import damping_gain
-    from .analysis.speed import ramp_v_max, sine_omega_max, sine_v_max
+    from ..analysis.margins import discrete_margins, stability_margins
+    from ..analysis.model import gains_from_params, plant_from_params
+    from ..analysis.rootlocus import damping_gain
+    from ..analysis.speed import ramp_v_max, sine_omega_max, sine_v_max
 
     plant = plant_from_params(params)
     gains = gains_from_params(params)
@@ -367,7 +368,7 @@ def design_summary(params):
     InfeasibleDesignError
         When no gains meet the constraints.
     """
-    from .design.speed_design import design
+    from ..design.speed_design import design
 
     return design(params).to_dict()
 
@@ -404,8 +405,8 @@ def tuning_summary(params, structure, settling_time, overshoot):
     dict
         The ``forcectl tune --json`` document.
     """
-    from .analysis.model import plant_from_params
-    from .design.tuning import tune
+    from ..analysis.model import plant_from_params
+    from ..design.tuning import tune
 
     result = tune(plant_from_params(params), structure, settling_time, overshoot)
     document = result.to_dict()
@@ -512,7 +513,7 @@ def _cmd_tune(args):
 
 
 def _cmd_simulate(args):
-    from .runtime.simulation import simulate
+    from ..runtime.simulation import simulate
 
     params = load_parameters(args.params, args.set)
     if args.duration is not None:

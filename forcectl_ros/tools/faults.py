@@ -47,10 +47,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from .base.jsonio import to_jsonable
-from .base.params import resolve
-from .nodes.msgs import SENSOR_QOS
-from .runtime.plant import PlantSimulator
+from ..base.jsonio import to_jsonable
+from ..base.params import resolve
+from ..nodes.msgs import SENSOR_QOS
+from ..runtime.plant import PlantSimulator
 
 __all__ = [
     'SCENARIOS',
@@ -410,7 +410,7 @@ class Loop:
     """
 
     def __init__(self, overrides=None, *, initial_force=None, controller=True, plant=True):
-        from .nodes.force_controller import ForceControllerNode
+        from ..nodes.force_controller import ForceControllerNode
 
         values = dict(BASE_PARAMS)
         values.update(overrides or {})
@@ -430,7 +430,7 @@ class Loop:
         self.nodes = []
         try:
             if controller:
-                from .base.params import specs_for
+                from ..base.params import specs_for
                 keys = specs_for('force_controller')
                 overrides_list = [Parameter(k, value=self.params[k]) for k in values
                                   if k in keys]
@@ -1037,7 +1037,7 @@ def scenario_plant_death(quick=False):
 
 def scenario_controller_death(quick=False):
     """force_controller (a process) is killed: sim_plant holds still after command.timeout."""
-    from .nodes.sim_plant import SimPlantNode
+    from ..nodes.sim_plant import SimPlantNode
 
     with Loop(controller=False, plant=False) as loop:
         timeout = loop.params['command.timeout']

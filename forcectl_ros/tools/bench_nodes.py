@@ -1,7 +1,7 @@
 """
 Processes of ``forcectl bench``: the 1 kHz driver, the bare relay and a controller host.
 
-Run as ``python -m forcectl_ros.bench_nodes ROLE [options] [--ros-args ...]``:
+Run as ``python -m forcectl_ros.tools.bench_nodes ROLE [options] [--ros-args ...]``:
 
 ``relay``
     Subscribes ``wrench`` (geometry_msgs/WrenchStamped, the force_controller's QoS: best
@@ -39,7 +39,7 @@ from rclpy.executors import (
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-from .nodes.msgs import SENSOR_QOS
+from ..nodes.msgs import SENSOR_QOS
 
 __all__ = [
     'EXECUTORS',
@@ -476,7 +476,7 @@ def _host(node_factory, executor, ros_args):
 
 
 def _controller(options, ros_args):
-    from .nodes import force_controller
+    from ..nodes import force_controller
 
     return _host(force_controller.ForceControllerNode, options.executor, ros_args)
 
@@ -486,7 +486,7 @@ def _relay(options, ros_args):
 
 
 def _parser():
-    parser = argparse.ArgumentParser(prog='python -m forcectl_ros.bench_nodes')
+    parser = argparse.ArgumentParser(prog='python -m forcectl_ros.tools.bench_nodes')
     sub = parser.add_subparsers(dest='role', required=True)
     relay = sub.add_parser('relay', help='bare WrenchStamped -> Twist relay')
     relay.add_argument('--executor', choices=EXECUTORS, default='single')
@@ -516,7 +516,7 @@ def _parser():
 
 
 def main(argv=None):
-    """Entry point: ``python -m forcectl_ros.bench_nodes ROLE ...``."""
+    """Entry point: ``python -m forcectl_ros.tools.bench_nodes ROLE ...``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     ros_args = []
     if '--ros-args' in argv:
