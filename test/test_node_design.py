@@ -18,9 +18,9 @@ from forcectl_ros.analysis.margins import stability_margins
 from forcectl_ros.analysis.model import PidGains, plant_from_params
 from forcectl_ros.base.jsonio import to_json
 from forcectl_ros.base.params import load_params_file, resolve
+from forcectl_ros.design.documents import design_summary
 from forcectl_ros.nodes.design_service import DesignServiceNode
 from forcectl_ros.nodes.force_controller import ForceControllerNode
-from forcectl_ros.tools.cli import design_summary
 
 pytestmark = pytest.mark.ros
 

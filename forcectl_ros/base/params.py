@@ -27,6 +27,7 @@ __all__ = [
     'parse_assignments',
     'resolve',
     'default_params_path',
+    'load_parameters',
 ]
 
 _BOOL_WORDS = {'true': True, 'false': False, 'yes': True, 'no': False,
@@ -599,3 +600,31 @@ def default_params_path():
         if os.path.isfile(candidate):
             return os.path.normpath(candidate)
     return os.path.normpath(candidates[0])
+
+
+def load_parameters(params_file=None, assignments=()):
+    """
+    Read the parameters file, apply ``--set`` assignments and validate.
+
+    Parameters
+    ----------
+    params_file : str, optional
+        ROS 2 parameters file; ``None`` for ``config/paper.yaml``.
+    assignments : sequence of str
+        ``KEY=VALUE`` items; they take precedence over the file.
+
+    Returns
+    -------
+    forcectl_ros.base.params.ParameterSet
+        Every schema key with a valid typed value.
+
+    Raises
+    ------
+    ParamsFileError, ParameterError, ParameterTypeError, UnknownParameterError
+        For a missing file or the first bad key.
+    """
+    from ..base.params import default_params_path, load_params_file, parse_assignments, resolve
+
+    values = load_params_file(params_file or default_params_path())
+    values.update(parse_assignments(assignments))
+    return resolve(values)

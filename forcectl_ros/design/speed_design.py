@@ -75,6 +75,7 @@ from ..analysis.model import PidGains, plant_from_params
 from ..analysis.speed import sine_omega_max
 from ..base.errors import InfeasibleDesignError, ParameterError
 from ..base.params import resolve
+from ..runtime.simulation import simulate
 from .tuning import loop_filter
 
 __all__ = ['CHECK_TOLERANCE', 'BINDING_TOLERANCE', 'DesignCheck', 'DesignResult', 'design']
@@ -480,8 +481,6 @@ def _binding(task, gains):
 
 
 def _check(params, task, gains, v_max):
-    from ..runtime.simulation import simulate  # local: the simulator is only needed here
-
     params = resolve(dict(params))  # every key the simulator reads, also from a scoped set
     if task.kind == 'flat':
         speed, scenario, metric = 0.0, 'step', 'steady_state_error'

@@ -30,7 +30,7 @@ from std_srvs.srv import Trigger
 from ..base.errors import ForceCtlError, InfeasibleDesignError
 from ..base.jsonio import to_json
 from ..base.params import DESIGN, resolve
-from ..tools.cli import design_summary
+from ..design.documents import design_summary
 from .ros_params import NodeParameters
 from .runner import run
 

@@ -12,7 +12,6 @@ step, or an internal error (one line; ``--debug`` shows the traceback); 2 bad in
 """
 
 import argparse
-import dataclasses
 import importlib
 import math
 import os
@@ -21,7 +20,15 @@ import textwrap
 
 from .. import __version__
 from ..base.errors import ForceCtlError, InfeasibleDesignError, ParameterError
+from ..base.params import load_parameters
 from ..base.textfmt import format_value
+from ..design.documents import (
+    TABLE1,
+    analysis_summary,
+    design_summary,
+    simulation_summary,
+    tuning_summary,
+)
 
 __all__ = [
     'EXIT_OK',
@@ -29,27 +36,13 @@ __all__ = [
     'EXIT_USAGE',
     'main',
     'build_parser',
-    'load_parameters',
     'format_table',
-    'analysis_summary',
-    'design_summary',
-    'tuning_summary',
-    'simulation_summary',
     'write_csv',
-    'TABLE1',
 ]
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
-
-TABLE1 = {
-    'P': {'kp': 0.002229, 'kd': 0.0, 'ki': 0.0, 'settling_time': 0.88, 'overshoot': 14.8},
-    'PD': {'kp': 0.004211, 'kd': 0.001111, 'ki': 0.0, 'settling_time': 0.71, 'overshoot': 14.4},
-    'PID': {'kp': 0.0053947, 'kd': 0.0005154, 'ki': 0.01411, 'settling_time': 0.88,
-            'overshoot': 15.4},
-}
-"""The paper's Table 1: gains and the step metrics of the measured force."""
 
 _PLUGINS = {
     'faults': ('forcectl_ros.tools.faults',
@@ -57,8 +50,6 @@ _PLUGINS = {
     'bench': ('forcectl_ros.tools.bench',
               '1 kHz latency vs a bare relay, loop fidelity, core speed'),
 }
-
-_STEP_DURATION = 3.0  # [s] the Table 1 loops settle within 1 s; retried 4x longer if not
 
 _EPILOG = """\
 exit status: 0 success; 1 no solution (infeasible design: no gains meet
@@ -87,34 +78,6 @@ class _Parser(argparse.ArgumentParser):
 # --------------------------------------------------------------------------------------------
 # Parameters and output helpers
 # --------------------------------------------------------------------------------------------
-
-def load_parameters(params_file=None, assignments=()):
-    """
-    Read the parameters file, apply ``--set`` assignments and validate.
-
-    Parameters
-    ----------
-    params_file : str, optional
-        ROS 2 parameters file; ``None`` for ``config/paper.yaml``.
-    assignments : sequence of str
-        ``KEY=VALUE`` items; they take precedence over the file.
-
-    Returns
-    -------
-    forcectl_ros.base.params.ParameterSet
-        Every schema key with a valid typed value.
-
-    Raises
-    ------
-    ParamsFileError, ParameterError, ParameterTypeError, UnknownParameterError
-        For a missing file or the first bad key.
-    """
-    from ..base.params import default_params_path, load_params_file, parse_assignments, resolve
-
-    values = load_params_file(params_file or default_params_path())
-    values.update(parse_assignments(assignments))
-    return resolve(values)
-
 
 def _json_text(document):
     from ..base.jsonio import to_json
@@ -178,23 +141,6 @@ def _number(text):
     return value
 
 
-def _asdict(obj):
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.asdict(obj)
-    return dict(obj)
-
-
-def _margin_fields(margins):
-    return {
-        'gain_margin': margins.gain_margin,
-        'gain_margin_db': margins.gain_margin_db,
-        'phase_crossover_frequency': margins.phase_crossover_frequency,
-        'phase_margin_deg': margins.phase_margin_deg,
-        'gain_crossover_frequency': margins.gain_crossover_frequency,
-        'stiffness_max': margins.stiffness_max,
-    }
-
-
 def _margin_rows(doc):
     return [
         ('gain margin', doc['gain_margin'], ''),
@@ -204,121 +150,6 @@ def _margin_rows(doc):
         ('gain crossover', doc['gain_crossover_frequency'], 'rad/s'),
         ('stiffness max', doc['stiffness_max'], 'N/m'),
     ]
-
-
-# --------------------------------------------------------------------------------------------
-# Documents (shared with the report)
-# --------------------------------------------------------------------------------------------
-
-def _step_metrics(plant, gains, setpoint, stable=True):
-    """Measured- and true-force step metrics of the continuous loop (longer if unsettled)."""
-    from ..analysis.stepmetrics import loop_simulation, step_metrics
-
-    if not setpoint > 0.0 or not stable:  # no step, or a diverging one: no metrics
-        nan = float('nan')
-        settling = nan if not setpoint > 0.0 else math.inf
-        return (dict(overshoot_percent=nan, settling_time=settling, peak=nan),) * 2
-    for duration in (_STEP_DURATION, 4.0 * _STEP_DURATION):
-        trace = loop_simulation(plant, gains, duration, setpoint=setpoint)
-        measured = step_metrics(trace.t, trace.measured_force, final=setpoint)
-        true = step_metrics(trace.t, trace.true_force, final=setpoint)
-        if math.isfinite(measured.settling_time):
-            break
-    return _asdict(measured), _asdict(true)
-
-
-def analysis_summary(params):
-    """
-    Analyse the configured loop: margins, step, ramp and sine disturbance, task speed.
-
-    Parameters
-    ----------
-    params : Mapping
-        A resolved parameter set.
-
-    Returns
-    -------
-    dict
-        The ``forcectl analyze --json`` document.
-    """
-    from ..analysis.disturbance import (
-        ramp_peak_error,
-        ramp_steady_state_error,
-        sine_force_error_amplitude,
-        sine_force_error_amplitude_paper,
-    )
-    from ..analysis.margins import discrete_margins, stability_margins
-    from ..analysis.model import gains_from_params, plant_from_params
-    from ..analysis.rootlocus import damping_gain
-    from ..analysis.speed import ramp_v_max, sine_omega_max, sine_v_max
-
-    plant = plant_from_params(params)
-    gains = gains_from_params(params)
-    margins = stability_margins(plant, gains)
-    discrete = discrete_margins(plant, gains, params['control.rate'],
-                                derivative_on=params['pid.derivative_on'])
-    setpoint = params['force_setpoint']
-    step, step_true = _step_metrics(plant, gains, setpoint, margins.stable)
-
-    e_max = params['task.max_force_error']
-    speed = params['task.tangential_velocity']
-    slope = params['surface.slope']
-    rate = slope * speed
-    amplitude = params['surface.amplitude']
-    wavelength = params['surface.wavelength']
-    omega = 2.0 * math.pi * speed / wavelength
-    omega_max = sine_omega_max(plant, gains, amplitude, e_max)
-    if omega > 0.0:
-        sine_error = sine_force_error_amplitude(plant, gains, omega, amplitude)
-        sine_error_paper = sine_force_error_amplitude_paper(plant, gains, omega, amplitude)
-    else:  # no tangential motion: the surface is a constant offset, rejected by the loop
-        sine_error = sine_error_paper = 0.0
-    document = {
-        **_margin_fields(margins),
-        'kp_only_gain_margin': margins.kp_only_gain_margin,
-        'stable': margins.stable,
-        'discrete': {
-            'rate': params['control.rate'],
-            'gain_margin': discrete.gain_margin,
-            'gain_margin_db': discrete.gain_margin_db,
-            'phase_margin_deg': discrete.phase_margin_deg,
-            'phase_crossover_frequency': discrete.phase_crossover_frequency,
-            'gain_crossover_frequency': discrete.gain_crossover_frequency,
-        },
-        'step': {
-            'setpoint': setpoint,
-            'overshoot_percent': step['overshoot_percent'],
-            'settling_time': step['settling_time'],
-            'peak': step['peak'],
-            'true_force_overshoot_percent': step_true['overshoot_percent'],
-            'true_force_settling_time': step_true['settling_time'],
-        },
-        'ramp': {
-            'slope': slope,
-            'tangential_velocity': speed,
-            'rate': rate,
-            'steady_state_error': ramp_steady_state_error(gains, rate),
-            'peak_error': ramp_peak_error(plant, gains, rate),
-            'max_force_error': e_max,
-            'v_max': ramp_v_max(gains, slope, e_max),
-        },
-        'sine': {
-            'amplitude': amplitude,
-            'wavelength': wavelength,
-            'omega': omega,
-            'force_error_amplitude': sine_error,
-            'force_error_amplitude_paper': sine_error_paper,
-            'max_force_error': e_max,
-            'omega_max': omega_max,
-            'v_max': sine_v_max(plant, gains, amplitude, e_max, wavelength),
-        },
-        'gains': {'kp': gains.kp, 'kd': gains.kd, 'ki': gains.ki},
-        'plant': _asdict(plant),
-    }
-    locus = damping_gain(plant, gains, zeta=0.7, pade_order=2)
-    document['root_locus'] = {'zeta': 0.7, 'pade_order': 2, 'damping_gain': locus.gain,
-                              'critical_gain': locus.critical_gain}
-    return document
 
 
 def _analysis_rows(doc):
@@ -354,25 +185,6 @@ def _analysis_rows(doc):
     return rows
 
 
-def design_summary(params):
-    """
-    Design gains for the configured surface and tolerance, with the simulated check.
-
-    Returns
-    -------
-    dict
-        The ``forcectl design --json`` document.
-
-    Raises
-    ------
-    InfeasibleDesignError
-        When no gains meet the constraints.
-    """
-    from ..design.speed_design import design
-
-    return design(params).to_dict()
-
-
 def _design_rows(doc):
     gains = doc['gains']
     rows = [
@@ -396,24 +208,6 @@ def _design_rows(doc):
     return rows
 
 
-def tuning_summary(params, structure, settling_time, overshoot):
-    """
-    Tune gains of ``structure`` for a settling time and overshoot of the measured force.
-
-    Returns
-    -------
-    dict
-        The ``forcectl tune --json`` document.
-    """
-    from ..analysis.model import plant_from_params
-    from ..design.tuning import tune
-
-    result = tune(plant_from_params(params), structure, settling_time, overshoot)
-    document = result.to_dict()
-    document['kp_only_gain_margin'] = result.margins.kp_only_gain_margin
-    return document
-
-
 def _tuning_rows(doc):
     gains = doc['gains']
     return [
@@ -432,27 +226,6 @@ def _tuning_rows(doc):
         ('phase margin', doc['phase_margin_deg'], 'deg'),
         ('targets met', doc.get('converged'), ''),
     ]
-
-
-def simulation_summary(params, result):
-    """
-    Summarise a :class:`~forcectl_ros.runtime.simulation.SimulationResult` as a JSON-ready dict.
-
-    Returns
-    -------
-    dict
-        The ``forcectl simulate --json`` document.
-    """
-    summary = _asdict(result.summary)
-    t = result.t
-    return {
-        'scenario': getattr(result, 'scenario', None),
-        'duration': float(t[-1] - t[0]) if len(t) > 1 else 0.0,
-        'step_size': float(t[1] - t[0]) if len(t) > 1 else 0.0,
-        'samples': int(len(t)),
-        'gains': {'kp': params['pid.kp'], 'kd': params['pid.kd'], 'ki': params['pid.ki']},
-        **summary,
-    }
 
 
 _CSV_COLUMNS = ('t', 'setpoint', 'true_force', 'measured_force', 'filtered_force', 'command',

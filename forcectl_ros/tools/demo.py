@@ -729,8 +729,7 @@ def run_demo(args):
         For bad parameters (exit status 2 from the CLI).
     """
     from ..analysis.model import PidGains
-    from ..base.params import default_params_path
-    from .cli import load_parameters
+    from ..base.params import default_params_path, load_parameters
 
     params_file = os.path.abspath(args.params or default_params_path())
     params = load_parameters(params_file)

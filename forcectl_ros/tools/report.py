@@ -145,7 +145,7 @@ def markdown_to_html(text):
 
 def _paper_loops(plant):
     from ..analysis.model import PidGains
-    from .cli import TABLE1
+    from ..design.documents import TABLE1
 
     return {name: PidGains(row['kp'], row['kd'], row['ki']) for name, row in TABLE1.items()}
 
@@ -168,7 +168,7 @@ def reproduction_rows(plant):
     from ..analysis.margins import stability_margins
     from ..analysis.rootlocus import damping_gain
     from ..analysis.speed import ramp_v_max, sine_omega_max
-    from .cli import TABLE1
+    from ..design.documents import TABLE1
 
     loops = _paper_loops(plant)
     rows = []
@@ -274,8 +274,8 @@ def _design_section(doc):
 
 
 def _tuning_section(plant):
+    from ..design.documents import TABLE1
     from ..design.tuning import tune
-    from .cli import TABLE1
 
     rows = []
     for name, row in TABLE1.items():
@@ -434,8 +434,8 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
     """
     from ..analysis.margins import stability_margins
     from ..analysis.model import gains_from_params, plant_from_params
+    from ..design.documents import analysis_summary, design_summary
     from ..runtime.simulation import simulate
-    from .cli import analysis_summary, design_summary
 
     start = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
