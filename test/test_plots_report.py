@@ -17,9 +17,10 @@ from forcectl_ros.analysis.disturbance import (
 from forcectl_ros.analysis.margins import stability_margins
 from forcectl_ros.analysis.model import PidGains, Plant, loop_response
 from forcectl_ros.analysis.rootlocus import damping_gain, root_locus
+from forcectl_ros.base.params import resolve
 from forcectl_ros.tools import plots
 from forcectl_ros.tools.cli import main
-from forcectl_ros.tools.report import FIGURES, markdown_to_html
+from forcectl_ros.tools.report import FIGURES, FigureContext, markdown_to_html, report_figure
 
 PLANT = Plant(0.05, 0.008, 3000.0, 0.05)
 PD = PidGains(0.004211, 0.001111)
@@ -101,6 +102,89 @@ def test_root_locus_marks_the_damping_gain():
     np.testing.assert_allclose(marked.get_xdata(), np.asarray(target.poles).real)
     # The paper reads about 0.23 for damping 0.7 with its PD.
     assert target.gain == pytest.approx(0.231, abs=0.02)
+
+
+@pytest.fixture(scope='module')
+def paper_context():
+    return FigureContext(resolve({}))
+
+
+def test_root_locus_zoom_shows_the_imaginary_axis_crossing(paper_context):
+    # independent reference: the exact-delay phase crossover of the PD (66.20 rad/s), where
+    # the Pade-2 locus crosses the imaginary axis at the critical gain (3.58)
+    w_c = stability_margins(PLANT, PD).phase_crossover_frequency
+    assert w_c == pytest.approx(66.2, abs=0.1)
+    figure = report_figure('fig15_root_locus.png', paper_context)
+    zoom = figure.axes[1]
+    low, high = zoom.get_ylim()
+    left, right = zoom.get_xlim()
+    assert low < -1.1 * w_c and high > 1.1 * w_c
+    assert left < -20.0 and right > 0.1 * w_c   # the slow poles and both sides of the axis
+    # a branch passes through the view at the crossing, and the crossing is marked there
+    branches = np.concatenate([line.get_xydata() for line in zoom.lines
+                               if line.get_color() == 'tab:blue'])
+    near = branches[(np.abs(branches[:, 0]) < 2.0)
+                    & (np.abs(np.abs(branches[:, 1]) - w_c) < 3.0)]
+    assert len(near) >= 2
+    star = [line for line in zoom.lines if line.get_label().startswith('imaginary-axis')][0]
+    np.testing.assert_allclose(np.abs(star.get_ydata()), w_c, rtol=2e-3)
+    assert '66.2 rad/s' in star.get_label()
+
+
+def _allowed_lines(ax):
+    return [line for line in ax.lines if line.get_color() == 'tab:green'
+            and line.get_linewidth() > 3.0]
+
+
+def test_fig18_marks_allowed_only_where_the_error_is_within_e_max(paper_context):
+    figure = report_figure('fig18_sine_frequencies.png', paper_context)
+    ax = figure.axes[0]
+    # nothing shaded as an area: an allowed region is a band along the curves only
+    assert not [c for c in ax.collections
+                if np.allclose(c.get_facecolor()[0][:3], (0.1725, 0.6275, 0.1725), atol=0.01)]
+    gm = stability_margins(PLANT, PID).gain_margin
+    lines = _allowed_lines(ax)
+    bands = {}
+    for line in lines:
+        k = np.asarray(line.get_xdata())
+        error = np.asarray(line.get_ydata(), dtype=float)
+        marked = np.isfinite(error)
+        assert np.all(error[marked] <= 3.0) and np.all(k[marked] < gm)
+        bands[round(float(error[marked][0]), 9)] = (k, marked, error)
+    # each band lies on its frequency's exact curve, and covers all of its allowed part
+    covered = 0
+    for omega in (0.628, 1.25, 2.5, 5.0):
+        exact_line = _line(ax, f'w = {omega:g} rad/s')
+        k = np.asarray(exact_line.get_xdata())
+        exact = np.array([sine_force_error_amplitude(PLANT, PID.scaled(x), omega, 0.01)
+                          for x in k])
+        allowed = (exact <= 3.0) & (k < gm)
+        match = [band for band in bands.values()
+                 if np.array_equal(band[1], allowed)
+                 and np.allclose(band[2][allowed], exact[allowed], rtol=1e-12)]
+        assert len(match) == int(np.any(allowed)), omega
+        covered += bool(match)
+    assert covered == len(lines) == 4
+    # w = 5 rad/s needs K_GM above about 3.4 to stay within 3 N
+    k5 = [band for band in bands.values() if band[0][band[1]][0] > 3.0]
+    assert len(k5) == 1 and 3.2 < k5[0][0][k5[0][1]][0] < 3.7
+
+
+def test_fig13_marks_allowed_only_where_e_ss_is_within_e_max(paper_context):
+    figure = report_figure('fig13_ramp_design.png', paper_context)
+    ax = figure.axes[0]
+    bound = stability_margins(PLANT, PD).gain_margin * PD.kp
+    lines = _allowed_lines(ax)
+    assert len(lines) == 4
+    for line in lines:
+        kp = np.asarray(line.get_xdata())
+        error = np.asarray(line.get_ydata(), dtype=float)
+        marked = np.isfinite(error)
+        assert np.all(error[marked] <= 3.0) and np.all(kp[marked] < bound)
+        # on an e_ss = M/Kp curve: M = e Kp is one of the plotted multiples of 0.00314
+        rate = error[marked] * kp[marked]
+        assert np.ptp(rate) < 1e-12
+        assert rate[0] / 0.00314 == pytest.approx(round(rate[0] / 0.00314), rel=1e-9)
 
 
 def test_step_and_trace_figures_draw_their_inputs():

@@ -21,11 +21,14 @@ __all__ = [
     'ramp_design_figure',
     'sine_design_figure',
     'bode_figure',
+    'root_locus_zoom',
     'root_locus_figure',
     'step_responses_figure',
     'simulation_figure',
     'force_trace_figure',
 ]
+
+_ALLOWED = 'tab:green'   # colour of the allowed part of a design curve
 
 _COLORS = ('tab:blue', 'tab:orange', 'tab:green', 'tab:red', 'tab:purple', 'tab:brown',
            'tab:pink', 'tab:olive', 'tab:cyan', 'tab:gray')
@@ -80,6 +83,25 @@ def _label_multiple(factor, symbol):
     return f'{text}{symbol}'
 
 
+def _allowed_underlay(ax, x, curves, limit, x_limit, label):
+    """
+    Underlay in green the part of each curve that is allowed: ``y <= limit``, ``x < x_limit``.
+
+    Only points of the curves are marked (a band along each curve), never the area
+    around them, so nothing is shown allowed where the error is above the limit.
+    """
+    x = np.asarray(x, dtype=float)
+    first = True
+    for values in curves:
+        values = np.asarray(values, dtype=float)
+        allowed = np.isfinite(values) & (values <= limit) & (x < x_limit)
+        if np.any(allowed):
+            ax.plot(x, np.where(allowed, values, np.nan), color=_ALLOWED, linewidth=7.0,
+                    alpha=0.3, solid_capstyle='butt', zorder=1,
+                    label=label if first else '_allowed')
+            first = False
+
+
 def ramp_design_figure(gains, rates, *, e_max=None, kp_bounds=(), kp_selected=None,
                        kp_range=None, rate_labels=None, title=None, y_max=None):
     """
@@ -97,7 +119,8 @@ def ramp_design_figure(gains, rates, *, e_max=None, kp_bounds=(), kp_selected=No
     rates : sequence of float
         Ramp rates ``M`` [m/s].
     e_max : float, optional
-        Tolerated error [N]: a horizontal line and the shaded region.
+        Tolerated error [N]: a horizontal line, and the allowed part of every curve
+        (``e_ss <= e_max`` and ``Kp`` below the first bound) underlaid in green.
     kp_bounds : sequence of (str, float)
         Labelled vertical lines, e.g. ``('K_GM,max Kp', 0.0152)`` [(m/s)/N]; the first
         closes the shaded region.
@@ -142,10 +165,9 @@ def ramp_design_figure(gains, rates, *, e_max=None, kp_bounds=(), kp_selected=No
     if e_max is not None:
         ax.axhline(e_max, color='tab:red', linestyle='--', linewidth=1.2,
                    label=f'e_max = {e_max:g} N')
-        right = bounds[0][1] if bounds else kp_range[1]
-        left = kp_range[0]
-        ax.fill_between([left, right], 0.0, e_max, color='tab:green', alpha=0.12,
-                        label='e_ss <= e_max, Kp below the bound')
+        _allowed_underlay(ax, kp_grid, errors_all, e_max,
+                          bounds[0][1] if bounds else math.inf,
+                          'allowed: e_ss <= e_max, Kp below the bound')
     ax.set_xlim(kp_range)
     ax.set_ylim(0.0, y_max)
     ax.set_xlabel('proportional gain Kp [(m/s)/N]')
@@ -176,11 +198,15 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
     k_gm : array_like, optional
         Control magnitudes to sweep (default 0.1 .. 1.1 k_gm_max or 0.1 .. 7).
     e_max : float, optional
-        Tolerated error [N] (horizontal line).
+        Tolerated error [N]: a horizontal line, and the allowed part of every exact
+        curve (``e <= e_max`` and ``K_GM`` below ``k_gm_max``) underlaid in green, so
+        that nothing is marked allowed where the error is above ``e_max``.
     k_gm_max : float, optional
-        Gain margin: the stability bound on ``K_GM`` (vertical line).
+        Gain margin: the stability bound on ``K_GM`` (vertical line; beyond it the
+        curves are shaded unstable).
     k_gm_selected : float, optional
-        A chosen magnitude (Fig. 21's 1.5; dotted vertical line).
+        A chosen magnitude (Fig. 21's 1.5; dotted vertical line): the curve through
+        its crossing with ``e_max`` is the fastest frequency the paper reads off.
     title : str, optional
     log_y : bool
         Logarithmic error axis.
@@ -198,6 +224,7 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
     figure, axes = new_figure(size=(9.0, 4.5), margins={'right': 0.69})
     ax = axes[0, 0]
     lowest = math.inf
+    allowed_curves = []
     for index, (label, omega, amplitude) in enumerate(cases):
         color = _COLORS[index % len(_COLORS)]
         exact = [sine_force_error_amplitude(plant, gains.scaled(k), omega, amplitude)
@@ -205,6 +232,7 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
         paper = [sine_force_error_amplitude_paper(plant, gains.scaled(k), omega, amplitude)
                  for k in k_gm]
         lowest = min(lowest, min(exact), min(paper))
+        allowed_curves.append(np.asarray(exact))
         ax.plot(k_gm, exact, color=color, label=label)
         ax.plot(k_gm, paper, color=color, linestyle='--', linewidth=1.0)
     ax.plot([], [], color='tab:gray', label='exact |K/(1+K_GM L)| A')
@@ -223,9 +251,13 @@ def sine_design_figure(plant, gains, cases, *, k_gm=None, e_max=None, k_gm_max=N
         ax.set_yscale('log')
     bottom = 0.5 * lowest if log_y and lowest > 0.0 else 0.0
     ax.set_ylim(bottom=bottom)
-    if e_max is not None and k_gm_selected is not None:
-        ax.fill_between([k_gm[0], k_gm_selected], bottom, e_max, color='tab:green', alpha=0.10,
-                        label='e <= e_max at K_GM <= selected')
+    if k_gm_max is not None and math.isfinite(k_gm_max) and k_gm_max < k_gm[-1]:
+        ax.axvspan(k_gm_max, k_gm[-1], color='tab:red', alpha=0.08,
+                   label='unstable: K_GM > gain margin')
+    if e_max is not None:
+        limit = k_gm_max if k_gm_max is not None and math.isfinite(k_gm_max) else math.inf
+        _allowed_underlay(ax, k_gm, allowed_curves, e_max, limit,
+                          'allowed: e <= e_max, stable')
     ax.set_xlim(k_gm[0], k_gm[-1])
     ax.set_xlabel('control magnitude K_GM (all gains scaled) [-]')
     ax.set_ylabel('force error amplitude [N]')
@@ -302,7 +334,41 @@ def bode_figure(loops, *, omega=None, title=None):
     return figure
 
 
-def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None):
+def root_locus_zoom(crossing_frequency, open_loop_poles=(), *, margin=1.3):
+    """
+    Return ``(real_min, real_max, imag_max)`` of a zoom that shows the axis crossing.
+
+    The zoom spans ``margin`` times the imaginary-axis crossing frequency (40 rad/s
+    if there is none), the slow open-loop poles inside that span, and a strip right
+    of the imaginary axis so the branches are seen leaving the left half plane.
+
+    Parameters
+    ----------
+    crossing_frequency : float
+        Imaginary part of the pole on the imaginary axis at the critical gain
+        (:attr:`forcectl_ros.analysis.rootlocus.RootLocusResult.critical_frequency`)
+        [rad/s]; ``nan``/``inf`` if none.
+    open_loop_poles : array_like of complex
+        Poles at ``k = 0`` [rad/s]; those within the span are kept in view.
+    margin : float
+        Head room above the crossing [-], > 1.
+
+    Returns
+    -------
+    tuple of float
+        Axis limits [1/s], [1/s], [rad/s].
+    """
+    w_c = abs(float(crossing_frequency)) if crossing_frequency is not None else math.nan
+    imag_max = margin * w_c if math.isfinite(w_c) and w_c > 0.0 else 40.0
+    poles = np.asarray(open_loop_poles, dtype=complex).ravel()
+    near = poles[np.abs(poles) <= imag_max]
+    slowest = float(np.min(near.real)) if near.size else 0.0
+    real_min = min(-0.6 * imag_max, 1.25 * slowest)
+    return real_min, 0.25 * imag_max, imag_max
+
+
+def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None,
+                      crossing=None):
     """
     Draw the root locus of ``1 + k L(s)`` (Pade delay) with marked gains (Fig. 15).
 
@@ -316,16 +382,25 @@ def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None)
     marks : sequence of (str, ndarray of complex)
         Labelled pole sets, e.g. ``('k = 0.231 (zeta 0.7)', poles)``.
     title : str, optional
-    zoom : tuple of float, optional
-        ``(real_min, real_max, imag_max)`` of a second, zoomed-in panel.
+    zoom : tuple of float or 'auto', optional
+        ``(real_min, real_max, imag_max)`` of a second, zoomed-in panel; ``'auto'``
+        takes :func:`root_locus_zoom` of ``crossing`` (it shows the crossing).
+    crossing : tuple of float, optional
+        ``(critical gain k, crossing frequency [rad/s])``: the poles ``+-j w`` on the
+        imaginary axis, marked and labelled in both panels.
 
     Returns
     -------
     matplotlib.figure.Figure
     """
     branches = np.asarray(branches)
+    if isinstance(zoom, str):
+        if zoom != 'auto':
+            raise ValueError(f"zoom must be a tuple or 'auto' (got {zoom!r})")
+        zoom = root_locus_zoom(crossing[1] if crossing else math.nan, branches[0])
     panels = 2 if zoom else 1
-    figure, axes = new_figure(panels, 1, size=(7.0, 4.0 * panels))
+    figure, axes = new_figure(panels, 1, size=(7.0, 4.0 * panels),
+                              margins={'hspace': 0.35} if zoom else None)
     markers = ('s', 'D', '^', 'v', 'P')
     for panel in range(panels):
         ax = axes[panel, 0]
@@ -340,6 +415,14 @@ def root_locus_figure(branches, gain_values, *, marks=(), title=None, zoom=None)
             ax.plot(poles.real, poles.imag, markers[index % len(markers)],
                     color=_COLORS[(index + 3) % len(_COLORS)], markersize=7,
                     markerfacecolor='none', markeredgewidth=1.6, label=label)
+        if crossing is not None and math.isfinite(crossing[1]):
+            k_c, w_c = crossing
+            ax.plot([0.0, 0.0], [w_c, -w_c], '*', color='tab:red', markersize=11,
+                    label=f'imaginary-axis crossing \u00b1{abs(w_c):.3g} rad/s at k = {k_c:.3g}')
+            if panel == panels - 1:
+                ax.annotate(f'\u00b1{abs(w_c):.3g} rad/s', xy=(0.0, abs(w_c)),
+                            xytext=(8, 2), textcoords='offset points', color='tab:red',
+                            fontsize='small')
         ax.axvline(0.0, color='black', linewidth=0.8)
         ax.axhline(0.0, color='black', linewidth=0.5)
         ax.set_xlabel('real part [1/s]')

@@ -18,7 +18,8 @@ import numpy as np
 from ..base.errors import ForceCtlError
 from ..base.textfmt import format_value
 
-__all__ = ['FIGURES', 'build_report', 'html_table', 'markdown_to_html', 'reproduction_rows']
+__all__ = ['FIGURES', 'FigureContext', 'build_report', 'html_table', 'markdown_to_html',
+           'report_figure', 'reproduction_rows']
 
 FIGURES = (
     ('fig05_ramp_curves.png', 'Figs. 5, 6: ramp steady-state error e_ss = M/Kp against Kp for '
@@ -28,17 +29,21 @@ FIGURES = (
     ('fig08_steps.png', 'Fig. 8: measured-force step of the P, PD and PID controllers of Table 1 '
                         '(continuous loop, exact delay).'),
     ('fig11_bode.png', 'Fig. 11: Bode diagram of L(jw) with the exact delay, margins marked.'),
-    ('fig15_root_locus.png', 'Fig. 15: root locus (2nd-order Pade) with the critical gain and '
-                             'the gain for damping 0.7.'),
+    ('fig15_root_locus.png', 'Fig. 15: root locus (2nd-order Pade) with the critical gain, its '
+                             'imaginary-axis crossing and the gain for damping 0.7.'),
     ('fig16_sine_amplitudes.png', 'Fig. 16: sinusoidal force error against the control '
                                   'magnitude K_GM for several amplitudes (PID of Table 1).'),
     ('fig18_sine_frequencies.png', 'Figs. 18, 21: sinusoidal force error against K_GM for '
-                                   'several frequencies, with e_max and the selected K_GM.'),
+                                   'several frequencies, with e_max and the selected K_GM; '
+                                   'green: where each curve is within e_max and stable.'),
     ('sim_step.png', 'Simulation (1 ms Euler, the ROS control law): step of the set-point.'),
     ('sim_ramp.png', 'Simulation: ramp surface at the configured tangential speed.'),
     ('sim_sine.png', 'Simulation: sinusoidal surface at the configured tangential speed.'),
 )
-"""File name and caption of every figure :func:`build_report` writes."""
+"""File name and caption of every figure :func:`build_report` writes, in page order.
+
+A new figure is one entry here and one builder ``function(context, name) -> Figure``
+registered for its name with ``@_builds(name)`` (see :class:`FigureContext`)."""
 
 _PAPER_M = 0.00314          # ramp rate of the paper's Fig. 9 [m/s]
 _PAPER_OMEGA = 0.628        # sine frequency of Figs. 10, 16 [rad/s]
@@ -330,78 +335,194 @@ def _reproduction_section(plant, root):
     return html_table(('quantity', 'paper', 'ours', 'note'), rows)
 
 
-def _figures(params, plant, gains, margins, analysis, out_dir, sim_results):
-    from ..analysis.margins import stability_margins
-    from ..analysis.rootlocus import damping_gain, root_locus
+class FigureContext:
+    """
+    What the figure builders draw from: the configured loop and the paper's loops.
+
+    Parameters
+    ----------
+    params : forcectl_ros.base.params.ParameterSet
+        The resolved parameters.
+    sim_results : dict, optional
+        ``scenario -> SimulationResult`` already run (the ``sim_*`` figures draw them).
+
+    Attributes
+    ----------
+    params, plant, gains, margins, e_max, sim_results
+        The configured loop, its continuous margins and ``task.max_force_error`` [N].
+    loops : dict
+        Table 1's ``P``, ``PD``, ``PID`` gains; :meth:`margins_of` gives their margins.
+    """
+
+    def __init__(self, params, sim_results=None):
+        from ..analysis.margins import MarginCache
+        from ..analysis.model import gains_from_params, plant_from_params
+
+        self.params = params
+        self.plant = plant_from_params(params)
+        self.gains = gains_from_params(params)
+        self._margins = MarginCache(self.plant)
+        self.margins = self._margins(self.gains)
+        self.e_max = params['task.max_force_error']
+        self.sim_results = dict(sim_results or {})
+        self.loops = _paper_loops(self.plant)
+
+    def margins_of(self, gains):
+        """Return the continuous margins of ``gains`` on the configured plant (memoised)."""
+        return self._margins(gains)
+
+
+_BUILDERS = {}
+
+
+def _builds(*names):
+    """Register the decorated ``function(context, name) -> Figure or None`` for ``names``."""
+    def register(function):
+        for name in names:
+            _BUILDERS[name] = function
+        return function
+    return register
+
+
+@_builds('fig05_ramp_curves.png', 'fig13_ramp_design.png')
+def _ramp_figures(ctx, name):
     from . import plots
 
-    loops = _paper_loops(plant)
-    pd, pid = loops['PD'], loops['PID']
-    m_pd, m_pid = stability_margins(plant, pd), stability_margins(plant, pid)
-    e_max = params['task.max_force_error']
-    rate = params['surface.slope'] * params['task.tangential_velocity'] or _PAPER_M
+    gains, margins, e_max = ctx.gains, ctx.margins, ctx.e_max
+    rate = ctx.params['surface.slope'] * ctx.params['task.tangential_velocity'] or _PAPER_M
     multiples = (1, 2, 3, 4)
     rates = [k * rate for k in multiples]
     labels = [f'{k}M = {k * rate:.3g} m/s' if k > 1 else f'M = {rate:.3g} m/s'
               for k in multiples]
     bound = margins.gain_margin * gains.kp
-    written = {}
-
-    def save(name, figure):
-        written[name] = plots.save_figure(figure, os.path.join(out_dir, name))
-
-    save('fig05_ramp_curves.png', plots.ramp_design_figure(
-        gains, rates, rate_labels=labels, y_max=2.0 * max(rates) / gains.kp,
-        kp_bounds=[('gain-margin bound K_GM,max Kp', bound),
-                   ('Kp-only bound', margins.kp_only_gain_margin * gains.kp)],
-        title='Ramp steady-state error vs Kp (Figs. 5, 6)'))
-    save('fig13_ramp_design.png', plots.ramp_design_figure(
+    if name == 'fig05_ramp_curves.png':
+        return plots.ramp_design_figure(
+            gains, rates, rate_labels=labels, y_max=2.0 * max(rates) / gains.kp,
+            kp_bounds=[('gain-margin bound K_GM,max Kp', bound),
+                       ('Kp-only bound', margins.kp_only_gain_margin * gains.kp)],
+            title='Ramp steady-state error vs Kp (Figs. 5, 6)')
+    return plots.ramp_design_figure(
         gains, rates, rate_labels=labels, e_max=e_max,
         kp_bounds=[('gain-margin bound K_GM,max Kp', bound)],
         kp_selected=_PAPER_KP_SELECTED,
         title=f'Design region: e_ss <= {e_max:g} N below the gain-margin bound '
-              '(Figs. 7, 13, 20)'))
-    responses = []
-    table = []
-    for name, loop_gains in loops.items():
-        from ..analysis.stepmetrics import closed_loop_step, step_metrics
+              '(Figs. 7, 13, 20)')
 
-        t, y = closed_loop_step(plant, loop_gains, 50.0, 3.0, signal='measured')
+
+@_builds('fig08_steps.png')
+def _steps_figure(ctx, name):
+    from ..analysis.stepmetrics import closed_loop_step, step_metrics
+    from . import plots
+
+    responses, table = [], []
+    for label, loop_gains in ctx.loops.items():
+        t, y = closed_loop_step(ctx.plant, loop_gains, 50.0, 3.0, signal='measured')
         metrics = step_metrics(t, y, final=50.0)
-        responses.append((name, t, y))
-        table.append(f'{name:<4} OS {metrics.overshoot_percent:5.1f} %  '
+        responses.append((label, t, y))
+        table.append(f'{label:<4} OS {metrics.overshoot_percent:5.1f} %  '
                      f'ts {metrics.settling_time:4.2f} s')
-    save('fig08_steps.png', plots.step_responses_figure(
+    return plots.step_responses_figure(
         responses, setpoint=50.0, table=table,
-        title='Step of 50 N: measured force, Table 1 gains (Fig. 8)'))
-    save('fig11_bode.png', plots.bode_figure(
-        [('PD (Table 1)', plant, pd, m_pd), ('PID (Table 1)', plant, pid, m_pid)],
-        title='Open loop L(jw), exact delay (Fig. 11)'))
-    target = damping_gain(plant, pd, zeta=0.7, pade_order=2)
+        title='Step of 50 N: measured force, Table 1 gains (Fig. 8)')
+
+
+@_builds('fig11_bode.png')
+def _bode_figure(ctx, name):
+    from . import plots
+
+    pd, pid = ctx.loops['PD'], ctx.loops['PID']
+    return plots.bode_figure(
+        [('PD (Table 1)', ctx.plant, pd, ctx.margins_of(pd)),
+         ('PID (Table 1)', ctx.plant, pid, ctx.margins_of(pid))],
+        title='Open loop L(jw), exact delay (Fig. 11)')
+
+
+@_builds('fig15_root_locus.png')
+def _root_locus_figure(ctx, name):
+    from ..analysis.rootlocus import damping_gain, root_locus
+    from . import plots
+
+    pd = ctx.loops['PD']
+    target = damping_gain(ctx.plant, pd, zeta=0.7, pade_order=2)
     critical = target.critical_gain
     top = 1.5 * critical if math.isfinite(critical) else 20.0
     k_values = np.concatenate([[0.0], np.geomspace(1e-3, top, 600)])
-    locus = root_locus(plant, pd, 2, k_values)
+    locus = root_locus(ctx.plant, pd, 2, k_values)
     marks = [(f'k = {target.gain:.3g} (damping 0.7)', target.poles)]
+    crossing = None
     if math.isfinite(critical):
         marks.append((f'critical k = {critical:.3g}', locus.poles_at(critical)))
+        crossing = (critical, target.critical_frequency)
     k_013 = 0.013 / pd.kp
     marks.append((f'k = {k_013:.3g} (Kp = 0.013)', locus.poles_at(k_013)))
-    save('fig15_root_locus.png', plots.root_locus_figure(
-        locus.poles, locus.gains, marks=marks, zoom=(-40.0, 5.0, 40.0),
-        title='Root locus of 1 + k L(s), PD of Table 1, Pade 2 (Fig. 15)'))
-    save('fig16_sine_amplitudes.png', plots.sine_design_figure(
-        plant, pid, [(f'A = {a:g} m', _PAPER_OMEGA, a) for a in _PAPER_AMPLITUDES],
-        k_gm_max=m_pid.gain_margin,
-        title='Sine surface, w = 0.628 rad/s: error vs K_GM, PID (Fig. 16)'))
-    save('fig18_sine_frequencies.png', plots.sine_design_figure(
-        plant, pid, [(f'w = {w:g} rad/s', w, 0.01) for w in _PAPER_FREQUENCIES],
-        k_gm_max=m_pid.gain_margin, e_max=e_max, k_gm_selected=_PAPER_KGM_SELECTED,
-        title='Sine surface, A = 0.01 m: error vs K_GM, PID (Figs. 18, 21)'))
-    for scenario, result in sim_results.items():
-        save(f'sim_{scenario}.png', plots.simulation_figure(
-            result, title=f'Simulation, {scenario} scenario (kp {gains.kp:.4g}, '
-                          f'kd {gains.kd:.4g}, ki {gains.ki:.4g})'))
+    return plots.root_locus_figure(
+        locus.poles, locus.gains, marks=marks, zoom='auto', crossing=crossing,
+        title='Root locus of 1 + k L(s), PD of Table 1, Pade 2 (Fig. 15)')
+
+
+@_builds('fig16_sine_amplitudes.png', 'fig18_sine_frequencies.png')
+def _sine_figures(ctx, name):
+    from . import plots
+
+    pid = ctx.loops['PID']
+    k_gm_max = ctx.margins_of(pid).gain_margin
+    if name == 'fig16_sine_amplitudes.png':
+        return plots.sine_design_figure(
+            ctx.plant, pid, [(f'A = {a:g} m', _PAPER_OMEGA, a) for a in _PAPER_AMPLITUDES],
+            k_gm_max=k_gm_max,
+            title='Sine surface, w = 0.628 rad/s: error vs K_GM, PID (Fig. 16)')
+    return plots.sine_design_figure(
+        ctx.plant, pid, [(f'w = {w:g} rad/s', w, 0.01) for w in _PAPER_FREQUENCIES],
+        k_gm_max=k_gm_max, e_max=ctx.e_max, k_gm_selected=_PAPER_KGM_SELECTED,
+        title='Sine surface, A = 0.01 m: error vs K_GM, PID (Figs. 18, 21)')
+
+
+@_builds('sim_step.png', 'sim_ramp.png', 'sim_sine.png')
+def _simulation_figure(ctx, name):
+    from . import plots
+
+    scenario = name[len('sim_'):-len('.png')]
+    result = ctx.sim_results.get(scenario)
+    if result is None:  # the run failed: its error is in the simulation section
+        return None
+    gains = ctx.gains
+    return plots.simulation_figure(
+        result, title=f'Simulation, {scenario} scenario (kp {gains.kp:.4g}, '
+                      f'kd {gains.kd:.4g}, ki {gains.ki:.4g})')
+
+
+def report_figure(name, context):
+    """
+    Build one figure of :data:`FIGURES` (not saved).
+
+    Parameters
+    ----------
+    name : str
+        File name from :data:`FIGURES`, e.g. ``'fig15_root_locus.png'``.
+    context : FigureContext
+        The loop to draw.
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        ``None`` when the figure has nothing to draw (a simulation that failed).
+
+    Raises
+    ------
+    KeyError
+        For a name without a builder.
+    """
+    return _BUILDERS[name](context, name)
+
+
+def _figures(context, out_dir):
+    from . import plots
+
+    written = {}
+    for name, _ in FIGURES:
+        figure = report_figure(name, context)
+        if figure is not None:
+            written[name] = plots.save_figure(figure, os.path.join(out_dir, name))
     return written
 
 
@@ -432,17 +553,12 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
     str
         Path of ``index.html``.
     """
-    from ..analysis.margins import stability_margins
-    from ..analysis.model import gains_from_params, plant_from_params
     from ..design.documents import analysis_summary, design_summary
     from ..runtime.simulation import simulate
 
     start = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    plant = plant_from_params(params)
-    gains = gains_from_params(params)
-    margins = stability_margins(plant, gains)
     analysis = analysis_summary(params)
     sim_results = {}
     sim_errors = []
@@ -451,7 +567,9 @@ def build_report(params, out_dir, *, params_file=None, tuning=True, extra_sectio
             sim_results[scenario] = simulate(params, scenario=scenario)
         except ForceCtlError as error:
             sim_errors.append(f'{scenario}: {error}')
-    written = _figures(params, plant, gains, margins, analysis, out_dir, sim_results)
+    context = FigureContext(params, sim_results)
+    plant = context.plant
+    written = _figures(context, out_dir)
 
     sections = [_section(title, body) for title, body in extra_sections]
     sections.append(_section('Analysis of the configured loop', _analysis_section(analysis)))
