@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench report faults venv clean
+.PHONY: demo test lint bench report faults venv browser clean
 
 venv: $(STAMP)
 
@@ -17,9 +17,13 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg package.xml
 demo: $(STAMP)
 	$(VENV)/bin/forcectl demo --out build/demo
 
-test: $(STAMP)
+# the report's browser test needs a headless Chromium: installed here when missing
+browser:
+	bash scripts/install_chromium.sh
+
+test: $(STAMP) browser
 	$(VENV)/bin/ruff check forcectl_ros test scripts
-	$(PY) -m pytest
+	FORCECTL_REQUIRE_BROWSER=1 $(PY) -m pytest
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check forcectl_ros test scripts

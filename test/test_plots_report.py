@@ -9,6 +9,7 @@ import re
 
 import numpy as np
 import pytest
+from browser import dump_dom, element_texts
 
 from forcectl_ros.analysis.disturbance import (
     sine_force_error_amplitude,
@@ -198,12 +199,58 @@ def test_step_and_trace_figures_draw_their_inputs():
 
 
 def test_markdown_tables_and_escaping():
-    text = '# Title\n\n| a | b |\n|---|:-:|\n| `x<y` | **1** |\n\n- item\n'
+    text = ('# Title\n\n| a | b |\n|---|:-:|\n| `x<y` | **1** |\n\n- item\n  wrapped\n'
+            '- two\n\ntext <script>alert(1)</script>\nsame paragraph\n')
     out = markdown_to_html(text)
-    assert '<h3>Title</h3>' in out
+    assert re.search(r'<h3[^>]*>Title</h3>', out)
     assert '<th>a</th>' in out and '<td><code>x&lt;y</code></td>' in out
-    assert '<b>1</b>' in out and '<li>item</li>' in out
+    assert '<strong>1</strong>' in out
+    assert re.search(r'<li>item\s+wrapped</li>\s*<li>two</li>', out)
+    # raw HTML is escaped, and a wrapped line stays in its paragraph
+    assert '<script>' not in out and '&lt;script&gt;' in out
+    assert re.search(r'<p>text &lt;script&gt;alert\(1\)&lt;/script&gt;\s+same paragraph</p>', out)
     assert '---' not in out
+
+
+def _source_list_items(text):
+    """List items of a Markdown file, continuation lines joined, markup stripped."""
+    items, current = [], None
+    for line in text.splitlines():
+        if line.startswith('- '):
+            current = [line[2:]]
+            items.append(current)
+        elif current is not None and line.startswith('  ') and line.strip():
+            current.append(line.strip())
+        else:
+            current = None
+    return [' '.join(' '.join(parts).replace('**', '').replace('`', '').split())
+            for parts in items]
+
+
+def test_report_page_in_a_browser_keeps_wrapped_items_whole(report_dir):
+    out, index = report_dir
+    dom = dump_dom(index)
+    texts = element_texts(dom)
+    items = [text for tag, text in texts if tag == 'li']
+    paragraphs = [text for tag, text in texts if tag == 'p']
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, 'docs', 'reproduction.md'), encoding='utf-8') as stream:
+        source = stream.read()
+    expected = _source_list_items(source)
+    wrapped = [item for item in expected if len(item) > 100]
+    assert len(expected) >= 10 and len(wrapped) >= 5
+    for item in expected:
+        # the text of each list item, wrapped over several source lines, is one element
+        assert items.count(item) == 1, item[:80]
+        assert not any(p and p != item and p in item for p in paragraphs), item[:80]
+    # the sections that used to fall apart are whole, and every table row is a row
+    headings = [text for tag, text in texts if tag in ('h3', 'h4')]
+    assert 'Slips in the paper' in headings and 'How the numbers are computed' in headings
+    rows = [line for line in source.splitlines() if line.startswith('| ')]
+    assert dom.count('<tr>') >= len(rows)
+    # e.g. the first slip, two source lines: one <li> from its first word to its last
+    slip = [text for text in items if text.startswith('Fig. 15: the marker')]
+    assert len(slip) == 1 and slip[0].endswith('like its exact margin 3.58.')
 
 
 @pytest.fixture(scope='module')

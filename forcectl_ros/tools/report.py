@@ -4,15 +4,16 @@ The HTML report: the paper's figures and the numbers behind them, in one folder.
 :func:`build_report` writes PNG figures (via :mod:`forcectl_ros.tools.plots`) and an
 ``index.html`` that shows them beside the analysis of the configured loop, the
 design, the tuning of Table 1, the simulation checks and the reproduction table
-(read from ``docs/reproduction.md`` when present, else computed here from the core).
+(read from ``docs/reproduction.md`` when present and rendered with Python-Markdown, else
+computed here from the core).
 """
 
 import html
 import math
 import os
-import re
 import time
 
+import markdown
 import numpy as np
 
 from ..base.errors import ForceCtlError
@@ -89,63 +90,42 @@ def html_table(header, rows):
     return '\n'.join(out)
 
 
-def _inline(text):
-    text = html.escape(text)
-    text = re.sub(r'`([^`]+)`', r'<code>\1</code>', text)
-    return re.sub(r'\*\*([^*]+)\*\*', r'<b>\1</b>', text)
+class _EscapeRawHtml(markdown.extensions.Extension):
+    """Python-Markdown extension: raw HTML in the source is escaped, never passed through."""
+
+    def extendMarkdown(self, md):  # noqa: N802 - Python-Markdown's hook name
+        md.preprocessors.deregister('html_block')
+        md.inlinePatterns.deregister('html')
 
 
-def markdown_to_html(text):
+def markdown_to_html(text, *, heading_level=3):
     """
-    Convert the small Markdown subset of ``docs/*.md`` (headings, tables, lists, text).
+    Convert Markdown (``docs/*.md``) to an HTML fragment with Python-Markdown.
+
+    The ``tables`` and ``sane_lists`` extensions are on (the GitHub-style tables of the
+    docs), headings start at ``<h{heading_level}>`` so they nest below the report's
+    ``<h2>`` sections, and raw HTML in the source is escaped.  Wrapped lines stay one
+    paragraph or one list item, as on GitHub.
 
     Parameters
     ----------
     text : str
         Markdown source.
+    heading_level : int
+        HTML level of a ``#`` heading, 1 to 6.
 
     Returns
     -------
     str
-        HTML fragment (everything escaped; inline code and bold kept).
+        HTML fragment.
     """
-    out = []
-    lines = text.splitlines()
-    i = 0
-    while i < len(lines):
-        line = lines[i].rstrip()
-        if line.startswith('|'):
-            block = []
-            while i < len(lines) and lines[i].strip().startswith('|'):
-                block.append(lines[i].strip())
-                i += 1
-            rows = [[cell.strip() for cell in row.strip('|').split('|')] for row in block
-                    if not re.fullmatch(r'\|?[\s:|-]+\|?', row)]
-            if rows:
-                out.append('<table>')
-                out.append('<tr>' + ''.join(f'<th>{_inline(c)}</th>' for c in rows[0])
-                           + '</tr>')
-                for row in rows[1:]:
-                    out.append('<tr>' + ''.join(f'<td>{_inline(c)}</td>' for c in row)
-                               + '</tr>')
-                out.append('</table>')
-            continue
-        heading = re.match(r'(#{1,6})\s+(.*)', line)
-        if heading:
-            level = min(len(heading.group(1)) + 2, 6)
-            out.append(f'<h{level}>{_inline(heading.group(2))}</h{level}>')
-        elif re.match(r'\s*[-*]\s+', line):
-            items = []
-            while i < len(lines) and re.match(r'\s*[-*]\s+', lines[i]):
-                items.append(re.sub(r'^\s*[-*]\s+', '', lines[i]))
-                i += 1
-            out.append('<ul>' + ''.join(f'<li>{_inline(item)}</li>' for item in items)
-                       + '</ul>')
-            continue
-        elif line.strip():
-            out.append(f'<p>{_inline(line)}</p>')
-        i += 1
-    return '\n'.join(out)
+    if heading_level not in range(1, 7):
+        raise ValueError(f'heading_level must be 1 to 6 (got {heading_level!r})')
+    converter = markdown.Markdown(
+        extensions=['tables', 'sane_lists', 'toc', _EscapeRawHtml()],
+        extension_configs={'toc': {'baselevel': heading_level, 'permalink': False}},
+        output_format='html')
+    return converter.convert(text)
 
 
 def _paper_loops(plant):
