@@ -1,5 +1,6 @@
 """The ``forcectl`` command line: JSON contract against the paper, bad input, precedence."""
 
+import csv
 import json
 import math
 import os
@@ -65,11 +66,12 @@ def test_analyze_reproduces_the_paper_pd(analyze_pd):
     # Table 1, PD row: 14.4 % and 0.71 s of the measured force.
     assert doc['step']['overshoot_percent'] == pytest.approx(14.4, abs=0.5)
     assert doc['step']['settling_time'] == pytest.approx(0.71, rel=0.03)
-    # Fig. 9: M = 0.314 * 0.01 = 0.00314 m/s, e_ss = M/Kp = 0.74 N.
+    # Fig. 9: M = 0.314 * 0.01 = 0.00314 m/s, |e_ss| = M/Kp = 0.74 N; e = f_d - f < 0 (the
+    # rising surface pushes the force above f_d), the sign simulate and design report too.
     assert doc['ramp']['rate'] == pytest.approx(0.00314, rel=1e-12)
-    assert doc['ramp']['steady_state_error'] == pytest.approx(0.00314 / 0.004211, rel=1e-9)
-    assert doc['ramp']['steady_state_error'] == pytest.approx(0.74, abs=0.01)
-    assert doc['ramp']['peak_error'] >= doc['ramp']['steady_state_error'] - 1e-9
+    assert doc['ramp']['steady_state_error'] == pytest.approx(-0.00314 / 0.004211, rel=1e-9)
+    assert doc['ramp']['steady_state_error'] == pytest.approx(-0.74, abs=0.01)
+    assert doc['ramp']['peak_error'] >= abs(doc['ramp']['steady_state_error']) - 1e-9
     # e_ss = slope v / Kp = e_max  ->  v_max = e_max Kp / slope.
     assert doc['ramp']['v_max'] == pytest.approx(3.0 * 0.004211 / 0.314, rel=1e-6)
     # Sine of Fig. 10: omega = 2 pi v / lambda = 0.628 rad/s.
@@ -233,15 +235,19 @@ def test_simulate_ramp_json_csv_and_plot(tmp_path, capsys):
     assert doc['steady_state_error'] == pytest.approx(-0.00314 / 0.004211, rel=0.01)
     assert doc['stable'] is True
     assert doc['samples'] == 4001
-    lines = csv_path.read_text().splitlines()
-    header = lines[0].split(',')
-    assert header[:4] == ['t', 'setpoint', 'true_force', 'measured_force']
-    assert len(lines) == 1 + doc['samples']
-    last = dict(zip(header, map(float, lines[-1].split(','))))
-    assert last['t'] == pytest.approx(4.0)
-    assert last['setpoint'] - last['true_force'] == pytest.approx(doc['steady_state_error'],
-                                                                  abs=0.05)
+    with open(csv_path, newline='') as stream:
+        rows = list(csv.DictReader(stream))
+    assert list(rows[0])[:4] == ['t', 'setpoint', 'true_force', 'measured_force']
+    assert list(rows[0])[-2:] == ['state', 'fault']
+    assert len(rows) == doc['samples']
+    last = rows[-1]
+    assert float(last['t']) == pytest.approx(4.0)
+    assert float(last['setpoint']) - float(last['true_force']) == pytest.approx(
+        doc['steady_state_error'], abs=0.05)
+    assert (last['state'], last['fault']) == ('contact', '')
     assert png_path.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert doc['outputs']['csv']['path'] == str(csv_path)
+    assert doc['outputs']['plot']['path'] == str(png_path)
 
 
 def test_simulate_step_human_output(capsys):

@@ -1,8 +1,8 @@
 """
 Short text for numbers in the CLI's tables and the HTML report.
 
-One rule everywhere: ``digits`` significant digits, ``inf``/``-inf`` for no margin,
-``nan`` for undefined, ``-`` for a missing value.
+One rule everywhere: ``digits`` significant digits, integers (counts) in full,
+``inf``/``-inf`` for no margin, ``nan`` for undefined, ``-`` for a missing value.
 """
 
 import math
@@ -28,11 +28,15 @@ def format_value(value, digits=4, *, true='yes', false='no'):
     --------
     >>> [format_value(v) for v in (0.0041210, float('inf'), float('nan'), None, True, 'PD')]
     ['0.004121', 'inf', 'nan', '-', 'yes', 'PD']
+    >>> format_value(31001)
+    '31001'
     """
     if value is None:
         return '-'
     if isinstance(value, bool):
         return true if value else false
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
     if isinstance(value, numbers.Real):
         value = float(value)
         if math.isnan(value):

@@ -24,6 +24,7 @@ from ..analysis.model import gains_from_params, plant_from_params
 from ..analysis.rootlocus import damping_gain
 from ..analysis.speed import ramp_v_max, sine_omega_max, sine_v_max
 from ..analysis.stepmetrics import loop_simulation, step_metrics
+from ..runtime.simulation import problems, scenario_metrics
 from .speed_design import design
 from .tuning import tune
 
@@ -62,6 +63,12 @@ def _step_metrics(plant, gains, setpoint, stable=True):
     return _asdict(measured), _asdict(true)
 
 
+def _signed_ramp_error(gains, rate):
+    """Steady ramp error ``e = f_d - f`` [N]: < 0 for a surface rising toward the tool."""
+    magnitude = ramp_steady_state_error(gains, rate)
+    return -magnitude if rate > 0.0 else magnitude
+
+
 def analysis_summary(params):
     """
     Analyse the configured loop: margins, step, ramp and sine disturbance, task speed.
@@ -74,7 +81,9 @@ def analysis_summary(params):
     Returns
     -------
     dict
-        The ``forcectl analyze --json`` document.
+        The ``forcectl analyze --json`` document.  Signed errors are ``e = f_d - f``
+        (``ramp.steady_state_error`` = ``-M/Kp`` for a surface rising toward the tool);
+        ``peak_error`` and ``force_error_amplitude`` are magnitudes.
     """
     plant = plant_from_params(params)
     gains = gains_from_params(params)
@@ -120,7 +129,7 @@ def analysis_summary(params):
             'slope': slope,
             'tangential_velocity': speed,
             'rate': rate,
-            'steady_state_error': ramp_steady_state_error(gains, rate),
+            'steady_state_error': _signed_ramp_error(gains, rate),
             'peak_error': ramp_peak_error(plant, gains, rate),
             'max_force_error': e_max,
             'v_max': ramp_v_max(gains, slope, e_max),
@@ -180,18 +189,46 @@ def simulation_summary(params, result):
     """
     Summarise a :class:`~forcectl_ros.runtime.simulation.SimulationResult` as a JSON-ready dict.
 
+    The metrics are those that mean something for the scenario
+    (:func:`~forcectl_ros.runtime.simulation.scenario_metrics`); then what the run did:
+    ``stable``, ``oscillating``, ``diverged``, ``lost_contact`` (and its time),
+    ``oscillation`` (amplitude [N], frequency [Hz], ...), ``state`` (the final
+    supervisor state), ``faults`` (``{"time", "fault", "reason"}`` per fault raised),
+    ``transitions`` and ``problems`` (one line each; empty when the run did its task).
+    Errors are ``e = f_d - f`` of the true force.
+
     Returns
     -------
     dict
         The ``forcectl simulate --json`` document.
     """
-    summary = _asdict(result.summary)
+    summary = result.summary
     t = result.t
-    return {
+    document = {
         'scenario': getattr(result, 'scenario', None),
         'duration': float(t[-1] - t[0]) if len(t) > 1 else 0.0,
         'step_size': float(t[1] - t[0]) if len(t) > 1 else 0.0,
         'samples': int(len(t)),
-        'gains': {'kp': params['pid.kp'], 'kd': params['pid.kd'], 'ki': params['pid.ki']},
-        **summary,
+        'gains': dict(zip(('kp', 'kd', 'ki'), (float(g) for g in result.gains))),
+        'error_convention': 'e = f_d - f (true contact force)',
     }
+    for name in scenario_metrics(result.scenario, result.period):
+        document[name] = getattr(summary, name)
+    found = problems(result)
+    document.update({
+        'stable': summary.stable,
+        'oscillating': summary.oscillating,
+        'diverged': summary.diverged,
+        'lost_contact': summary.lost_contact,
+        'lost_contact_time': summary.lost_contact_time,
+        'oscillation': summary.oscillation.to_dict(),
+        'state': result.final_state,
+        'faults': [{'time': event.time, 'fault': event.fault, 'reason': event.reason}
+                   for event in result.faults],
+        'transitions': [{'time': record.time, 'from': record.from_state,
+                         'to': record.to_state, 'fault': record.fault,
+                         'reason': record.reason} for record in result.transitions],
+        'problems': list(found),
+        'ok': not found,
+    })
+    return document

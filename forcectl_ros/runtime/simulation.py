@@ -36,6 +36,17 @@ Scenarios
 
 Errors are ``e = f_d - f`` of the true contact force ``f`` (negative when the
 surface pushes the force above ``f_d``).
+
+What the run did
+----------------
+:class:`SimulationSummary` says it with the metrics that mean something for the
+scenario (:func:`scenario_metrics`: no overshoot for a sine), the oscillation the
+error ends with (:func:`forcectl_ros.analysis.oscillation.find_oscillation`: a
+sustained, growing or ringing oscillation of the loop, told apart from the surface's
+own periodic response), the loss of contact and divergence.  Supervised runs also
+record every supervisor transition (:attr:`SimulationResult.transitions`) and so every
+fault with its time and reason (:attr:`SimulationResult.faults`).  :func:`problems`
+turns all that into the lines the CLI prints when it exits with status 1.
 """
 
 import functools
@@ -44,6 +55,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..analysis.oscillation import Oscillation, find_oscillation
 from ..analysis.stepmetrics import step_metrics
 from ..base.errors import ParameterError
 from .control_law import ControlLawSettings, ForceControlLaw
@@ -51,9 +63,13 @@ from .plant import PlantSimulator, Surface
 
 __all__ = [
     'SCENARIOS',
+    'SCENARIO_METRICS',
     'Scenario',
+    'FaultEvent',
     'SimulationSummary',
     'SimulationResult',
+    'problems',
+    'scenario_metrics',
     'LinearSimulation',
     'simulate',
     'simulate_linear',
@@ -65,10 +81,21 @@ __all__ = [
 SCENARIOS = ('step', 'ramp', 'sine', 'surface')
 """Names accepted by :func:`simulate`."""
 
+SCENARIO_METRICS = {
+    'step': ('overshoot_percent', 'settling_time', 'steady_state_error', 'peak_error',
+             'max_abs_force_error'),
+    'ramp': ('steady_state_error', 'peak_error', 'max_abs_force_error'),
+    'periodic': ('error_amplitude', 'peak_error', 'max_abs_force_error'),
+}
+"""The :class:`SimulationSummary` metrics that mean something per kind of scenario
+(``'periodic'``: the ``sine`` scenario and a periodic ``surface``, sine or trapezoid;
+``'ramp'``: the ``ramp`` scenario and an aperiodic ``surface``)."""
+
 _ONSET = 1.0
 _STEP_DURATION = 3.0
 _RAMP_AFTER = 5.0
 _PERIODS = 3
+_REACHED = 0.9   # step: contact is established once the force reached 90 % of f_d
 
 
 def _step_metrics(t, y, final):
@@ -178,15 +205,24 @@ class SimulationSummary:
     max_abs_force_error : float
         Largest ``|f_d - f|`` over the whole run [N].
     stable : bool
-        The oscillation decays: the half peak-to-peak of the error about its
-        straight-line trend in the last window (the last disturbance period,
-        else the last fifth of the run) is below 1.05 times that in the window
-        before (or below 1 mN), contact is kept after the onset, every value
-        is finite.
+        Every value finite, no sustained or growing oscillation at the end
+        (:attr:`oscillation`), contact kept after the onset and no supervisor fault
+        that stopped the loop.
     diverged : bool
-        ``not stable``.
+        A value became non-finite or the error ends in a growing oscillation.
     lost_contact : bool
         The true force dropped to 0 after the onset (step: after first reaching f_d).
+    oscillation : Oscillation
+        The loop's oscillation in the last half of the run after the onset (the
+        surface's periodic response removed): amplitude [N], frequency [Hz],
+        ``sustained``, ``growing``, ``ringing``.
+    lost_contact_time : float
+        First time the true force was 0 after the onset [s] (``nan`` if never).
+    out_of_contact : float
+        Time spent at zero force after the onset [s].
+    stopped_at : float
+        Time a supervisor fault stopped the loop [s] (``nan`` if none); the
+        oscillation is looked for in the record before it.
     """
 
     overshoot_percent: float
@@ -198,6 +234,35 @@ class SimulationSummary:
     stable: bool
     diverged: bool
     lost_contact: bool
+    oscillation: Oscillation = None
+    lost_contact_time: float = math.nan
+    out_of_contact: float = 0.0
+    stopped_at: float = math.nan
+
+    @property
+    def oscillating(self):
+        """True when the run ends in a sustained (or growing) oscillation."""
+        return bool(self.oscillation is not None and self.oscillation.sustained)
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """
+    One fault the supervisor raised during a run.
+
+    Attributes
+    ----------
+    time : float
+        Stamp of the sample that raised it [s].
+    fault : str
+        Fault name (``oscillation``, ``over_force``, ...).
+    reason : str
+        The supervisor's reason text.
+    """
+
+    time: float
+    fault: str
+    reason: str
 
 
 @dataclass(frozen=True)
@@ -227,6 +292,10 @@ class SimulationResult:
         ``(kp, kd, ki)`` used.
     rate : float
         Control rate [Hz].
+    transitions : tuple of Transition
+        Every supervisor state change, oldest first (empty without supervisor).
+    period : float
+        Period of the surface at the tool [s] (``nan`` if not periodic).
     """
 
     t: np.ndarray
@@ -245,11 +314,24 @@ class SimulationResult:
     scenario: str
     gains: tuple
     rate: float
+    transitions: tuple = ()
+    period: float = math.nan
 
     @property
     def error(self):
         """``f_d - f`` of the true force [N]."""
         return self.setpoint - self.true_force
+
+    @property
+    def faults(self):
+        """Every fault raised, oldest first: a tuple of :class:`FaultEvent`."""
+        return tuple(FaultEvent(record.time, record.fault, record.reason)
+                     for record in self.transitions if record.to_state == 'fault')
+
+    @property
+    def final_state(self):
+        """Supervisor state after the last sample (``'contact'`` without supervisor)."""
+        return self.state[-1] if self.state else 'contact'
 
 
 def _gains_tuple(gains, params):
@@ -339,9 +421,12 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
             step(u, v_t)  # the plant's own dt = 1/control.rate (no per-step check)
         states = ('contact',) * n
         faults = ('',) * n
+        transitions = ()
     else:
         states = [''] * n
         faults = [''] * n
+        transitions = []
+        drain = supervisor.drain_transitions
         on_sample = supervisor.on_sample
         u = 0.0
         w = 0.0
@@ -363,6 +448,9 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
             cmd[k] = u
             tan[k] = w
             step(u, w, dt)
+            if k % 50 == 0:  # the supervisor keeps its last 100 transitions
+                transitions += drain()
+        transitions += drain()
         states = tuple(states)
         faults = tuple(faults)
     t = np.arange(n) * dt
@@ -370,13 +458,15 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
                   measured_force=np.array(meas), filtered_force=np.array(filt),
                   command=np.array(cmd), tangential_command=np.array(tan), x=np.array(xs),
                   y=np.array(ys), surface_x=np.array(xd))
+    stops = [record.time for record in transitions if record.to_state == 'fault']
     summary = summarize(scenario, arrays['t'], arrays['setpoint'], arrays['true_force'],
-                        arrays['filtered_force'])
+                        arrays['filtered_force'], stop=stops[0] if stops else None)
     return SimulationResult(**arrays, state=states, fault=faults, summary=summary,
-                            scenario=scenario.name, gains=(kp, kd, ki), rate=rate)
+                            scenario=scenario.name, gains=(kp, kd, ki), rate=rate,
+                            transitions=tuple(transitions), period=scenario.period)
 
 
-def summarize(scenario, t, setpoint, true_force, filtered_force):
+def summarize(scenario, t, setpoint, true_force, filtered_force, *, stop=None):
     """
     Compute the :class:`SimulationSummary` of a run.
 
@@ -386,6 +476,8 @@ def summarize(scenario, t, setpoint, true_force, filtered_force):
         Gives the onset, the period and whether it is a step.
     t, setpoint, true_force, filtered_force : array_like
         Time series [s], [N].
+    stop : float, optional
+        Time a supervisor fault stopped the loop [s].
     """
     t = np.asarray(t, dtype=float)
     r = np.asarray(setpoint, dtype=float)
@@ -399,7 +491,7 @@ def summarize(scenario, t, setpoint, true_force, filtered_force):
     if scenario.name == 'step':
         overshoot, settling = _step_metrics(t, yf, float(r[-1]))
         peak = float(np.max(f) - r[-1])
-        reached = np.nonzero(f >= r)[0]
+        reached = np.nonzero(f >= _REACHED * r)[0]
         after = reached[0] if reached.size else n
     else:
         overshoot, settling = math.nan, math.nan
@@ -411,31 +503,86 @@ def summarize(scenario, t, setpoint, true_force, filtered_force):
         last = tail
     window = e[n - last:]
     amplitude = float(np.max(window) - np.min(window)) / 2.0
-    lost = bool(after < n and np.any(f[after:] <= 0.0))
-    stable = finite and not lost and _decays(e, n, last if math.isfinite(scenario.period)
-                                              else n // 5)
+    off = np.nonzero(f[after:] <= 0.0)[0] if after < n else np.zeros(0, dtype=int)
+    lost = bool(off.size)
+    end = n if stop is None else max(after, min(n, int(np.searchsorted(t, stop))))
+    if finite and after < end:
+        oscillation = find_oscillation(t[:end], e[:end], start=float(t[after]),
+                                       period=scenario.period)
+    else:
+        oscillation = Oscillation(amplitude=math.nan, frequency=math.nan,
+                                  envelope_ratio=math.nan, growth_rate=math.nan,
+                                  periodicity=math.nan, window=0.0, sustained=False,
+                                  growing=False, ringing=False)
+    diverged = not finite or oscillation.growing
+    stable = finite and not lost and not oscillation.sustained and stop is None
     return SimulationSummary(
         overshoot_percent=float(overshoot), settling_time=float(settling),
         steady_state_error=float(np.mean(e[n - tail:])), peak_error=peak,
         error_amplitude=amplitude, max_abs_force_error=float(np.max(np.abs(e))),
-        stable=bool(stable), diverged=not stable, lost_contact=lost)
+        stable=bool(stable), diverged=bool(diverged), lost_contact=lost,
+        oscillation=oscillation,
+        lost_contact_time=float(t[after + off[0]]) if lost else math.nan,
+        out_of_contact=float(off.size * dt),
+        stopped_at=math.nan if stop is None else float(stop))
 
 
-def _decays(e, n, window):
-    window = min(window, n // 2)
-    if window < 4:
-        return True
+def scenario_metrics(scenario, period=math.nan):
+    """
+    Return the names of the :class:`SimulationSummary` metrics that mean something here.
 
-    def swing(segment):
-        # Half peak-to-peak about the straight-line trend (a ramp error is not an oscillation).
-        k = np.arange(len(segment), dtype=float)
-        coeffs = np.polyfit(k, segment, 1)
-        residual = segment - np.polyval(coeffs, k)
-        return float(np.max(residual) - np.min(residual)) / 2.0
+    Parameters
+    ----------
+    scenario : str
+        ``'step'``, ``'ramp'``, ``'sine'`` or ``'surface'``.
+    period : float
+        Period of the surface [s] (``nan``: aperiodic), for ``'surface'``.
 
-    late = swing(e[n - window:])
-    early = swing(e[n - 2 * window:n - window])
-    return late < 1e-3 or late < 1.05 * early
+    Returns
+    -------
+    tuple of str
+    """
+    if scenario == 'step':
+        return SCENARIO_METRICS['step']
+    if scenario == 'sine' or (scenario == 'surface' and math.isfinite(period)):
+        return SCENARIO_METRICS['periodic']
+    return SCENARIO_METRICS['ramp']
+
+
+def problems(result):
+    """
+    Say what went wrong in a run, one line per problem (empty: the run did its task).
+
+    A problem is a value that became non-finite, a sustained or growing oscillation
+    at the end, a loss of contact after the onset, every fault the supervisor raised
+    (time, name, reason) and a supervised run that ends in neither ``contact`` nor a
+    fault (it never reached the surface).
+
+    Parameters
+    ----------
+    result : SimulationResult
+
+    Returns
+    -------
+    tuple of str
+    """
+    summary = result.summary
+    osc = summary.oscillation
+    out = []
+    if summary.diverged and not osc.growing:
+        out.append('diverged: the force became non-finite')
+    if osc.sustained:
+        out.append(f'{"diverged: " if osc.growing else ""}{osc.describe()} '
+                   f'(envelope x{osc.envelope_ratio:.3g} over the last {osc.window:.3g} s)')
+    if summary.lost_contact:
+        out.append(f'lost contact at {summary.lost_contact_time:.4g} s '
+                   f'({summary.out_of_contact:.4g} s at zero force)')
+    for event in result.faults:
+        out.append(f'fault {event.fault} at {event.time:.4g} s: {event.reason}')
+    final = result.final_state
+    if not result.faults and final != 'contact':
+        out.append(f'ended in state {final} (no contact)')
+    return tuple(out)
 
 
 @dataclass(frozen=True)

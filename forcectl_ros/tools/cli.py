@@ -170,8 +170,8 @@ def _analysis_rows(doc):
         ('overshoot', doc['step']['overshoot_percent'], '%'),
         ('settling time (2 %)', doc['step']['settling_time'], 's'),
         (f"ramp surface M = {_fmt(doc['ramp']['rate'])} m/s", None, ''),
-        ('steady-state error', doc['ramp']['steady_state_error'], 'N'),
-        ('peak error', doc['ramp']['peak_error'], 'N'),
+        ('steady-state error e = f_d - f', doc['ramp']['steady_state_error'], 'N'),
+        ('peak |e|', doc['ramp']['peak_error'], 'N'),
         (f"v_max (e_max {_fmt(doc['ramp']['max_force_error'])} N)", doc['ramp']['v_max'], 'm/s'),
         (f"sine surface omega = {_fmt(doc['sine']['omega'])} rad/s", None, ''),
         ('force error amplitude', doc['sine']['force_error_amplitude'], 'N'),
@@ -228,27 +228,125 @@ def _tuning_rows(doc):
     ]
 
 
-_CSV_COLUMNS = ('t', 'setpoint', 'true_force', 'measured_force', 'filtered_force', 'command',
-                'x', 'y', 'surface_x', 'tangential_command')
+CSV_COLUMNS = ['t', 'setpoint', 'true_force', 'measured_force', 'filtered_force', 'command',
+               'x', 'y', 'surface_x', 'tangential_command', 'state', 'fault']
+"""Columns of ``forcectl simulate --csv``, in order: attributes of the
+:class:`~forcectl_ros.runtime.simulation.SimulationResult` (one value per sample; a
+result without one of them leaves its column out).  A feature that records more per
+sample appends its attribute name here."""
 
 
 def write_csv(path, result):
     """
-    Write the arrays of a simulation result as CSV with a header row (full precision).
+    Write the per-sample arrays of a simulation result as CSV with a header row.
 
     Parameters
     ----------
     path : str
         Output file.
     result : SimulationResult
-        Arrays ``t, setpoint, true_force, measured_force, filtered_force, command, x, y,
-        surface_x, tangential_command`` (those it has, in this order).
+        The attributes named in :data:`CSV_COLUMNS` that it has, in that order.
+        Numbers are written at full precision (``%.17g``), texts (``state``,
+        ``fault``: ``''`` = none) as they are.
+
+    Returns
+    -------
+    list of str
+        The columns written.
     """
+    import csv
+
     import numpy as np
 
-    columns = [name for name in _CSV_COLUMNS if getattr(result, name, None) is not None]
-    data = np.column_stack([np.asarray(getattr(result, name), dtype=float) for name in columns])
-    np.savetxt(path, data, delimiter=',', header=','.join(columns), comments='', fmt='%.17g')
+    columns, data = [], []
+    for name in CSV_COLUMNS:
+        values = getattr(result, name, None)
+        if values is None:
+            continue
+        columns.append(name)
+        if isinstance(values, np.ndarray) and values.dtype.kind in 'fiub':
+            data.append(['%.17g' % value for value in values.astype(float).tolist()])
+        else:
+            data.append([str(value) for value in values])
+    with open(path, 'w', newline='', encoding='utf-8') as stream:
+        writer = csv.writer(stream, lineterminator='\n')
+        writer.writerow(columns)
+        writer.writerows(zip(*data))
+    return columns
+
+
+def _check_output_path(option, path):
+    """Refuse an output path whose folder does not exist (before any work is done)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ParameterError(option, f'folder {folder} does not exist (got {path!r})')
+    if os.path.isdir(path):
+        raise ParameterError(option, f'is a folder, not a file (got {path!r})')
+
+
+def _check_plot_path(option, path):
+    """Refuse a plot path whose extension matplotlib cannot write (one line naming ``option``)."""
+    _check_output_path(option, path)
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    formats = sorted(FigureCanvasBase.get_supported_filetypes())
+    extension = os.path.splitext(path)[1].lstrip('.').lower()
+    if extension not in formats:
+        raise ParameterError(option, f'must end in an image format, one of '
+                             f'{", ".join("." + name for name in formats)} (got {path!r})')
+
+
+_SIM_UNITS = {'duration': 's', 'step_size': 's', 'overshoot_percent': '%', 'settling_time': 's',
+              'steady_state_error': 'N', 'peak_error': 'N', 'error_amplitude': 'N',
+              'max_abs_force_error': 'N'}
+_SIM_LABELS = {'overshoot_percent': 'overshoot (filtered force)',
+               'settling_time': 'settling time (2 %)',
+               'steady_state_error': 'steady-state error e',
+               'peak_error': 'peak |e|', 'error_amplitude': 'error amplitude',
+               'max_abs_force_error': 'max |e|'}
+
+
+def _simulation_rows(doc):
+    from ..runtime.simulation import SCENARIO_METRICS
+
+    metrics = {name for names in SCENARIO_METRICS.values() for name in names}
+    gains = doc['gains']
+    rows = [
+        ('scenario', doc['scenario'], ''),
+        ('supervised', doc.get('supervised', False), ''),
+        ('duration', doc['duration'], 's'),
+        ('samples', doc['samples'], ''),
+        ('kp', gains['kp'], '(m/s)/N'),
+        ('kd', gains['kd'], 'm/N'),
+        ('ki', gains['ki'], '(m/s^2)/N'),
+        ('force error e = f_d - f (true force)', None, ''),
+    ]
+    for name, value in doc.items():
+        if name in metrics:
+            if name == 'peak_error' and doc['scenario'] == 'step':
+                rows.append(('overshoot of f over f_d', value, 'N'))
+            else:
+                rows.append((_SIM_LABELS.get(name, name), value, _SIM_UNITS.get(name, '')))
+    osc = doc['oscillation']
+    if osc['sustained'] or osc['ringing']:
+        kind = ('growing' if osc['growing'] else 'sustained' if osc['sustained'] else
+                'ringing (decays)')
+        oscillation = [('oscillation', kind, ''), ('  amplitude', osc['amplitude'], 'N'),
+                       ('  frequency', osc['frequency'], 'Hz'),
+                       ('  envelope end/start', osc['envelope_ratio'],
+                        f"over the last {_fmt(osc['window'])} s")]
+    else:
+        oscillation = [('oscillation', 'none', '')]
+    rows += [('what the run did', None, ''), ('stable', doc['stable'], ''), *oscillation,
+             ('diverged', doc['diverged'], ''), ('lost contact', doc['lost_contact'], '')]
+    if doc['lost_contact']:
+        rows.append(('  first at', doc['lost_contact_time'], 's'))
+    rows.append(('final state', doc['state'], ''))
+    if doc.get('supervised') or doc['faults']:
+        rows.append(('faults', len(doc['faults']) or 'none', ''))
+        rows += [(f"  {event['fault']} at {_fmt(event['time'])} s", event['reason'], '')
+                 for event in doc['faults']]
+    return rows
 
 
 # --------------------------------------------------------------------------------------------
@@ -286,31 +384,52 @@ def _cmd_tune(args):
 
 
 def _cmd_simulate(args):
+    """
+    ``forcectl simulate``: exit 0 when the run did its task, 1 when it did not.
+
+    It did not when :func:`~forcectl_ros.runtime.simulation.problems` finds anything:
+    a sustained or growing oscillation at the end, divergence, a loss of contact after
+    the onset, a supervisor fault, a supervised run that never reached contact.  The
+    table or JSON document is printed either way, then the problems as one line on stderr.
+    """
     from ..runtime.simulation import simulate
 
     params = load_parameters(args.params, args.set)
     if args.duration is not None:
         _positive('--duration', args.duration)
+    if args.csv:
+        _check_output_path('--csv', args.csv)
+    if args.plot:
+        _check_plot_path('--plot', args.plot)
     result = simulate(params, scenario=args.scenario, duration=args.duration,
                       supervised=args.supervised)
+    outputs = {}
     if args.csv:
-        write_csv(args.csv, result)
+        columns = write_csv(args.csv, result)
+        outputs['csv'] = {'path': os.path.abspath(args.csv), 'rows': int(len(result.t)),
+                          'columns': columns}
     if args.plot:
         from .plots import save_figure, simulation_figure
 
         save_figure(simulation_figure(result, title=f'{args.scenario} scenario'), args.plot)
+        outputs['plot'] = {'path': os.path.abspath(args.plot)}
     doc = simulation_summary(params, result)
     doc['scenario'] = args.scenario
     doc['supervised'] = bool(args.supervised)
-    rows = [(key.replace('_', ' '), value, _SIM_UNITS.get(key, '')) for key, value in doc.items()
-            if isinstance(value, (int, float, str, bool))]
-    _emit(args, doc, rows, f'forcectl simulate --scenario {args.scenario}')
+    doc['outputs'] = outputs
+    _emit(args, doc, _simulation_rows(doc), f'forcectl simulate --scenario {args.scenario}')
+    if not args.json:
+        if 'csv' in outputs:
+            sys.stdout.write(f"CSV written to {outputs['csv']['path']} "
+                             f"({outputs['csv']['rows']} rows: "
+                             f"{','.join(outputs['csv']['columns'])})\n")
+        if 'plot' in outputs:
+            sys.stdout.write(f"plot written to {outputs['plot']['path']}\n")
+    if doc['problems']:
+        sys.stdout.flush()
+        _error('simulate: ' + '; '.join(doc['problems']))
+        return EXIT_FAILURE
     return EXIT_OK
-
-
-_SIM_UNITS = {'duration': 's', 'step_size': 's', 'overshoot_percent': '%', 'settling_time': 's',
-              'steady_state_error': 'N', 'peak_error': 'N', 'error_amplitude': 'N',
-              'max_abs_force_error': 'N'}
 
 
 def _cmd_report(args):

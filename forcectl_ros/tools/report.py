@@ -292,8 +292,8 @@ def _simulation_section(params, analysis, results):
             rows.append((scenario, 'settling time [s]', analysis['step']['settling_time'],
                          summary.settling_time, 'filtered force, 2 % band'))
         elif scenario == 'ramp':
-            rows.append((scenario, '|e_ss| [N]', analysis['ramp']['steady_state_error'],
-                         abs(summary.steady_state_error), 'M/Kp; the ramp pushes f above f_d'))
+            rows.append((scenario, 'e_ss = f_d - f [N]', analysis['ramp']['steady_state_error'],
+                         summary.steady_state_error, '-M/Kp: the ramp pushes f above f_d'))
         elif scenario == 'sine':
             rows.append((scenario, 'error amplitude [N]',
                          analysis['sine']['force_error_amplitude'], summary.error_amplitude,
