@@ -104,3 +104,36 @@ def test_real_time_plant_holds_still_when_commands_stop(ros):
     steps = node.steps
     ros.spin_until(lambda: node.steps > steps + 200, 10.0, '200 more steps')
     assert abs(node.plant.x - x) < 1e-7
+
+
+def test_a_surface_switch_over_the_parameter_service_makes_no_force_step(ros):
+    # The demo's sine -> ramp switch, at a point where the sine is far from zero (4.7 mm):
+    # replacing the profile outright made the force jump by K * 4.7 mm = 14 N.
+    node, _ = _plant(ros, **{'lockstep': True, 'plant.initial_penetration': 50.0 / 3000.0,
+                             'surface.profile': 'sine', 'surface.amplitude': 0.01,
+                             'surface.wavelength': 0.025, 'surface.start': 0.0})
+    client = ros.client_node
+    pub = client.create_publisher(Twist, 'cmd_vel', 10)
+    truths = []
+
+    def on_wrench(msg):
+        cmd = Twist()
+        cmd.linear.y = 0.01
+        pub.publish(cmd)
+
+    client.create_subscription(WrenchStamped, 'wrench', on_wrench, SENSOR_QOS)
+    client.create_subscription(Float64MultiArray, '/sim_plant/truth',
+                               lambda msg: truths.append(list(msg.data)), STATE_QOS)
+    # Slide 2 mm (a fifth of a wavelength: x_d = 10 mm * sin(0.5 rad)) before the switch.
+    ros.spin_until(lambda: node.plant.y >= 0.002, 60.0, 'the tool 2 mm along the sine')
+    before = node.plant.surface_x
+    assert before > 0.004
+    assert all(r.successful for r in ros.set_parameters('sim_plant', {
+        'surface.profile': 'ramp', 'surface.slope': 0.314, 'surface.start': node.plant.y}))
+    switched = len(truths)
+    ros.spin_until(lambda: len(truths) >= switched + 200, 30.0, '200 samples on the ramp')
+    forces = [row[1] for row in truths]
+    steps = [abs(b - a) for a, b in zip(forces, forces[1:])]
+    # 10 um per sample along surfaces of slope <= 2.52: at most 0.076 N per sample.
+    assert max(steps) < 0.08, max(steps)
+    assert node.plant.surface_offset == pytest.approx(before, abs=2e-4)

@@ -251,3 +251,45 @@ def test_supervised_simulation_is_the_documented_sample_loop(params):
         plant.step(command.normal, command.tangential, 0.001)
     assert np.array_equal(result.command, normal)
     assert np.array_equal(result.tangential_command, tangential)
+
+
+SWITCHES = [
+    (Surface('sine', amplitude=0.01, wavelength=0.025), Surface('ramp', slope=0.314)),
+    (Surface('ramp', slope=0.314), Surface('sine', amplitude=0.01, wavelength=0.025)),
+    (Surface('sine', amplitude=0.01, wavelength=0.025), Surface('flat')),
+    (Surface('flat'), Surface('trapezoid', slope=0.5, amplitude=0.004, wavelength=0.05,
+                              start=-0.001)),
+]
+
+
+@pytest.mark.parametrize('old, new', SWITCHES, ids=['sine-ramp', 'ramp-sine', 'sine-flat',
+                                                    'flat-trapezoid'])
+@pytest.mark.parametrize('switch_y', [0.0031, 0.0117])
+def test_a_surface_change_at_run_time_is_continuous_under_the_tool(old, new, switch_y):
+    # The tool slides at 0.01 m/s pressed 50/3000 m in; the surface changes at switch_y.
+    plant = PlantSimulator(surface=old, initial_penetration=50.0 / 3000.0,
+                           tangential_velocity=0.01)
+    forces = []
+    while plant.y < switch_y:
+        plant.step(0.0, 0.01)
+        forces.append(plant.true_force)
+    before = plant.surface_x
+    jump = 3000.0 * (new.height(plant.y) - before)     # what replacing it outright does
+    offset = plant.set_surface(new)
+    assert plant.surface_x == pytest.approx(before, abs=1e-15)
+    assert offset == pytest.approx(before - new.height(plant.y), abs=1e-15)
+    for _ in range(20):
+        plant.step(0.0, 0.01)
+        forces.append(plant.true_force)
+    steps = np.abs(np.diff(forces))
+    # Each 1 ms step moves the tool 10 um: the force changes by at most K * slope * 10 um.
+    assert np.max(steps) <= 3000.0 * 2.52 * 1e-5 + 1e-9
+    assert plant.surface_x == pytest.approx(new.height(plant.y) + offset, abs=1e-15)
+    if abs(jump) > 1.0:
+        raw = PlantSimulator(surface=old, initial_penetration=50.0 / 3000.0,
+                             tangential_velocity=0.01)
+        while raw.y < switch_y:
+            raw.step(0.0, 0.01)
+        previous = raw.true_force
+        raw.set_surface(new, continuous=False)
+        assert raw.true_force - previous == pytest.approx(jump, rel=1e-9)

@@ -17,6 +17,13 @@ stamped ``t0 + n/sensor.rate`` (ROS time of the start plus the simulated
 time).  A command older than ``command.timeout`` (receive time) counts as zero
 velocity, so a dead controller leaves the plant holding still.
 
+Surface
+-------
+``surface.*`` change at run time; the change is continuous under the tool
+(:meth:`~forcectl_ros.runtime.plant.PlantSimulator.set_surface`: the new profile is
+shifted to the height at the tool now, reported as ``surface_offset`` in
+``/diagnostics``), so a switch from a sine to a ramp makes no step in the force.
+
 Lockstep (``lockstep: true``): sample ``k`` is published, the plant waits for
 the next command, steps once with it and publishes sample ``k+1``; the run is
 deterministic and as fast as the loop allows.  Sample 0 goes out once the
@@ -143,7 +150,10 @@ class SimPlantNode(Node):
     def _apply(self, params, changed):
         plant = self.plant
         if any(key.startswith('surface.') for key in changed):
-            plant.surface = Surface.from_params(params)
+            # Continuous under the tool: the new profile is shifted to the height there now.
+            offset = plant.set_surface(Surface.from_params(params))
+            self.get_logger().info(f'surface changed at y={plant.y:.6f} m: offset '
+                                   f'{offset:.6g} m keeps x_d={plant.surface_x:.6g} m')
         plant.stiffness = float(params['plant.stiffness'])
         plant.robot_time_constant = float(params['plant.robot_time_constant'])
         plant.noise_std = float(params['sensor.noise_std'])
@@ -247,6 +257,7 @@ class SimPlantNode(Node):
             ('x', f'{plant.x:.9f}'),
             ('y', f'{plant.y:.9f}'),
             ('surface_x', f'{plant.surface_x:.9f}'),
+            ('surface_offset', f'{plant.surface_offset:.9f}'),
             ('clock_rebases', str(self._rebases)),
         ]
         status.values = [KeyValue(key=key, value=value) for key, value in values]

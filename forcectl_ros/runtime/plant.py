@@ -23,6 +23,14 @@ Euler like the paper's Simulink ``ode1`` (velocity state ``v``)::
 The sensor returns the true force of ``n = round(delay / dt)`` steps ago (the
 transport delay as a sample buffer: 8 ms = 8 samples at 1 kHz), plus the
 constant ``sensor.bias`` and seeded Gaussian noise ``sensor.noise_std``.
+
+A surface changed while the plant runs (:meth:`PlantSimulator.set_surface`, the
+``sim_plant`` node's ``surface.*`` parameters) is continuous under the tool: the
+new profile is shifted by ``offset = x_d,old(y) - x_d,new(y)`` at the tool's
+position ``y`` at the change, so the height and the contact force do not jump
+(only their slope changes, as when the tool passes from one part of a real
+surface to the next).  The offset stays until the next change
+(:attr:`PlantSimulator.surface_offset`) and is part of ``surface_x``.
 """
 
 import math
@@ -204,6 +212,7 @@ class PlantSimulator:
         self._y = float(y0)
         self._vy = float(tangential_velocity)
         self._t = 0.0
+        self._offset = 0.0
         self._xd = self.surface.height(self._y)
         self._f = self._force()
         self._buffer = deque([self._f] * self.delay_samples)
@@ -283,7 +292,7 @@ class PlantSimulator:
         self._vx = vx + a * (v_normal - vx)
         self._vy = vy + a * (v_tangential - vy)
         self._t += dt
-        self._xd = xd = self.surface.height(self._y)
+        self._xd = xd = self.surface.height(self._y) + self._offset
         pen = self._x + xd  # as _force(), inlined: this runs every sample
         f = self.stiffness * pen if pen > 0.0 else 0.0
         self._f = f
@@ -299,6 +308,38 @@ class PlantSimulator:
             measured = delayed + self.bias
         self._measured = measured
         return measured
+
+    def set_surface(self, surface, *, continuous=True):
+        """
+        Replace the surface while the plant runs.
+
+        Parameters
+        ----------
+        surface : Surface
+            The new profile.
+        continuous : bool
+            Shift the new profile so that its height at the tool's current ``y``
+            equals the height there now (no jump of ``x_d`` nor of the force); the
+            shift is :attr:`surface_offset`.  ``False``: the profile as given
+            (offset 0; the force jumps by ``K`` times the height difference).
+
+        Returns
+        -------
+        float
+            The new :attr:`surface_offset` [m].
+        """
+        if not isinstance(surface, Surface):
+            raise TypeError(f'surface must be a Surface (got {type(surface).__name__})')
+        self._offset = (self._xd - surface.height(self._y)) if continuous else 0.0
+        self.surface = surface
+        self._xd = surface.height(self._y) + self._offset
+        self._f = self._force()
+        return self._offset
+
+    @property
+    def surface_offset(self):
+        """Shift of the surface profile since the last :meth:`set_surface` [m]."""
+        return self._offset
 
     def snapshot(self):
         """
