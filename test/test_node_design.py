@@ -83,6 +83,18 @@ def test_infeasible_request_answers_false_with_the_reason(ros):
         design_summary(resolve(values))
 
 
+def test_unmet_sampled_constraints_answer_false_with_the_reason(ros):
+    # 0.068 m/s would pass with the continuous margins (0.0686 m/s), not on the loop that
+    # runs at control.rate (0.0676 m/s): no solution, nothing pushed
+    values = _paper('force_design', **{'task.tangential_velocity': 0.068,
+                                       'design.apply_to': 'force_controller'})
+    ros.add(DesignServiceNode(context=ros.context, parameter_overrides=_overrides(values)))
+    reply, _ = _design(ros)
+    assert not reply.success
+    assert reply.message.startswith('infeasible: task.tangential_velocity: 0.068 m/s exceeds')
+    assert 'on the loop sampled at 1000 Hz' in reply.message
+
+
 def test_apply_to_sets_the_controller_gains(ros):
     controller = ros.add(ForceControllerNode(
         context=ros.context,

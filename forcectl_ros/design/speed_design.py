@@ -29,23 +29,26 @@ Objective per ``surface.profile``
 
 Constraints and search
 ----------------------
-The constraints are the continuous exact-delay margins
-(:func:`forcectl_ros.analysis.margins.stability_margins`), the model of the paper and of
-``forcectl analyze``: ``GM >= design.min_gain_margin``, ``PM >= design.min_phase_margin_deg``
-and a stable loop.  The discrete margins at ``control.rate``
-(:func:`forcectl_ros.analysis.margins.discrete_margins`, the law as it runs) are reported beside
-them with ``discrete_meets_constraints``; they are not constraints: at 1 kHz the sampled
-PD of Table 1 has GM 3.38 instead of 3.58, a difference the check simulation (sampled,
-nonlinear) covers.  Requiring them would make Table 1's PD (PM 45.03 deg continuous,
-44.1 deg sampled) infeasible at the paper's own 45 deg.
+The controller runs sampled at ``control.rate``, so the constraints are the margins of the
+sampled loop as it runs (:func:`forcectl_ros.analysis.margins.discrete_margins`: the robot
+behind the command's hold, the delayed force sample, then the control law's filter,
+backward-difference derivative with ``pid.derivative_filter_time_constant`` and
+forward-Euler integral): ``GM >= design.min_gain_margin``, ``PM >= design.min_phase_margin_deg``
+and a stable sampled loop, met exactly (no tolerance) by every returned design.  The
+continuous exact-delay margins (:func:`forcectl_ros.analysis.margins.stability_margins`), the
+model of the paper and of ``forcectl analyze``, are reported beside them with
+``continuous_meets_constraints``.  At 1 kHz sampling costs the paper's PD about a degree of
+phase (Table 1's PD: PM 45.03 deg continuous, 44.08 deg sampled), so Table 1's PD does not
+meet the paper's own 45 deg on the loop that runs, and the design binds the sampled phase
+margin at a slightly lower gain than a continuous design would.
 
 The search is in log-gain space: a coarse grid (``Kp`` by the shape ratios ``Kd/Kp`` and
 ``Ki/Kp``) finds the feasible region, the best feasible points start
 :func:`scipy.optimize.minimize` (SLSQP, margins as inequality constraints), and the best
 feasible point visited is kept.  The ramp objective runs on the vectorised fine-step loop
 (:func:`forcectl_ros.design.tuning.loop_filter`, 0.4 ms step); the reported ``v_max`` is
-recomputed with :mod:`forcectl_ros.analysis.disturbance`.  ``binding_constraint`` names the margins
-within 1 % of their minimum at the optimum: ``'gain_margin'``, ``'phase_margin'``,
+recomputed with :mod:`forcectl_ros.analysis.disturbance`.  ``binding_constraint`` names the sampled
+margins within 1 % of their minimum at the optimum: ``'gain_margin'``, ``'phase_margin'``,
 ``'both'`` or ``'none'`` (an interior optimum).
 
 Check and infeasibility
@@ -55,12 +58,16 @@ nonlinear loop the nodes run) on the configured surface at the designed speed
 ``v_check = min(v_max, command.max_velocity)``: the error there should just reach
 ``e_max``, the sharpest test of the prediction.  ``check.passed`` requires a stable run that
 keeps contact with a peak error at most ``(1 + CHECK_TOLERANCE) e_max``.  On a flat surface
-the set-point step is simulated and its steady error must be within ``e_max``.
+the set-point step is simulated and its steady error must be within ``e_max``.  ``v_max`` is
+the paper's continuous disturbance model, so the sampled check errs a little above ``e_max``
+at it (0.6 % at 1 kHz for the paper's PD, 7.8 % at 200 Hz); a failed check makes
+``forcectl design`` exit 1 with the document printed.
 
 :class:`~forcectl_ros.base.errors.InfeasibleDesignError` is raised (one line naming the
-constraint) when no gains of the structure meet the margins, or when
-``task.tangential_velocity`` exceeds the largest feasible ``v_max`` (the task as configured
-cannot be done within ``e_max``).
+constraint, the sample rate and how close the search came) when no gains of the structure
+meet the sampled margins, or when ``task.tangential_velocity`` exceeds the largest feasible
+``v_max`` (the task as configured cannot be done within ``e_max``): a result that does not
+meet the constraints is no solution, and ``forcectl design`` exits 1.
 """
 
 import math
@@ -90,6 +97,7 @@ _SEARCH_STEP = 4e-4       # fine step of the ramp objective during the search [s
 _LOG_BOUND = 9.0          # Kp stays within e^9 of Kp_ref
 _TD_RANGE = (0.002, 200.0)   # derivative time Kd/Kp in units of tau
 _TI_RANGE = (0.005, 2.0)     # integral time Kp/Ki [s]
+_INSIDE = 1e-7               # relative slack the optimiser aims at inside the constraints
 
 
 @dataclass(frozen=True)
@@ -159,11 +167,11 @@ class DesignResult:
     gains : PidGains
         Designed gains.
     margins : Margins
-        Continuous exact-delay margins (the constraints).
+        Continuous exact-delay margins (reported).
     discrete : Margins
-        Margins of the law sampled at ``control.rate`` (reported).
+        Margins of the law sampled at ``control.rate`` (the constraints).
     discrete_meets_constraints : bool
-        The sampled margins also meet both minima.
+        The sampled margins meet both minima (true for every returned design).
     v_max : float
         Largest tangential speed keeping the true-force error within ``e_max`` [m/s];
         ``inf`` on a flat surface.
@@ -186,6 +194,10 @@ class DesignResult:
         The simulation check.
     evaluations : int
         Objective evaluations of the search.
+    rate : float
+        ``control.rate``, the sample rate of the constrained loop [Hz].
+    continuous_meets_constraints : bool
+        The continuous margins meet both minima too (reported, not required).
     """
 
     structure: str
@@ -204,6 +216,8 @@ class DesignResult:
     min_phase_margin_deg: float
     check: DesignCheck
     evaluations: int = field(default=0)
+    rate: float = field(default=math.nan)
+    continuous_meets_constraints: bool = field(default=False)
 
     def to_dict(self):
         """
@@ -217,16 +231,22 @@ class DesignResult:
         dict
             ``gains {kp, kd, ki}``, ``gain_margin``, ``gain_margin_db``,
             ``phase_crossover_frequency``, ``phase_margin_deg``, ``gain_crossover_frequency``,
-            ``stiffness_max``, ``kp_only_gain_margin``, ``discrete {gain_margin,
-            phase_margin_deg}``, ``v_max``, ``binding_constraint``, ``check {...}``, the
-            context fields and ``discrete_meets_constraints``.
+            ``stiffness_max``, ``kp_only_gain_margin`` (continuous loop), ``discrete
+            {gain_margin, phase_margin_deg, rate, stable, gain_margin_db,
+            phase_crossover_frequency, gain_crossover_frequency, stiffness_max,
+            kp_only_gain_margin}`` (the sampled loop: the constraints), ``v_max``,
+            ``binding_constraint``, ``check {...}``, the context fields,
+            ``discrete_meets_constraints`` and ``continuous_meets_constraints``.
         """
         m, d = self.margins, self.discrete
         return {
             'structure': self.structure,
             'gains': {'kp': self.gains.kp, 'kd': self.gains.kd, 'ki': self.gains.ki},
             **m.to_dict(),
-            'discrete': {'gain_margin': d.gain_margin, 'phase_margin_deg': d.phase_margin_deg},
+            'discrete': {'gain_margin': d.gain_margin, 'phase_margin_deg': d.phase_margin_deg,
+                         'rate': self.rate, 'stable': d.stable,
+                         **{k: v for k, v in d.to_dict().items()
+                            if k not in ('gain_margin', 'phase_margin_deg')}},
             'v_max': self.v_max,
             'binding_constraint': self.binding_constraint,
             'check': {name: getattr(self.check, name)
@@ -239,6 +259,7 @@ class DesignResult:
             'min_gain_margin': self.min_gain_margin,
             'min_phase_margin_deg': self.min_phase_margin_deg,
             'discrete_meets_constraints': self.discrete_meets_constraints,
+            'continuous_meets_constraints': self.continuous_meets_constraints,
         }
 
 
@@ -267,12 +288,29 @@ class _Task:
                 or (self.profile == 'sine' and self.amplitude == 0.0))
         self.kind = 'flat' if flat else ('sine' if self.profile == 'sine' else 'ramp')
         self.objective = 'max_sine_frequency' if self.kind == 'sine' else 'min_ramp_error'
-        self.margins = MarginCache(self.plant)
+        self.rate = _number(params, 'control.rate', low=0.0)
+        self.derivative_on = params.get('pid.derivative_on', 'error')
+        self.derivative_filter = float(params.get('pid.derivative_filter_time_constant', 0.0))
+        self.margins = MarginCache(self.plant)   # continuous: reported
+        self._sampled = {}
         self.value_cache = {}
 
+    def sampled(self, gains):
+        """Margins of the law sampled at ``control.rate`` (the constraints), memoised."""
+        key = (gains.kp, gains.kd, gains.ki)
+        margins = self._sampled.get(key)
+        if margins is None:
+            margins = self._sampled[key] = discrete_margins(
+                self.plant, gains, self.rate, self.derivative_on,
+                derivative_filter_time_constant=self.derivative_filter)
+        return margins
+
     def slack(self, gains):
-        """Relative constraint slacks ``(GM/GMmin - 1, PM/PMmin - 1)``; < 0 if violated."""
-        m = self.margins(gains)
+        """Relative slacks ``(GM/GMmin - 1, PM/PMmin - 1)`` of the sampled loop; < 0 violated."""
+        return self.slack_of(self.sampled(gains))
+
+    def slack_of(self, m):
+        """Return the slacks of given margins."""
         if not m.stable:
             return -1.0, -1.0
         gm = min(m.gain_margin, 1e6) / self.min_gm - 1.0
@@ -280,9 +318,13 @@ class _Task:
               if math.isfinite(m.phase_margin_deg) else 1.0)
         return gm, pm
 
-    def feasible(self, gains, tolerance=1e-6):
-        gm, pm = self.slack(gains)
-        return gm >= -tolerance and pm >= -tolerance
+    def meets(self, margins):
+        """Both minima met exactly, by a stable loop."""
+        return bool(margins.stable and margins.gain_margin >= self.min_gm
+                    and margins.phase_margin_deg >= self.min_pm)
+
+    def feasible(self, gains):
+        return self.meets(self.sampled(gains))
 
     def cost(self, gains):
         """Objective to minimise (search model): log of the error per unit speed."""
@@ -301,7 +343,7 @@ class _Task:
         return self.value_cache[key]
 
     def _pieces(self, gains):
-        m = self.margins(gains)
+        m = self.sampled(gains)
         if not m.stable:
             return (50.0,)
         if self.kind == 'sine':
@@ -412,9 +454,9 @@ def _search(task):
     grid = space.grid()
     slacks = np.array([task.slack(space.gains(x)) for x in grid])
     ok_gm, ok_pm = slacks[:, 0] >= 0.0, slacks[:, 1] >= 0.0
-    feasible = ok_gm & ok_pm
+    feasible = np.array([task.feasible(space.gains(x)) for x in grid])
     if not np.any(feasible):
-        raise InfeasibleDesignError(_no_margin_reason(task, ok_gm, ok_pm))
+        raise InfeasibleDesignError(_no_margin_reason(task, space, grid, ok_gm, ok_pm))
     candidates = grid[feasible]
     costs = np.array([task.cost(space.gains(x)) for x in candidates])
     order = np.argsort(costs)
@@ -441,7 +483,9 @@ def _search(task):
         gains = space.gains(z[:-1])
         consider(z[:-1])
         pieces = task.pieces(gains)
-        return np.array([*task.slack(gains), *(z[-1] - value for value in pieces)])
+        # aim just inside the constraints: a converged point meets them exactly
+        return np.array([*(value - _INSIDE for value in task.slack(gains)),
+                         *(z[-1] - value for value in pieces)])
 
     bounds = space.bounds + [(None, None)]
     # two starts: the best grid point and the best one of another shape (another basin)
@@ -457,15 +501,24 @@ def _search(task):
     return best[1]
 
 
-def _no_margin_reason(task, ok_gm, ok_pm):
+def _no_margin_reason(task, space, grid, ok_gm, ok_pm):
     name = f'no {task.structure} gains'
+    loop = f'on the loop sampled at {task.rate:g} Hz (control.rate)'
+    margins = [task.sampled(space.gains(x)) for x in grid]
+    stable = [m for m in margins if m.stable]
+    if not stable:
+        return (f'design.min_gain_margin: {name} searched give a stable loop {loop}')
+    best_gm = max(m.gain_margin for m in stable)
+    best_pm = max(m.phase_margin_deg for m in stable)
     if not np.any(ok_pm):
         return (f'design.min_phase_margin_deg: {name} reach a phase margin of '
-                f'{task.min_pm:g} deg')
+                f'{task.min_pm:g} deg {loop} (best searched: {best_pm:.4g} deg)')
     if not np.any(ok_gm):
-        return f'design.min_gain_margin: {name} reach a gain margin of {task.min_gm:g}'
+        return (f'design.min_gain_margin: {name} reach a gain margin of {task.min_gm:g} '
+                f'{loop} (best searched: {best_gm:.4g})')
     return (f'design.min_gain_margin, design.min_phase_margin_deg: {name} reach a gain '
-            f'margin of {task.min_gm:g} and a phase margin of {task.min_pm:g} deg together')
+            f'margin of {task.min_gm:g} and a phase margin of {task.min_pm:g} deg together '
+            f'{loop}')
 
 
 def _binding(task, gains):
@@ -522,14 +575,15 @@ def design(params):
     Returns
     -------
     DesignResult
-        Gains, margins (continuous and sampled), ``v_max``, the binding constraint and the
-        simulation check.
+        Gains, margins (sampled: the constraints, met; continuous: reported), ``v_max``,
+        the binding constraint and the simulation check.
 
     Raises
     ------
     InfeasibleDesignError
-        If no gains meet the margin constraints, or if ``task.tangential_velocity``
-        exceeds the largest ``v_max`` they allow (the message names the constraint).
+        If no gains meet the margin constraints on the loop sampled at ``control.rate``,
+        or if ``task.tangential_velocity`` exceeds the largest ``v_max`` they allow (the
+        message names the constraint).
     ParameterError
         For a bad parameter value.
 
@@ -541,25 +595,30 @@ def design(params):
     task = _Task(params)
     gains = _search(task)
     margins = task.margins(gains)
+    discrete = task.sampled(gains)
+    if not task.meets(discrete):  # the search keeps feasible points only: a safety net
+        key = ('design.min_gain_margin' if not discrete.gain_margin >= task.min_gm
+               else 'design.min_phase_margin_deg')
+        raise InfeasibleDesignError(
+            f'{key}: the {task.structure} design misses the margins '
+            f'on the loop sampled at {task.rate:g} Hz (GM {discrete.gain_margin:.4g}, '
+            f'PM {discrete.phase_margin_deg:.4g} deg)')
     v_max = task.v_max(gains)
     binding = _binding(task, gains)
     if task.v_task > v_max:
         raise InfeasibleDesignError(
             f'task.tangential_velocity: {task.v_task:g} m/s exceeds v_max = {v_max:.4g} m/s, '
             f'the fastest {task.structure} design with design.min_gain_margin '
-            f'{task.min_gm:g} and design.min_phase_margin_deg {task.min_pm:g} keeping the '
-            f'force error within {task.e_max:g} N ({binding} binding)')
-    rate = float(params['control.rate'])
-    derivative_on = params.get('pid.derivative_on', 'error')
-    discrete = discrete_margins(task.plant, gains, rate, derivative_on)
-    discrete_ok = bool(discrete.stable and discrete.gain_margin >= task.min_gm
-                       and discrete.phase_margin_deg >= task.min_pm)
+            f'{task.min_gm:g} and design.min_phase_margin_deg {task.min_pm:g} on the loop '
+            f'sampled at {task.rate:g} Hz keeping the force error within {task.e_max:g} N '
+            f'({binding} binding)')
     check = _check(params, task, gains, v_max)
     return DesignResult(
         structure=task.structure, profile=task.profile, gains=gains, margins=margins,
-        discrete=discrete, discrete_meets_constraints=discrete_ok, v_max=v_max,
+        discrete=discrete, discrete_meets_constraints=True, v_max=v_max,
         binding_constraint=binding, objective=task.objective, max_force_error=task.e_max,
         tangential_velocity=task.v_task,
         predicted_error=task.predicted_error(gains, task.v_task),
         min_gain_margin=task.min_gm, min_phase_margin_deg=task.min_pm, check=check,
-        evaluations=len(task.value_cache))
+        evaluations=len(task.value_cache), rate=task.rate,
+        continuous_meets_constraints=task.meets(margins))

@@ -107,7 +107,7 @@ def format_table(rows, title=None):
         The table, lines separated by newlines.
     """
     rows = list(rows)
-    width = max([len(row[0]) for row in rows] + [8])
+    width = max([len(row[0]) for row in rows if row[1] is not None or row[2]] + [8])
     lines = [title] if title else []
     for name, value, unit in rows:
         if value is None and not unit:
@@ -186,20 +186,36 @@ def _analysis_rows(doc):
 
 
 def _design_rows(doc):
-    gains = doc['gains']
+    gains, sampled = doc['gains'], doc['discrete']
+    minimum_gm, minimum_pm = _fmt(doc['min_gain_margin']), _fmt(doc['min_phase_margin_deg'])
+
+    def verdict(ok):
+        return 'yes' if ok else 'NO'
+
     rows = [
         (f"{doc['structure']} gains", None, ''),
         ('kp', gains['kp'], '(m/s)/N'),
         ('kd', gains['kd'], 'm/N'),
         ('ki', gains['ki'], '(m/s^2)/N'),
-        ('stability', None, ''),
-        *_margin_rows(doc),
-        ('discrete gain margin', doc['discrete']['gain_margin'], ''),
+        (f"sampled loop at {_fmt(sampled['rate'])} Hz (control.rate): the constraints",
+         None, ''),
+        ('gain margin', sampled['gain_margin'], f'(min {minimum_gm})'),
+        ('phase margin', sampled['phase_margin_deg'], f'deg (min {minimum_pm})'),
+        ('gain margin', sampled['gain_margin_db'], 'dB'),
+        ('phase crossover', sampled['phase_crossover_frequency'], 'rad/s'),
+        ('gain crossover', sampled['gain_crossover_frequency'], 'rad/s'),
+        ('meets the constraints', verdict(doc['discrete_meets_constraints']), ''),
+        ("continuous loop, exact delay (the paper's model): reported", None, ''),
+        ('gain margin', doc['gain_margin'], f'(min {minimum_gm})'),
+        ('phase margin', doc['phase_margin_deg'], f'deg (min {minimum_pm})'),
+        *[row for row in _margin_rows(doc)
+          if row[0] not in ('gain margin', 'phase margin') or row[2] == 'dB'],
+        ('meets the constraints', verdict(doc.get('continuous_meets_constraints')), ''),
         ('task', None, ''),
         ('surface profile', doc.get('profile', '-'), ''),
         ('objective', doc.get('objective', '-'), ''),
         ('v_max', doc['v_max'], 'm/s'),
-        ('binding constraint', doc['binding_constraint'], ''),
+        ('binding constraint', doc['binding_constraint'], '(sampled loop)'),
         ('simulated check', None, ''),
     ]
     for key, value in doc['check'].items():
@@ -362,8 +378,16 @@ def _cmd_analyze(args):
 
 def _cmd_design(args):
     params = load_parameters(args.params, args.set)
-    doc = design_summary(params)
+    doc = design_summary(params)  # InfeasibleDesignError (constraints not met): exit 1
     _emit(args, doc, _design_rows(doc), 'forcectl design')
+    check = doc['check']
+    if not check['passed']:  # the simulation contradicts the design: say so, exit 1
+        _error(f"design check failed: the simulated {check['metric'].replace('_', ' ')} "
+               f"{_fmt(check['simulated_error'])} N at {_fmt(check['tangential_velocity'])} m/s "
+               f"exceeds e_max {_fmt(check['max_force_error'])} N by more than "
+               f"{_fmt(100.0 * check['tolerance'])} %" if check['stable'] else
+               'design check failed: the simulated loop did not settle or lost contact')
+        return EXIT_FAILURE
     return EXIT_OK
 
 

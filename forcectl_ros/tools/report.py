@@ -243,13 +243,19 @@ def _analysis_section(doc):
 
 
 def _design_section(doc):
-    gains = doc['gains']
+    gains, sampled = doc['gains'], doc['discrete']
+    minimum_pm = doc['min_phase_margin_deg']
     rows = [('structure', doc.get('structure'), ''), ('kp', gains['kp'], '(m/s)/N'),
             ('kd', gains['kd'], 'm/N'), ('ki', gains['ki'], '(m/s^2)/N'),
-            ('gain margin', doc['gain_margin'], '-'),
-            ('gain margin', doc['gain_margin_db'], 'dB'),
-            ('phase margin', doc['phase_margin_deg'], 'deg'),
-            ('discrete gain margin', doc['discrete']['gain_margin'], '-'),
+            (f"sampled gain margin at {format_value(sampled.get('rate'))} Hz (constraint "
+             f">= {format_value(doc['min_gain_margin'])})", sampled['gain_margin'], '-'),
+            (f'sampled phase margin (constraint >= {format_value(minimum_pm)} deg)',
+             sampled['phase_margin_deg'], 'deg'),
+            ('sampled loop meets the constraints', doc['discrete_meets_constraints'], ''),
+            ('continuous gain margin (reported)', doc['gain_margin'], '-'),
+            ('continuous gain margin (reported)', doc['gain_margin_db'], 'dB'),
+            ('continuous phase margin (reported)', doc['phase_margin_deg'], 'deg'),
+            ('continuous loop meets them too', doc.get('continuous_meets_constraints'), ''),
             ('v_max', doc['v_max'], 'm/s'),
             ('binding constraint', doc['binding_constraint'], '')]
     for key, value in doc.get('check', {}).items():
