@@ -1,15 +1,18 @@
 #!/usr/bin/env python3
 """
-Write the parameter tables of docs/nodes.md from the one schema (forcectl_ros.base.params).
+Write the parameter tables of the documents from the one schema (forcectl_ros.base.params).
 
-Each table sits between ``<!-- BEGIN PARAMS <node> -->`` and ``<!-- END PARAMS <node> -->``
-and is replaced in place.  ``--check`` only compares and exits 1 if a table is stale
-(the test suite runs it, so the document never drifts from the schema).
+Each table sits between ``<!-- BEGIN PARAMS <node> [<prefix> ...] -->`` and
+``<!-- END PARAMS <node> [<prefix> ...] -->`` and is replaced in place: all parameters of the
+node, or only those whose names start with one of the prefixes (``safety.``).  Without file
+arguments every ``README.md`` and ``docs/*.md`` is processed.  ``--check`` only compares and
+exits 1 if a table is stale (the test suite runs it, so no document drifts from the schema).
 
-Usage: ``python scripts/gen_param_tables.py [--check] [docs/nodes.md]``
+Usage: ``python scripts/gen_param_tables.py [--check] [FILE ...]``
 """
 
 import argparse
+import glob
 import os
 import re
 import sys
@@ -19,7 +22,17 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from forcectl_ros.base.params import CONTROLLER, DESIGN, PLANT, specs_for  # noqa: E402
 
-DEFAULT_DOC = os.path.join(os.path.dirname(HERE), 'docs', 'nodes.md')
+ROOT = os.path.dirname(HERE)
+MARKER = re.compile(r'<!-- BEGIN PARAMS (\w+)((?: [\w.]+)*) -->.*?<!-- END PARAMS \1\2 -->',
+                    re.S)
+
+__all__ = ['documents', 'main', 'render', 'table']
+
+
+def documents():
+    """Return the README and every ``docs/*.md``, sorted, as absolute paths."""
+    return [os.path.join(ROOT, 'README.md')] + sorted(glob.glob(os.path.join(ROOT, 'docs',
+                                                                              '*.md')))
 
 
 def _read_only_sets():
@@ -44,17 +57,20 @@ def _cell(text):
     return text.replace('|', '\\|')
 
 
-def table(scope):
+def table(scope, prefixes=()):
     """
     Return the Markdown table of one node's parameters.
 
     Columns: name, type, default, rule, when it can change (``start only`` for the
-    node's read-only keys, else ``live``), description.
+    node's read-only keys, else ``live``), description.  With ``prefixes`` only the names
+    that start with one of them.
     """
     read_only = _read_only_sets()[scope]
     lines = ['| Parameter | Type | Default | Rule | Change | Description |',
              '|---|---|---|---|---|---|']
     for name, spec in specs_for(scope).items():
+        if prefixes and not name.startswith(tuple(prefixes)):
+            continue
         change = 'start only' if name in read_only else 'live'
         rule = spec.rule_text()
         if name == 'force_sign':
@@ -69,32 +85,38 @@ def table(scope):
 def render(text):
     """Return ``text`` with every parameter table regenerated."""
     def replace(match):
-        scope = match.group(1)
-        return (f'<!-- BEGIN PARAMS {scope} -->\n{table(scope)}\n'
-                f'<!-- END PARAMS {scope} -->')
+        scope, tail = match.group(1), match.group(2)
+        return (f'<!-- BEGIN PARAMS {scope}{tail} -->\n{table(scope, tail.split())}\n'
+                f'<!-- END PARAMS {scope}{tail} -->')
 
-    return re.sub(r'<!-- BEGIN PARAMS (\w+) -->.*?<!-- END PARAMS \1 -->', replace, text,
-                  flags=re.S)
+    return MARKER.sub(replace, text)
 
 
 def main(argv=None):
     """Regenerate (or ``--check``) the tables; return the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument('--check', action='store_true', help='exit 1 if a table is stale')
-    parser.add_argument('document', nargs='?', default=DEFAULT_DOC)
+    parser.add_argument('documents', nargs='*', metavar='FILE',
+                        help='Markdown files (default: README.md and docs/*.md)')
     options = parser.parse_args(argv)
-    with open(options.document, encoding='utf-8') as stream:
-        text = stream.read()
-    new = render(text)
-    if options.check:
-        if new != text:
-            print(f'{options.document}: parameter tables are stale; run '
-                  'scripts/gen_param_tables.py', file=sys.stderr)
-            return 1
-        return 0
-    if new != text:
-        with open(options.document, 'w', encoding='utf-8') as stream:
-            stream.write(new)
+    stale = []
+    for path in options.documents or documents():
+        if not os.path.exists(path):
+            continue
+        with open(path, encoding='utf-8') as stream:
+            text = stream.read()
+        new = render(text)
+        if new == text:
+            continue
+        if options.check:
+            stale.append(os.path.relpath(path, ROOT))
+        else:
+            with open(path, 'w', encoding='utf-8') as stream:
+                stream.write(new)
+    if stale:
+        print(f'parameter tables are stale in {", ".join(stale)}: run '
+              'scripts/gen_param_tables.py', file=sys.stderr)
+        return 1
     return 0
 
 

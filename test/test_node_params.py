@@ -226,7 +226,7 @@ def test_docs_parameter_tables_match_the_schema():
     check = subprocess.run([os.path.join(VENV_BIN, 'python'), script, '--check'],
                            capture_output=True, text=True)
     assert check.returncode == 0, check.stderr
-    text = open(os.path.join(REPO, 'docs', 'nodes.md'), encoding='utf-8').read()
+    text = open(os.path.join(REPO, 'docs', 'parameters.md'), encoding='utf-8').read()
     for scope in (CONTROLLER, PLANT, DESIGN):
         for name in specs_for(scope):
             assert f'| `{name}` |' in text
