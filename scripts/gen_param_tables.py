@@ -2,7 +2,7 @@
 """
 Write the parameter tables of the documents from the one schema (forcectl_ros.base.params).
 
-Each table sits between ``<!-- BEGIN PARAMS <node> [<prefix> ...] -->`` and
+Each table sits between the lines ``<!-- BEGIN PARAMS <node> [<prefix> ...] -->`` and
 ``<!-- END PARAMS <node> [<prefix> ...] -->`` and is replaced in place: all parameters of the
 node, or only those whose names start with one of the prefixes (``safety.``).  Without file
 arguments every ``README.md`` and ``docs/*.md`` is processed.  ``--check`` only compares and
@@ -23,8 +23,8 @@ sys.path.insert(0, os.path.dirname(HERE))
 from forcectl_ros.base.params import CONTROLLER, DESIGN, PLANT, specs_for  # noqa: E402
 
 ROOT = os.path.dirname(HERE)
-MARKER = re.compile(r'<!-- BEGIN PARAMS (\w+)((?: [\w.]+)*) -->.*?<!-- END PARAMS \1\2 -->',
-                    re.S)
+MARKER = re.compile(r'^<!-- BEGIN PARAMS (\w+)((?: [\w.]+)*) -->$.*?^<!-- END PARAMS \1\2 -->$',
+                    re.S | re.M)
 
 __all__ = ['documents', 'main', 'render', 'table']
 
@@ -65,7 +65,11 @@ def table(scope, prefixes=()):
     node's read-only keys, else ``live``), description.  With ``prefixes`` only the names
     that start with one of them.
     """
-    read_only = _read_only_sets()[scope]
+    read_only_sets = _read_only_sets()
+    if scope not in read_only_sets:
+        raise SystemExit(f'gen_param_tables.py: unknown node {scope!r} in a PARAMS marker '
+                         f'(one of {", ".join(sorted(read_only_sets))})')
+    read_only = read_only_sets[scope]
     lines = ['| Parameter | Type | Default | Rule | Change | Description |',
              '|---|---|---|---|---|---|']
     for name, spec in specs_for(scope).items():
