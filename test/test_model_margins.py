@@ -246,7 +246,7 @@ def test_fractional_delay_uses_the_modified_z_transform():
     assert_allclose(discrete_loop_response(plant, gains, 1000.0, w), expected, rtol=1e-8)
 
 
-def test_discrete_margin_of_the_pd_at_1khz_is_the_issues_3_38():
+def test_discrete_margin_of_the_pd_at_1khz_agrees_with_the_textbook_hold():
     sampled = discrete_margins(PAPER, TABLE1['PD'], 1000.0)
     assert sampled.stable
     assert sampled.gain_margin == pytest.approx(3.376, abs=0.002)
