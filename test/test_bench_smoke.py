@@ -66,6 +66,26 @@ def test_other_sections(document):
     assert machine['cores'] >= 1 and machine['cpu'] and len(machine['load_average']) == 3
 
 
+def test_two_hosts_keys(document):
+    section = document['two_hosts']
+    if 'skipped' in section:
+        pytest.skip(f'two hosts: {section["skipped"]}')
+    for key in ('p50_ms', 'p99_ms', 'same_host_p99_ms', 'fidelity_rms_percent',
+                'transport_delay_ms', 'cpu_percent', 'ratio_p99'):
+        assert isinstance(section[key], float) and math.isfinite(section[key]), key
+    assert isinstance(section['lost'], int) and 0 <= section['lost'] <= section['sent'] == 500
+    assert section['p50_ms'] <= section['p99_ms'] <= section['max_ms']
+    assert section['ratio_p99'] == pytest.approx(section['p99_ms'] / section['same_host_p99_ms'])
+    assert 0.0 <= section['transport_delay_ms'] <= 6.0
+    assert section['fidelity']['samples'] > 500
+    # UDPv4 between the hosts: the controller there maps no shared memory, the same-host one
+    # does, and the samples crossed the veth link (1000 Hz, warm-up + window + sweep).
+    assert section['shm_segments']['two_hosts'] == 0 == section['shm_segments']['loop_controller']
+    assert section['shm_segments']['same_host'] > 0
+    assert section['link']['rx_packets'] >= section['sent']
+    assert section['setup']['addresses']['robot'].startswith('10.77.')
+
+
 MS = 1_000_000  # ns
 
 

@@ -61,6 +61,8 @@ def test_install_layout(workspace):
     config = prefix / 'share' / 'forcectl_ros' / 'config' / 'paper.yaml'
     assert config.is_file()
     assert config.read_text() == open(os.path.join(REPO, 'config', 'paper.yaml')).read()
+    profile = prefix / 'share' / 'forcectl_ros' / 'config' / 'fastdds_udpv4.xml'
+    assert profile.read_text() == open(os.path.join(REPO, 'config', 'fastdds_udpv4.xml')).read()
     assert (prefix / 'share' / 'forcectl_ros' / 'package.xml').is_file()
     marker = prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'forcectl_ros'
     assert marker.is_file()

@@ -28,6 +28,15 @@ Sections of the JSON document:
     offline :func:`forcectl_ros.runtime.simulation.simulate` of the same supervised step:
     ``rms_percent`` of f_d, and the extra effective delay (the extra plant delay with which
     the offline run fits the DDS run best).
+``two_hosts``
+    The controller on one host, the robot (sim_plant, the F/T sensor) on another: two network
+    namespaces joined by a veth pair (:mod:`forcectl_ros.tools.netns`), DDS over UDPv4 only on
+    the controller host (``config/fastdds_udpv4.xml``), discovery by ``SUBNET`` multicast.
+    The 1 kHz round trip to the controller on the other host beside one on the same host
+    (interleaved in one driver run: ``p50_ms``, ``p99_ms``, ``max_ms``, ``lost``,
+    ``cpu_percent``, ``same_host_*``), the highest sustainable rate across the hosts, the
+    closed-loop step across them against the offline run (``transport_delay_ms``: the extra
+    ``plant.delay`` the loop shows, ``fidelity_rms_percent`` with it added).
 ``core``
     Margins of one loop, a 200 x 200 design sweep, 60 s simulations (nonlinear and linear),
     design service request latency.
@@ -53,6 +62,11 @@ __all__ = [
     'TARGETS',
     'measure_latency',
     'fidelity',
+    'compare_with_offline',
+    'TWO_HOSTS_SETUP',
+    'two_hosts_latency',
+    'two_hosts_loop',
+    'two_hosts',
     'core_speed',
     'design_service_latency',
     'run_bench',
@@ -127,8 +141,14 @@ def machine():
     }
 
 
-def _driver(env, targets, rates, duration, sweep=(), sweep_duration=1.0, slice_s=1.0):
-    """Run one driver process over ``targets`` ``(name, namespace, pid, pairing)``."""
+def _driver(env, targets, rates, duration, sweep=(), sweep_duration=1.0, slice_s=1.0, *,
+            host=None, sweep_targets=()):
+    """
+    Run one driver process over ``targets`` ``(name, namespace, pid, pairing)``.
+
+    ``host``: a :class:`forcectl_ros.tools.netns.Host` to run the driver on (its network
+    namespace); ``sweep_targets``: sweep only these targets (default all).
+    """
     command = [sys.executable, '-m', 'forcectl_ros.tools.bench_nodes', 'driver',
                '--duration', str(duration), '--rates', *[str(r) for r in rates],
                '--warmup', str(min(1.0, duration / 3.0)), '--slice', str(slice_s),
@@ -137,6 +157,10 @@ def _driver(env, targets, rates, duration, sweep=(), sweep_duration=1.0, slice_s
         command += ['--target', name, namespace, str(pid), pairing]
     if sweep:
         command += ['--sweep', *[str(r) for r in sweep]]
+    if sweep_targets:
+        command += ['--sweep-targets', *sweep_targets]
+    if host is not None:
+        command = host.command(command)
     timeout = 60.0 + len(targets) * (duration * len(rates) + sweep_duration * len(sweep))
     done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=timeout)
     for line in reversed(done.stdout.splitlines()):
@@ -254,11 +278,7 @@ def measure_latency(names, window, *, sweep=(), sweep_duration=1.0, env=None):
 # ------------------------------------------------------------------------------ fidelity
 def _record_truth(env, namespace, duration):
     """Start controller and plant processes, enable, and record ``~/truth``."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float64MultiArray
-    from std_srvs.srv import SetBool
+    from .bench_nodes import record_truth
 
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
     ns = ['-r', f'__ns:={namespace}']
@@ -266,45 +286,14 @@ def _record_truth(env, namespace, duration):
                         env)
     plant = _start([os.path.join(_VENV_BIN, 'sim_plant'), '--ros-args', *ns,
                     '-p', 'surface.profile:=flat'], env)
-    context = Context()
-    rclpy.init(args=[], context=context)
-    node = rclpy.create_node('bench_fidelity', context=context, namespace=namespace)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    truth = {}
-    enabled = [None]
-
-    def on_truth(msg):
-        if enabled[0] is not None:
-            data = msg.data
-            truth[int(round(data[0] * 1000.0))] = (data[2], data[3])
-
-    node.create_subscription(Float64MultiArray, f'{namespace}/sim_plant/truth', on_truth,
-                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
-    client = node.create_client(SetBool, f'{namespace}/force_controller/enable')
-
-    def spin_until(condition, timeout):
-        deadline = time.monotonic() + timeout
-        while not condition() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.01)
-        return condition()
-
     try:
-        if not spin_until(client.service_is_ready, 30.0):
-            raise RuntimeError('fidelity: force_controller did not start')
-        future = client.call_async(SetBool.Request(data=True))
-        enabled[0] = time.monotonic()
-        if not spin_until(future.done, 10.0) or not future.result().success:
-            raise RuntimeError('fidelity: ~/enable failed')
-        end = time.monotonic() + duration
-        spin_until(lambda: time.monotonic() > end, duration + 1.0)
+        recorded = record_truth(namespace, duration)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
         _stop(controller)
         _stop(plant)
-    return truth
+    if recorded['error']:
+        raise RuntimeError(f'fidelity: {recorded["error"]}')
+    return {k: (data[2], data[3]) for k, data in recorded['truth'].items()}
 
 
 def _aligned(truth):
@@ -327,19 +316,45 @@ def fidelity(duration=3.0, env=None):
     Returns
     -------
     dict
-        ``rms_percent`` (RMS of the measured-force difference as % of f_d),
+        :func:`compare_with_offline` of the recorded trace.
+    """
+    env = env or _env()
+    namespace = f'/bench_{os.getpid()}_fidelity'
+    truth = _record_truth(env, namespace, duration + 1.0)
+    return compare_with_offline(truth, duration)
+
+
+def compare_with_offline(truth, duration, values=None, extra_delays_ms=range(0, 7)):
+    """
+    Compare a recorded supervised step with the offline simulation of the same step.
+
+    Parameters
+    ----------
+    truth : dict
+        Sample index -> ``(measured_force, x)`` of the plant's ``~/truth``.
+    duration : float
+        Time compared from the first sample where the tool moves [s].
+    values : dict, optional
+        Parameter values of the run besides ``surface.profile: flat`` (e.g. the plant's
+        ``plant.delay``).
+    extra_delays_ms : sequence of int
+        Whole-sample extra plant delays [ms] the offline run is repeated with (from 0, in
+        steps of 1).
+
+    Returns
+    -------
+    dict
+        ``rms_percent`` (RMS of the measured-force difference as % of f_d, no extra delay),
         ``max_abs_difference_n``, ``extra_delay_ms`` (extra plant delay with the best
-        offline fit, parabolic refinement between whole samples), ``rms_percent_at_fit``,
-        ``samples`` compared and ``missing`` samples of the DDS trace.
+        offline fit, parabolic refinement between whole samples),
+        ``rms_percent_at_fit``, ``rms_percent_by_extra_delay_ms``, ``samples`` compared
+        and ``missing`` samples of the DDS trace.
     """
     from ..base.params import resolve
     from ..runtime.simulation import simulate
 
-    env = env or _env()
-    namespace = f'/bench_{os.getpid()}_fidelity'
-    truth = _record_truth(env, namespace, duration + 1.0)
     ros = _aligned(truth)
-    params = resolve({'surface.profile': 'flat'})
+    params = resolve({'surface.profile': 'flat', **(values or {})})
     f_d = params['force_setpoint']
     n = int(duration * 1000.0)
 
@@ -354,11 +369,11 @@ def fidelity(duration=3.0, env=None):
         diffs = [ros[k] - sim[k] for k in range(n) if k in ros and k in sim]
         return math.sqrt(sum(d * d for d in diffs) / len(diffs)), diffs
 
-    base_rms, diffs = rms(offline(0.0))
-    fits = []
-    for extra in range(0, 7):
-        value, _ = rms(offline(extra * 1e-3))
+    fits, base_diffs = [], None
+    for extra in extra_delays_ms:
+        value, diffs = rms(offline(extra * 1e-3))
         fits.append(value)
+        base_diffs = diffs if base_diffs is None else base_diffs
     best = min(range(len(fits)), key=fits.__getitem__)
     # Vertex of the parabola through the best whole-sample fit and its neighbours (the
     # first three at the edge); an effective delay cannot be negative.
@@ -369,15 +384,203 @@ def fidelity(duration=3.0, env=None):
     if denominator > 0:
         refined = min(max(centre + 0.5 * (a - c) / denominator, 0.0), len(fits) - 1.0)
     return {
-        'rms_percent': 100.0 * base_rms / f_d,
-        'max_abs_difference_n': max(abs(d) for d in diffs),
+        'rms_percent': 100.0 * fits[0] / f_d,
+        'max_abs_difference_n': max(abs(d) for d in base_diffs),
         'extra_delay_ms': refined,
         'rms_percent_at_fit': 100.0 * fits[best] / f_d,
         'rms_percent_by_extra_delay_ms': [100.0 * v / f_d for v in fits],
-        'samples': len(diffs),
-        'missing': n - len(diffs),
+        'samples': len(base_diffs),
+        'missing': n - len(base_diffs),
         'duration_s': duration,
     }
+
+
+# ------------------------------------------------------------------------------ two hosts
+TWO_HOSTS_SETUP = {
+    'robot_host': 'Fast DDS defaults (shared memory with processes on the same host, UDPv4 '
+                  'to other hosts): the bench driver, the same-host controller, sim_plant',
+    'controller_host': 'config/fastdds_udpv4.xml (UDPv4 only): force_controller',
+    'discovery': 'ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET (multicast on the veth link)',
+}
+"""How the two hosts of the ``two_hosts`` section are configured."""
+
+
+def _recorded(cell, host, env, namespace, duration, timeout=60.0):
+    """Run the ``bench_nodes recorder`` on ``host``; return ``{index: (measured, x)}``."""
+    command = host.command([sys.executable, '-m', 'forcectl_ros.tools.bench_nodes',
+                            'recorder', '--namespace', namespace,
+                            '--duration', str(duration)])
+    done = subprocess.run(command, capture_output=True, text=True, env=env,
+                          timeout=timeout + duration)
+    line = next((text for text in reversed(done.stdout.splitlines()) if text.startswith('{')),
+                None)
+    if line is None:
+        raise RuntimeError(f'recorder failed (status {done.returncode}): '
+                           f'{done.stderr.strip()[-400:]}')
+    recorded = json.loads(line)
+    if recorded['error']:
+        raise RuntimeError(f'recorder: {recorded["error"]}')
+    return {int(k): (data[2], data[3]) for k, data in recorded['truth'].items()}
+
+
+def two_hosts_loop(cell, duration, *, plant_values=None, env=None):
+    """
+    Run the supervised step with sim_plant on the robot host and the controller on the other.
+
+    ``force_controller`` (console script, the shipped UDPv4 profile) runs on the controller
+    host, ``sim_plant`` (real time, 1 kHz) and the recorder, which enables the controller
+    across the link and records ``~/truth``, on the robot host.
+
+    Parameters
+    ----------
+    cell : forcectl_ros.tools.netns.Cell
+        The two hosts.
+    duration : float
+        Time compared with the offline run [s].
+    plant_values : dict, optional
+        Extra ``sim_plant`` parameters (e.g. ``{'plant.delay': 0.012}``).
+    env : dict, optional
+        Base environment (``ROS_DOMAIN_ID``).
+
+    Returns
+    -------
+    tuple
+        ``(truth, shm_segments)``: the recorded ``{index: (measured_force, x)}`` and the
+        number of Fast DDS shared-memory segments the controller process mapped (0 with
+        UDPv4 only).
+    """
+    from .netns import shared_memory_segments
+
+    base = env or _env()
+    namespace = f'/bench_{os.getpid()}_two_hosts_loop'
+    ns = ['-r', f'__ns:={namespace}']
+    plant_params = ['-p', 'surface.profile:=flat']
+    for key, value in (plant_values or {}).items():
+        plant_params += ['-p', f'{key}:={value}']
+    robot_env = cell.env(cell.robot, base, transport='default')
+    controller = cell.start(cell.controller,
+                            [os.path.join(_VENV_BIN, 'force_controller'), '--ros-args', *ns],
+                            cell.env(cell.controller, base, transport='profile'))
+    plant = cell.start(cell.robot, [os.path.join(_VENV_BIN, 'sim_plant'), '--ros-args', *ns,
+                                    *plant_params], robot_env)
+    try:
+        truth = _recorded(cell, cell.robot, robot_env, namespace, duration + 1.0)
+        shm = len(shared_memory_segments(controller.pid))
+    finally:
+        cell.stop(controller)
+        cell.stop(plant)
+    return truth, shm
+
+
+def two_hosts_latency(cell, window, *, sweep=(), sweep_duration=1.0, env=None):
+    """
+    Round trip at 1 kHz to a controller on the other host and to one on the same host.
+
+    One driver on the robot host sends to both ``force_controller`` processes (console
+    script as deployed), interleaved in 1 s slices: ``two_hosts`` on the controller host
+    (UDPv4 over the veth link), ``same_host`` beside the driver on the robot host (Fast
+    DDS's defaults: shared memory).  Only ``two_hosts`` is swept.
+
+    Returns
+    -------
+    dict
+        Per target ``latency``, ``slice_p99_ms``, ``sweep``, ``max_rate_hz`` as
+        :func:`measure_latency`; ``link``: the controller host's veth counters over the
+        driver's run; ``shm_segments``: shared-memory segments each controller mapped.
+    """
+    from .netns import shared_memory_segments
+
+    base = env or _env()
+    tag = f'{os.getpid()}_{int(time.monotonic() * 1000) % 100000}'
+    hosts = {'two_hosts': (cell.controller, 'profile'), 'same_host': (cell.robot, 'default')}
+    procs, targets = {}, []
+    for name, (host, transport) in hosts.items():
+        namespace = f'/bench_{tag}_{name}'
+        procs[name] = cell.start(host, _target_command('controller', namespace),
+                                 cell.env(host, base, transport=transport))
+        targets.append((name, namespace, procs[name].pid, 'order'))
+    try:
+        before = cell.link_statistics(cell.controller)
+        result = _driver(cell.env(cell.robot, base, transport='default'), targets, [1000.0],
+                         window, sweep, sweep_duration, slice_s=min(1.0, window),
+                         host=cell.robot, sweep_targets=('two_hosts',))
+        after = cell.link_statistics(cell.controller)
+        shm = {name: len(shared_memory_segments(proc.pid)) for name, proc in procs.items()}
+    finally:
+        for proc in procs.values():
+            cell.stop(proc)
+    if result.get('error'):
+        raise RuntimeError(result['error'])
+    out = {'link': {key: after[key] - before[key] for key in after}, 'shm_segments': shm}
+    for name in hosts:
+        measured = result['targets'][name]
+        sustained = [p['rate_hz'] for p in measured['sweep']
+                     if p['lost'] == 0 and p['p99_ms'] < 2.0]
+        out[name] = {'latency': _summary(measured['phases'][0]),
+                     'slice_p99_ms': measured['phases'][0]['slice_p99_ms'],
+                     'sweep': [_summary(p) | {'rate_hz': p['rate_hz']}
+                               for p in measured['sweep']],
+                     'max_rate_hz': max(sustained) if sustained else 0.0}
+    return out
+
+
+def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, env=None):
+    """
+    Measure the loop with the controller on one host and the robot on another (``two_hosts``).
+
+    Builds a :class:`forcectl_ros.tools.netns.Cell` (two network namespaces joined by a veth
+    pair), measures the round trip (:func:`two_hosts_latency`) and the closed-loop step
+    (:func:`two_hosts_loop`) across it, and removes the cell.
+
+    Returns
+    -------
+    dict
+        ``lost``, ``p50_ms``, ``p99_ms``, ``max_ms``, ``cpu_percent`` (the controller on the
+        other host), ``same_host_*`` (the same in the same driver run on one host),
+        ``ratio_p99`` (two hosts / same host), ``ratio_p99_slices``, ``max_rate_hz``,
+        ``round_trip_added_ms`` (p50 two hosts - p50 same host), ``transport_delay_ms``
+        (the extra loop delay the closed loop across the hosts shows: the extra
+        ``plant.delay`` that fits the offline run best), ``fidelity_rms_percent`` (RMS
+        difference to the offline run with ``plant.delay`` + the transport delay in whole
+        samples, % of f_d), ``fidelity`` (the whole comparison), ``link`` (veth packets),
+        ``shm_segments``, ``setup``; or ``{'skipped': reason}`` where network namespaces
+        cannot be made.
+    """
+    from .netns import Cell, NetnsUnavailable
+
+    base = env or _env()
+    try:
+        cell = Cell()
+    except NetnsUnavailable as error:
+        return {'skipped': str(error)}
+    with cell:
+        measured = two_hosts_latency(cell, window, sweep=sweep, sweep_duration=sweep_duration,
+                                     env=base)
+        truth, loop_shm = two_hosts_loop(cell, fidelity_duration, env=base)
+        addresses = {'robot': cell.robot.address, 'controller': cell.controller.address,
+                     'subnet': cell.subnet}
+    loop = compare_with_offline(truth, fidelity_duration)
+    transport = loop['extra_delay_ms']
+    whole = min(int(round(transport)), len(loop['rms_percent_by_extra_delay_ms']) - 1)
+    two, same = measured['two_hosts'], measured['same_host']
+    doc = {key: two['latency'][key] for key in ('p50_ms', 'p99_ms', 'max_ms', 'lost',
+                                                 'cpu_percent', 'sent', 'matching')}
+    doc.update({f'same_host_{key}': same['latency'][key]
+                for key in ('p50_ms', 'p99_ms', 'max_ms', 'lost', 'cpu_percent')})
+    doc.update({
+        'ratio_p99': _ratio(two['latency']['p99_ms'], same['latency']['p99_ms']),
+        'ratio_p99_slices': _slice_ratio(two['slice_p99_ms'], same['slice_p99_ms']),
+        'round_trip_added_ms': two['latency']['p50_ms'] - same['latency']['p50_ms'],
+        'max_rate_hz': two['max_rate_hz'],
+        'sweep': two['sweep'],
+        'transport_delay_ms': transport,
+        'fidelity_rms_percent': loop['rms_percent_by_extra_delay_ms'][whole],
+        'fidelity': loop,
+        'link': measured['link'],
+        'shm_segments': measured['shm_segments'] | {'loop_controller': loop_shm},
+        'setup': TWO_HOSTS_SETUP | {'addresses': addresses},
+    })
+    return doc
 
 
 # ------------------------------------------------------------------------------ core
@@ -545,6 +748,9 @@ def run_bench(quick=False, window=None, progress=None):
     doc['experiments'] = experiments
     doc['fidelity'] = fidelity(1.0 if short else (2.0 if quick else 3.0), env=env)
     say(f'fidelity: {doc["fidelity"]["rms_percent"]:.3f} % of f_d')
+    doc['two_hosts'] = two_hosts(window, sweep=sweep, sweep_duration=sweep_duration, env=env,
+                                 fidelity_duration=1.0 if short else (2.0 if quick else 3.0))
+    say(_two_hosts_line(doc['two_hosts']))
     doc['core'] = core_speed(quick or short)
     doc['core']['design_service'] = design_service_latency(2 if short else (3 if quick else 10),
                                                            env=env)
@@ -563,6 +769,39 @@ def _slice_ratio(controller, relay):
     ratios = [c / r for c, r in zip(controller, relay)
               if math.isfinite(c) and math.isfinite(r) and r > 0]
     return percentile(ratios, 50)
+
+
+def _two_hosts_line(section):
+    if 'skipped' in section:
+        return f'two hosts: skipped ({section["skipped"]})'
+    return (f'two hosts: p99 {section["p99_ms"]:.3f} ms (same host '
+            f'{section["same_host_p99_ms"]:.3f} ms), {section["lost"]} lost, transport delay '
+            f'{section["transport_delay_ms"]:.2f} ms')
+
+
+def _two_hosts_report(section):
+    """Text lines of the ``two_hosts`` section."""
+    if 'skipped' in section:
+        return ['', f'two hosts: skipped ({section["skipped"]})']
+    where = section['setup']['addresses']
+    lines = ['', f'two hosts (robot {where["robot"]}, controller {where["controller"]}, UDPv4)',
+             'round trip at 1 kHz            p50 [ms]  p99 [ms]  max [ms]  lost  CPU [% core]']
+    for label, key in (('controller, other host', ''), ('controller, same host', 'same_host_')):
+        row = [_fmt(section[key + name]) for name in ('p50_ms', 'p99_ms', 'max_ms')]
+        lines.append(f'{label:<30}  {row[0]:>8}  {row[1]:>8}  {row[2]:>8}  '
+                     f'{section[key + "lost"]:>4}  {_fmt(section[key + "cpu_percent"], 1):>12}')
+    fid, link = section['fidelity'], section['link']
+    lines += [f'ratio p99 two hosts/same host: {_fmt(section["ratio_p99"])} (slice pairs '
+              f'{_fmt(section["ratio_p99_slices"])}); p50 added by the network '
+              f'{_fmt(section["round_trip_added_ms"])} ms; highest sustainable rate '
+              f'{section["max_rate_hz"]:g} Hz',
+              f'controller host: {link["rx_packets"]} packets in, {link["tx_packets"]} out on '
+              f'its link, {section["shm_segments"]["two_hosts"]} shared-memory segments',
+              f'closed loop across the hosts: transport delay '
+              f'{_fmt(section["transport_delay_ms"], 2)} ms; RMS '
+              f'{_fmt(section["fidelity_rms_percent"])} % of f_d against the offline run with '
+              f'it added ({fid["samples"]} samples, {fid["missing"]} missing)']
+    return lines
 
 
 def _fmt(value, digits=3):
@@ -604,8 +843,10 @@ def format_report(doc):
     lines += ['', f'fidelity: RMS {_fmt(fid["rms_percent"])} % of f_d over '
               f'{fid["duration_s"]:g} s ({fid["samples"]} samples, {fid["missing"]} missing), '
               f'extra effective delay {_fmt(fid["extra_delay_ms"], 2)} ms '
-              f'(RMS at the fit {_fmt(fid["rms_percent_at_fit"])} %)',
-              f'core: margins {_fmt(core["margins_ms"], 2)} ms, 200x200 design sweep '
+              f'(RMS at the fit {_fmt(fid["rms_percent_at_fit"])} %)']
+    if 'two_hosts' in doc:
+        lines += _two_hosts_report(doc['two_hosts']) + ['']
+    lines += [f'core: margins {_fmt(core["margins_ms"], 2)} ms, 200x200 design sweep '
               f'{_fmt(core["design_sweep_200x200_s"])} s, simulate 60 s nonlinear '
               f'{_fmt(core["simulate_60s_nonlinear_s"])} s (supervised '
               f'{_fmt(core["simulate_60s_supervised_s"])} s), linear '

@@ -12,6 +12,11 @@ Run as ``python -m forcectl_ros.tools.bench_nodes ROLE [options] [--ros-args ...
 ``controller``
     Hosts the real force_controller node class with a chosen executor (the node's own
     ``main()`` picks one; this lets the bench compare executors on the same node).
+``recorder``
+    Enables a running ``force_controller`` (``~/enable``) and records the plant's
+    ``~/truth`` (and optionally the controller's ``~/state``) for a while; prints one JSON
+    document.  The bench runs it on the robot host of a two-host cell
+    (:mod:`forcectl_ros.tools.netns`), where the enable request crosses the network.
 ``driver``
     Publishes WrenchStamped at a fixed rate (header stamps on the ideal schedule, so the
     controller sees dt = 1/rate exactly), receives the Twist back and measures the round trip
@@ -38,6 +43,8 @@ from rclpy.executors import (
 )
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool
 
 from ..nodes.msgs import SENSOR_QOS
 
@@ -51,6 +58,7 @@ __all__ = [
     'cpu_seconds',
     'make_executor',
     'percentile',
+    'record_truth',
     'main',
 ]
 
@@ -438,6 +446,8 @@ def _driver(options, ros_args):
                                          for w in windows[name]]
                 result['targets'][name]['phases'].append(phase)
         for name, node in nodes.items():
+            if options.sweep_targets and name not in options.sweep_targets:
+                continue
             failures = 0
             for rate in options.sweep:
                 phase = summarise(node, [_send_window(node, executor, rate,
@@ -452,6 +462,112 @@ def _driver(options, ros_args):
         for node in nodes.values():
             node.destroy_node()
         rclpy.try_shutdown()
+    return _emit(result)
+
+
+def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
+                 timeout=30.0, args=None):
+    """
+    Enable the controller of ``namespace`` and record the plant's ``~/truth``.
+
+    Runs in its own context; the controller and the plant run elsewhere (processes, possibly
+    on another host).
+
+    Parameters
+    ----------
+    namespace : str
+        Namespace of ``force_controller`` and ``sim_plant`` (``''`` or ``'/'``: the root).
+    duration : float
+        Recording time after the enable request succeeded [s] (wall clock).
+    enable : bool
+        Call ``force_controller/enable`` first (False: record only, e.g. ``autostart``).
+    samples : int, optional
+        Stop as soon as this many truth samples (and ``~/state`` samples with ``state``)
+        have arrived, before ``duration`` (lockstep runs).
+    state : bool
+        Also record ``force_controller/state`` (a subscriber makes the controller serialise
+        it for every sample).
+    timeout : float
+        Longest wait for the controller's service (discovery) and the enable reply [s].
+    args : list of str, optional
+        ``rclpy.init`` arguments.
+
+    Returns
+    -------
+    dict
+        ``truth``: ``{sample index: [time, true_force, measured_force, x, y, surface_x]}``
+        (the index is ``round(time * 1000)``); ``state``: ``{index from the first state
+        stamp [ms]: [filtered_force, error, command]}``; ``enable_wait_s``: from the start
+        to the enable reply [s]; ``error``: why the recording failed, or ``''``.
+    """
+    from rclpy.context import Context
+
+    prefix = '' if namespace in ('', '/') else namespace.rstrip('/')
+    context = Context()
+    rclpy.init(args=args or [], context=context)
+    node = rclpy.create_node('bench_recorder', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    result = {'truth': {}, 'state': {}, 'enable_wait_s': math.nan, 'error': ''}
+    truth, states = result['truth'], result['state']
+    recording = [not enable]
+    epoch = []
+
+    def on_truth(msg):
+        if recording[0]:
+            data = list(msg.data)
+            truth[int(round(data[0] * 1000.0))] = data
+
+    def on_state(msg):
+        if recording[0]:
+            ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if not epoch:
+                epoch.append(ns)
+            states[(ns - epoch[0]) // 1_000_000] = [msg.vector.x, msg.vector.y, msg.vector.z]
+
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Float64MultiArray, f'{prefix}/sim_plant/truth', on_truth, qos)
+    if state:
+        node.create_subscription(Vector3Stamped, f'{prefix}/force_controller/state', on_state,
+                                 qos)
+
+    def spin_until(condition, seconds):
+        deadline = time.monotonic() + seconds
+        while not condition() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        return condition()
+
+    def complete():
+        return (samples is not None and len(truth) >= samples
+                and (not state or len(states) >= samples))
+
+    start = time.monotonic()
+    try:
+        if enable:
+            client = node.create_client(SetBool, f'{prefix}/force_controller/enable')
+            if not spin_until(client.service_is_ready, timeout):
+                result['error'] = (f'{prefix}/force_controller/enable not discovered within '
+                                   f'{timeout:g} s')
+                return result
+            future = client.call_async(SetBool.Request(data=True))
+            recording[0] = True
+            if not spin_until(future.done, timeout) or not future.result().success:
+                result['error'] = 'force_controller/enable refused or unanswered'
+                return result
+            result['enable_wait_s'] = time.monotonic() - start
+        end = time.monotonic() + duration
+        spin_until(lambda: complete() or time.monotonic() > end, duration + 1.0)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    return result
+
+
+def _recorder(options, ros_args):
+    result = record_truth(options.namespace, options.duration, enable=not options.no_enable,
+                          samples=options.samples, state=options.state,
+                          timeout=options.timeout, args=ros_args)
     return _emit(result)
 
 
@@ -493,6 +609,14 @@ def _parser():
     relay.add_argument('--no-reuse', action='store_true', help='new Twist per sample')
     ctrl = sub.add_parser('controller', help='force_controller node with a chosen executor')
     ctrl.add_argument('--executor', choices=EXECUTORS, default='single')
+    recorder = sub.add_parser('recorder', help='enable the controller, record ~/truth')
+    recorder.add_argument('--namespace', default='')
+    recorder.add_argument('--duration', type=float, default=3.0, help='[s] after enable')
+    recorder.add_argument('--samples', type=int, default=None,
+                          help='stop after this many truth samples')
+    recorder.add_argument('--state', action='store_true', help='also record ~/state')
+    recorder.add_argument('--no-enable', action='store_true', help='do not call ~/enable')
+    recorder.add_argument('--timeout', type=float, default=30.0, help='[s]')
     driver = sub.add_parser('driver', help='fixed-rate source and round-trip timer')
     driver.add_argument('--target', nargs=4, action='append', required=True,
                         metavar=('NAME', 'NAMESPACE', 'PID', 'PAIRING'),
@@ -509,6 +633,8 @@ def _parser():
     driver.add_argument('--sweep', type=float, nargs='*', default=[],
                         help='rates tried after the main phases, up to two failures in a row')
     driver.add_argument('--sweep-duration', type=float, default=2.0, help='per rate [s]')
+    driver.add_argument('--sweep-targets', nargs='*', default=[],
+                        help='sweep only these targets (default all)')
     driver.add_argument('--p99-limit-ms', type=float, default=2.0,
                         help='sweep: a rate is sustained with no loss and p99 below this')
     driver.add_argument('--discovery-timeout', type=float, default=10.0)
@@ -523,7 +649,8 @@ def main(argv=None):
         index = argv.index('--ros-args')
         argv, ros_args = argv[:index], argv[index:]
     options = _parser().parse_args(argv)
-    handler = {'relay': _relay, 'controller': _controller, 'driver': _driver}[options.role]
+    handler = {'relay': _relay, 'controller': _controller, 'driver': _driver,
+               'recorder': _recorder}[options.role]
     return handler(options, ['bench_nodes'] + ros_args)
 
 
