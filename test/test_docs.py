@@ -108,6 +108,34 @@ def test_the_link_checker_finds_broken_files_and_anchors():
     assert broken_links(README, text) == ['docs/missing.md', '#nowhere', 'docs/nodes.md#nowhere']
 
 
+def _node_interfaces():
+    """Return ``{node name: {topic or service name}}`` created in ``forcectl_ros/nodes/``."""
+    found = {}
+    for path in sorted(glob.glob(os.path.join(ROOT, 'forcectl_ros', 'nodes', '*.py'))):
+        source = _read(path)
+        node = re.search(r"^NODE_NAME = '(\w+)'", source, re.M)
+        names = re.findall(r"create_(?:service|publisher|subscription)\([^']*?'([~/\w]+)'",
+                           source, re.S)
+        if names:
+            found.setdefault(node.group(1) if node else '', set()).update(names)
+    return found
+
+
+def test_the_readme_table_names_every_topic_and_service_of_every_node():
+    interfaces = _node_interfaces()
+    assert {'wrench', 'cmd_vel', '~/enable', '~/state'} <= interfaces['force_controller']
+    assert '~/design' in interfaces['force_design']
+    rows = {re.match(r'\| `(\w+)`', line).group(1): line for line in _read(README).splitlines()
+            if re.match(r'\| `\w+`.*\|.*\|.*\|', line)}
+    nodes_md = _read(os.path.join(ROOT, 'docs', 'nodes.md'))
+    missing = []
+    for node, names in sorted(interfaces.items()):
+        row = rows.get(node, '') if node else _read(README)
+        missing += [f'{node}: {name}' for name in sorted(names)
+                    if f'`{name}`' not in row or f'`{name}`' not in nodes_md]
+    assert missing == [], 'add them to the node table of the README and to docs/nodes.md'
+
+
 def test_parameter_tables_are_generated_from_the_schema():
     script = os.path.join(ROOT, 'scripts', 'gen_param_tables.py')
     check = subprocess.run([sys.executable, script, '--check'], capture_output=True, text=True)
