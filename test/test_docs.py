@@ -136,6 +136,27 @@ def test_the_readme_table_names_every_topic_and_service_of_every_node():
     assert missing == [], 'add them to the node table of the README and to docs/nodes.md'
 
 
+def _console_examples(text):
+    """Yield ``(arguments, shown lines)`` of each ``$ .venv/bin/forcectl ...`` example."""
+    for block in re.findall(r'```console\n(.*?)```', text, re.S):
+        for command in re.split(r'^\$ ', block, flags=re.M)[1:]:
+            first, _, shown = command.partition('\n')
+            if first.startswith('.venv/bin/forcectl '):
+                yield first.split()[1:], [line for line in shown.splitlines() if line != '...']
+
+
+def test_the_forcectl_output_shown_in_the_readme_is_what_forcectl_prints():
+    examples = list(_console_examples(_read(README)))
+    assert [arguments[0] for arguments, _ in examples] == ['analyze', 'design']
+    forcectl = os.path.join(os.path.dirname(sys.executable), 'forcectl')
+    for arguments, shown in examples:
+        run = subprocess.run([forcectl, *arguments], capture_output=True, text=True, cwd=ROOT,
+                             timeout=120)
+        assert run.returncode == 0, run.stderr
+        printed = run.stdout.splitlines()
+        assert [line for line in shown if line not in printed] == [], arguments
+
+
 def test_parameter_tables_are_generated_from_the_schema():
     script = os.path.join(ROOT, 'scripts', 'gen_param_tables.py')
     check = subprocess.run([sys.executable, script, '--check'], capture_output=True, text=True)
