@@ -13,6 +13,7 @@ __all__ = [
     'UnknownParameterError',
     'ParamsFileError',
     'InfeasibleDesignError',
+    'RecordingError',
 ]
 
 
@@ -70,3 +71,7 @@ class ParamsFileError(ForceCtlError, ValueError):
 
 class InfeasibleDesignError(ForceCtlError, ValueError):
     """No controller meets the requested constraints; the message says which one fails."""
+
+
+class RecordingError(ForceCtlError, ValueError):
+    """A recording (bag, CSV, time series) that cannot be read or used; the message names it."""

@@ -112,6 +112,7 @@ _AC = {ANALYSIS, DESIGN, CONTROLLER}
 _AS = {ANALYSIS, DESIGN, PLANT}
 _ACS = {ANALYSIS, DESIGN, CONTROLLER, PLANT}
 _CS = {CONTROLLER, PLANT}
+_I = {ANALYSIS, CONTROLLER}
 
 _SPECS = [
     # --- plant (robot + environment) -------------------------------------------------------
@@ -186,6 +187,49 @@ _SPECS = [
     _p('design.apply_to', str, '',
        'Node whose pid.* parameters the design service sets on success (empty = off).',
        scopes={DESIGN}),
+    # --- identification (identify.*): ~/identify, forcectl identify --------------------------
+    _p('identify.method', str, 'prbs',
+       'Excitation of ~/identify: a PRBS or a chirp added to the PID command, or a relay in '
+       'its place (Astrom-Hagglund).', choices=('prbs', 'chirp', 'relay'), scopes=_I),
+    _p('identify.duration', float, 5.0, 'Length of the excitation [s].', gt=0.0, le=60.0,
+       scopes=_I),
+    _p('identify.amplitude', float, 0.0,
+       'PRBS/chirp amplitude or relay amplitude d, 0 = from the configured loop, adapted '
+       'to the measured force [m/s].', ge=0.0, scopes=_I),
+    _p('identify.max_force_deviation', float, 0.0,
+       'Abort the excitation when |F - f_d| exceeds this, 0 = 10 % of force_setpoint [N].',
+       ge=0.0, scopes=_I),
+    _p('identify.bit_time', float, 0.0,
+       'PRBS bit length, 0 = the shortest of 10-80 ms the rate limit allows [s].', ge=0.0,
+       le=1.0, scopes=_I),
+    _p('identify.chirp_start_frequency', float, 0.5, 'Chirp start frequency [Hz].', gt=0.0,
+       scopes=_I),
+    _p('identify.chirp_end_frequency', float, 30.0, 'Chirp end frequency [Hz].', gt=0.0,
+       scopes=_I),
+    _p('identify.relay_hysteresis', float, 0.0,
+       'Relay hysteresis on the filtered force error, 0 = 1 % of the deviation bound [N].',
+       ge=0.0, scopes=_I),
+    _p('identify.seed', int, 1, 'Seed of the PRBS.', ge=0, scopes=_I),
+    _p('identify.hold_tangential', bool, True,
+       'Stop the tangential motion while the excitation runs.', scopes=_I),
+    _p('identify.apply', bool, False,
+       "Set the identified plant.* as the controller's parameters after ~/identify.",
+       scopes=_I),
+    _p('identify.robot_model', str, 'zoh',
+       'Robot model of the fit: zoh = a physical robot (the held command, exact), euler = '
+       'the forward-Euler robot of sim_plant and forcectl simulate.', choices=('zoh', 'euler'),
+       scopes=_I),
+    _p('identify.max_delay', float, 0.05,
+       'Largest delay the fit searches; also the warm-up dropped per segment [s].', gt=0.0,
+       le=1.0, scopes=_I),
+    _p('identify.drift_time', float, 0.0,
+       'Knot spacing of a spline that absorbs slow drift of the surface or sensor (a record '
+       'of a moving task), 0 = a constant offset [s].', ge=0.0, scopes=_I),
+    _p('identify.max_gap', float, 0.05,
+       'A gap between samples longer than this splits the record [s].', gt=0.0, scopes=_I),
+    _p('design.plant_from', str, '',
+       'Node whose plant.* parameters the design service reads before each design (e.g. '
+       'force_controller after ~/identify), empty = its own.', scopes={DESIGN}),
     # --- ROS interface: axes, frames, commands ------------------------------------------------
     _p('axis.normal', str, 'x', 'Axis of the normal force and velocity.',
        choices=('x', 'y', 'z'), scopes=_CS),
@@ -405,6 +449,11 @@ def validate_cross(values):
     if have('pid.kp', 'pid.kd', 'pid.ki'):
         if values['pid.kp'] == 0.0 and values['pid.kd'] == 0.0 and values['pid.ki'] == 0.0:
             raise ParameterError('pid.kp', 'pid.kp, pid.kd and pid.ki must not all be 0')
+    if have('identify.chirp_start_frequency', 'identify.chirp_end_frequency'):
+        if not values['identify.chirp_end_frequency'] > values['identify.chirp_start_frequency']:
+            raise ParameterError('identify.chirp_end_frequency',
+                                 'must be > identify.chirp_start_frequency '
+                                 f"(got {values['identify.chirp_end_frequency']!r})")
     if have('safety.force_limit', 'force_setpoint'):
         limit = values['safety.force_limit']
         if limit != 0.0 and not limit > values['force_setpoint']:

@@ -380,7 +380,8 @@ class ForceControlLaw:
             self._cmd = min(self._vmax, max(-self._vmax, float(command)))
 
     # ----------------------------------------------------------------- update
-    def update(self, force, dt, *, max_velocity=None, hold_integral=False, restart=False):
+    def update(self, force, dt, *, max_velocity=None, hold_integral=False, restart=False,
+               excitation=None):
         """
         Process one sample and return the normal velocity command.
 
@@ -400,6 +401,11 @@ class ForceControlLaw:
             The sample follows a discontinuity of the stamps: the derivative
             memory restarts (``D = 0`` on this sample, the next one differences
             against it).
+        excitation : object, optional
+            An identification experiment (:mod:`forcectl_ros.runtime.excitation`): its
+            ``shape(raw, error)`` turns the unsaturated PID command into the command
+            to send [m/s] (a PRBS added to it, or a relay in its place); the rate limit
+            and the saturation apply after it, so the command stays within the bounds.
 
         Returns
         -------
@@ -441,6 +447,8 @@ class ForceControlLaw:
                 bump = 0.0
         i_old = self._i
         raw = p + i_old + d + bump
+        if excitation is not None:
+            raw = excitation.shape(raw, e)
         step = self._amax * dt
         prev = self._cmd
         cmd = min(prev + step, max(prev - step, raw))

@@ -347,7 +347,8 @@ def _gains_tuple(gains, params):
     return (float(kp), float(kd), float(ki))
 
 
-def simulate(params, scenario='step', duration=None, *, supervised=False, gains=None):
+def simulate(params, scenario='step', duration=None, *, supervised=False, gains=None,
+             excitation=None, excitation_start=0.0):
     """
     Run the nonlinear closed loop sample by sample.
 
@@ -367,6 +368,10 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
         previous command.
     gains : PidGains or (kp, kd, ki), optional
         Override of ``pid.kp/kd/ki``.
+    excitation : forcectl_ros.runtime.excitation.Excitation, optional
+        With ``supervised``: an identification experiment the supervisor starts at
+        the first sample in contact at or after ``excitation_start`` [s]
+        (:func:`forcectl_ros.runtime.excitation.run_experiment`).
 
     Returns
     -------
@@ -436,6 +441,9 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
             m, true[k], xs[k], ys[k], xd[k] = snapshot()
             meas[k] = m
             command = on_sample(m, stamp, stamp)
+            if (excitation is not None and excitation.status == 'ready'
+                    and stamp >= excitation_start - 1e-9 and supervisor.state == 'contact'):
+                supervisor.start_excitation(excitation, stamp)
             if command is not None:
                 u = command.normal
                 w = command.tangential

@@ -487,6 +487,7 @@ class Supervisor:
         self._transitions = []
         self._transition_count = 0
         self._last_transition = None
+        self._excitation = None
 
     # ------------------------------------------------------------ read-only
     @property
@@ -525,6 +526,11 @@ class Supervisor:
         return self._tare_target > 0
 
     @property
+    def excitation(self):
+        """The identification experiment running or last run (``None`` if none)."""
+        return self._excitation
+
+    @property
     def force_limit(self):
         """Effective over-force limit [N]."""
         limit = self._s.force_limit
@@ -552,6 +558,7 @@ class Supervisor:
             raise TypeError('settings must be a SafetySettings')
         old = self._s
         self._s = settings
+        self._abort_excitation('parameters changed')
         if (settings.oscillation_window, settings.oscillation_threshold) != (
                 old.oscillation_window, old.oscillation_threshold):
             self._detector = OscillationDetector(settings.oscillation_window,
@@ -609,6 +616,7 @@ class Supervisor:
         self._clear_contact_timers()
         self._detector.reset()
         self._stop()
+        self._abort_excitation(f'fault {fault}: {reason}')
         self._go('fault', reason, time, fault=fault)
 
     def fault(self, name, reason='', time=None):
@@ -670,6 +678,7 @@ class Supervisor:
             return True, 'already disabled'
         self._enabled = False
         self._stop()
+        self._abort_excitation('disabled')
         if not self._fault:
             self._go('disabled', 'disabled', time)
         return True, 'disabled'
@@ -711,6 +720,50 @@ class Supervisor:
         state = self._idle_state()
         self._go(state, f'reset from {fault}', now)
         return True, f'{fault} cleared; state {state}'
+
+    # ------------------------------------------------------- identification
+    def start_excitation(self, excitation, time=None):
+        """
+        Start an identification experiment (:class:`forcectl_ros.runtime.excitation.Excitation`).
+
+        Only while enabled, in contact, without a fault, with the raw force above
+        ``contact_threshold`` and no other experiment running.  From the next sample on
+        the excitation shapes the command; it ends by itself after its duration and
+        aborts (the PID resumes through the rate limit) beyond its force bound, on a
+        fault, on leaving contact, on disable, on a stamp discontinuity or a
+        :meth:`configure`.
+
+        Parameters
+        ----------
+        excitation : Excitation
+        time : float, optional
+            Start time on the sample clock [s]; default the last sample's.
+
+        Returns
+        -------
+        (bool, str)
+        """
+        if not self._enabled:
+            return False, 'not enabled'
+        if self._fault:
+            return False, f'in fault {self._fault}'
+        if self._state != 'contact':
+            return False, f'not in contact (state {self._state})'
+        if self._raw_below_since is not None:
+            return False, 'the force is below the contact threshold'
+        if self._excitation is not None and self._excitation.active:
+            return False, 'an identification is already running'
+        if time is None:
+            time = self._last_stamp - self._skipped if self._last_stamp is not None else 0.0
+        law = self._law
+        steady = law.gains[0] * law.error + law.integral   # the PID without its noisy D
+        excitation.start(time, law.setpoint, steady, law.settings.filter_time_constant)
+        self._excitation = excitation
+        return True, f'{excitation.method} excitation started'
+
+    def _abort_excitation(self, reason):
+        if self._excitation is not None:
+            self._excitation.abort(reason)
 
     # ----------------------------------------------------------------- tare
     def tare_start(self, count=None):
@@ -809,10 +862,23 @@ class Supervisor:
             self._clear_contact_timers()
             self._go(self._idle_state(), 'fresh force samples again', receive_time)
         state = self._state
+        excitation = self._excitation
+        if excitation is not None and excitation.active:
+            if jump:
+                excitation.abort(f'stamp discontinuity of {self._last_discontinuity:.3f} s')
+            elif state != 'contact' or force < s.contact_threshold:
+                excitation.abort(f'contact lost (force {force:.2f} N)')
+            if not excitation.check(now, force):
+                excitation = None
+        else:
+            excitation = None
         if state == 'contact':
             if force < s.contact_threshold:   # raw force gone: the approach bound at once
                 u = law.update(force, dt, max_velocity=s.approach_velocity, hold_integral=True,
                                restart=jump)
+            elif excitation is not None:
+                u = law.update(force, dt, restart=jump, excitation=excitation,
+                               hold_integral=excitation.holds_integral)
             else:
                 u = law.update(force, dt, restart=jump)
         elif state == 'approach':
@@ -835,7 +901,11 @@ class Supervisor:
                              f'{force:.1f} N', receive_time)
             elif state == 'contact':
                 self._contact_loss(force, filtered, now, receive_time)
-                if self._state == 'contact':
+                if excitation is not None:
+                    # The excitation oscillates on purpose within its own, tighter force
+                    # bound; the detector starts afresh when it ends.
+                    self._detector.reset()
+                elif self._state == 'contact':
                     vmax = law.settings.max_velocity
                     saturated = 1 if u >= vmax else (-1 if u <= -vmax else 0)
                     if self._detector.feed(law.error, now, saturated):
@@ -844,6 +914,9 @@ class Supervisor:
         if state == 'contact':
             normal = u
             target = s.tangential_velocity
+            if excitation is not None and excitation.active and \
+                    excitation.settings.hold_tangential:
+                target = 0.0
         elif state == 'approach':
             bound = s.approach_velocity
             normal = min(bound, max(-bound, u))
@@ -862,6 +935,8 @@ class Supervisor:
             law.track(normal)
         self._normal = normal
         self._tangential = target
+        if excitation is not None and excitation.active:
+            excitation.record(now, normal, force, filtered)
         return Command(normal, target, state, self._fault)
 
     def _contact_loss(self, force, filtered, now, receive_time):
