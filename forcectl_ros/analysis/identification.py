@@ -687,7 +687,7 @@ def _empty(settings, t, f, reason, samples=0):
 # Relay experiment and the critical point
 # --------------------------------------------------------------------------------------------
 
-def filter_force(t, force, filter_time_constant, initial=None):
+def filter_force(t, force, filter_time_constant, initial=None, first_interval=None):
     """
     Return the force filtered as the control law filters it [N].
 
@@ -703,6 +703,8 @@ def filter_force(t, force, filter_time_constant, initial=None):
         ``tau_LP`` [s], > 0.
     initial : float, optional
         Filter state before the first sample [N].
+    first_interval : float, optional
+        Interval before the first sample [s] (default the median interval).
     """
     tau_lp = _number('filter.time_constant', filter_time_constant, positive=True)
     t = np.asarray(t, dtype=float)
@@ -713,7 +715,9 @@ def filter_force(t, force, filter_time_constant, initial=None):
         return y
     tf, ff = t[finite], f[finite]
     start = float(ff[0]) if initial is None else float(initial)
-    dt = np.diff(tf, prepend=tf[0] - np.median(np.diff(tf)) if len(tf) > 1 else tf[0] - 1e-3)
+    if first_interval is None:
+        first_interval = float(np.median(np.diff(tf))) if len(tf) > 1 else 1e-3
+    dt = np.diff(tf, prepend=tf[0] - first_interval)
     alpha = -np.expm1(-np.maximum(dt, 0.0) / tau_lp)
     # y[k] = (1 - alpha) y[k-1] + alpha f[k]
     values = _recursion(1.0 - alpha, alpha * ff, start)[1:]

@@ -49,6 +49,10 @@ _PLUGINS = {
                'fault-injection scenarios against the supervised controller'),
     'bench': ('forcectl_ros.tools.bench',
               '1 kHz latency vs a bare relay, loop fidelity, core speed'),
+    'identify': ('forcectl_ros.tools.identify',
+                 "the loop's stiffness, delay and robot lag from a rosbag2 bag or a CSV"),
+    'record': ('forcectl_ros.tools.record',
+               "record the controller's topics as a rosbag2 bag (MCAP)"),
 }
 
 _EPILOG = """\

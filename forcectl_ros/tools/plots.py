@@ -26,6 +26,7 @@ __all__ = [
     'step_responses_figure',
     'simulation_figure',
     'force_trace_figure',
+    'identification_figure',
 ]
 
 _ALLOWED = 'tab:green'   # colour of the allowed part of a design curve
@@ -572,4 +573,49 @@ def force_trace_figure(t, series, *, phases=(), title=None, ylabel='normal force
     panels[-1].set_xlabel('time [s]')
     for panel in panels:
         panel.grid(True, alpha=0.3)
+    return figure
+
+
+def identification_figure(fit, *, title=None, window=None):
+    """
+    Draw an identification: measured against fitted force, and the residual.
+
+    Parameters
+    ----------
+    fit : forcectl_ros.analysis.identification.Identification
+        ``t``, ``measured`` and ``fitted`` (``nan`` where a sample was excluded) and the
+        identified values for the legend.
+    title : str, optional
+    window : (float, float), optional
+        Time span to show [s] (default: all).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    t = np.asarray(fit.t, dtype=float)
+    measured = np.asarray(fit.measured, dtype=float)
+    fitted = np.asarray(fit.fitted, dtype=float)
+    if window is not None:
+        keep = (t >= window[0]) & (t <= window[1])
+        t, measured, fitted = t[keep], measured[keep], fitted[keep]
+    figure, axes = new_figure(2, 1, size=(9.0, 5.5), sharex=True, height_ratios=(3, 1),
+                              margins={'right': 0.74, 'hspace': 0.08})
+    ax, ax_res = axes[0, 0], axes[1, 0]
+    ax.plot(t, measured, color='tab:orange', linewidth=0.8, label='measured (raw sensor)')
+    if fit.excited or np.any(np.isfinite(fitted)):
+        label = (f'fitted: K = {fit.stiffness:.5g} N/m\nT = {1e3 * fit.delay:.3g} ms, '
+                 f'tau = {1e3 * fit.robot_time_constant:.3g} ms')
+        ax.plot(t, fitted, color='tab:blue', linewidth=1.1, label=label)
+    ax.set_ylabel('normal force [N]')
+    verdict = 'excited' if fit.excited else fit.reason
+    ax.set_title(title or f'Identification: measured vs fitted force ({verdict})')
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize='small', loc='upper left', bbox_to_anchor=(1.01, 1.0))
+    ax_res.plot(t, measured - fitted, color='tab:gray', linewidth=0.7,
+                label=f'residual\nRMS {fit.rms:.3g} N\n({fit.rms_percent:.2g} % of range)')
+    ax_res.set_ylabel('residual [N]')
+    ax_res.set_xlabel('time [s]')
+    ax_res.grid(True, alpha=0.3)
+    ax_res.legend(fontsize='small', loc='upper left', bbox_to_anchor=(1.01, 1.0))
     return figure

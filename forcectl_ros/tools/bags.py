@@ -1,0 +1,398 @@
+"""
+rosbag2 bags: record the loop's topics (MCAP) and read an identification record back.
+
+Both sides use `rosbags <https://gitlab.com/ternaris/rosbags>`_ (pinned in
+``requirements.txt``): its rosbag2 writer produces the ``metadata.yaml`` + MCAP (or
+sqlite3) directory that ``ros2 bag``, Foxglove and PlotJuggler open, with each topic's
+message definition and type hash; its reader opens MCAP and sqlite3 bags as
+``ros2 bag record`` writes them on a real cell.  The recorder takes the serialized
+messages as they arrive (``raw=True`` subscriptions): nothing is serialised by hand.
+
+Reading (:func:`read_series`) turns a bag into the rows of ``forcectl identify``:
+
+- the force: ``force_sign * wrench.force.<axis.normal>`` of ``WrenchStamped`` at the
+  header stamp (the bag's receive time when the stamp is zero);
+- the command: ``force_sign * linear.<axis.normal>`` of ``Twist`` or ``TwistStamped``
+  (the velocity into the surface), or ``vector.z`` of the controller's ``~/state``
+  (``Vector3Stamped``, already the normal command, stamped with its wrench sample:
+  paired exactly).  A ``Twist`` carries no stamp: the command answering sample ``k``
+  is the last one the bag received before sample ``k + 1`` (receive order, so it
+  works in real time and in lockstep alike; a command later than one sample period
+  counts for the next sample, as it does on the robot).
+"""
+
+import importlib
+import math
+import os
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..base.errors import RecordingError
+
+__all__ = [
+    'STORAGES',
+    'COMMAND_TYPES',
+    'WRENCH_TYPE',
+    'BagSeries',
+    'find_topic',
+    'read_series',
+    'write_series',
+    'BagRecorder',
+]
+
+STORAGES = ('mcap', 'sqlite3')
+"""Storage plugins a bag is written with."""
+
+WRENCH_TYPE = 'geometry_msgs/msg/WrenchStamped'
+COMMAND_TYPES = ('geometry_msgs/msg/Twist', 'geometry_msgs/msg/TwistStamped',
+                 'geometry_msgs/msg/Vector3Stamped')
+"""Command topic types :func:`read_series` reads (the last: the controller's ``~/state``)."""
+
+
+def _typestore():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+@dataclass(frozen=True)
+class BagSeries:
+    """
+    The identification rows read from a bag.
+
+    Attributes
+    ----------
+    t : ndarray
+        Wrench sample times (header stamps) [s], from the first sample.
+    command : ndarray
+        Normal velocity command for each sample [m/s] (``nan`` before the first command).
+    force : ndarray
+        Pressing force [N].
+    wrench_topic, command_topic : str
+        The topics read.
+    command_type : str
+    info : dict
+        Counts and the pairing used (for the document's ``source``).
+    """
+
+    t: np.ndarray = field(repr=False)
+    command: np.ndarray = field(repr=False)
+    force: np.ndarray = field(repr=False)
+    wrench_topic: str = ''
+    command_topic: str = ''
+    command_type: str = ''
+    info: dict = field(default_factory=dict)
+
+
+def find_topic(topics, name):
+    """
+    Return the bag topic meant by ``name``: exact, with a leading ``/``, or a unique suffix.
+
+    Parameters
+    ----------
+    topics : iterable of str
+        Topics of the bag.
+    name : str
+        ``wrench``, ``/wrench``, ``/ns/wrench``...
+
+    Raises
+    ------
+    RecordingError
+        When no topic or several match (the message lists the bag's topics).
+    """
+    topics = sorted(topics)
+    for candidate in (name, '/' + name.lstrip('/')):
+        if candidate in topics:
+            return candidate
+    suffix = '/' + name.strip('/')
+    matches = [topic for topic in topics if topic.endswith(suffix)]
+    if len(matches) == 1:
+        return matches[0]
+    listing = ', '.join(topics) or 'none'
+    if matches:
+        raise RecordingError(f'--bag: topic {name!r} is ambiguous: {", ".join(matches)} '
+                             '(name one in full)')
+    raise RecordingError(f'--bag: no topic {name!r} in the bag (topics: {listing})')
+
+
+def _stamp_ns(header):
+    """Header stamp in integer nanoseconds (a float of epoch seconds keeps only ~0.2 us)."""
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+def read_series(path, *, wrench_topic='wrench', cmd_topic='cmd_vel', axis='x',
+                force_sign=1.0):
+    """
+    Read the force and command of a rosbag2 bag (MCAP or sqlite3) as identification rows.
+
+    Parameters
+    ----------
+    path : str
+        The bag directory (``metadata.yaml`` and the storage files).
+    wrench_topic, cmd_topic : str
+        Topics (matched as :func:`find_topic` does).
+    axis : str
+        ``axis.normal``: ``'x'``, ``'y'`` or ``'z'``.
+    force_sign : float
+        ``force_sign`` (+1 or -1): turns the reading into pressing force and the
+        published velocity into the velocity into the surface.
+
+    Returns
+    -------
+    BagSeries
+
+    Raises
+    ------
+    RecordingError
+        For a missing or unreadable bag, a missing topic, an unsupported type, no samples.
+    """
+    from pathlib import Path
+
+    from rosbags.highlevel import AnyReader
+
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        what = 'no such directory' if not os.path.exists(path) else 'not a directory'
+        raise RecordingError(f'--bag: {what}: {path} (a rosbag2 bag is a directory with '
+                             'metadata.yaml)')
+    if not os.path.isfile(os.path.join(path, 'metadata.yaml')):
+        raise RecordingError(f'--bag: {path} has no metadata.yaml: not a rosbag2 bag')
+    if axis not in ('x', 'y', 'z'):
+        raise RecordingError(f'axis.normal: must be x, y or z (got {axis!r})')
+    try:
+        reader = AnyReader([Path(path)], default_typestore=_typestore())
+        reader.open()
+    except Exception as error:  # noqa: BLE001 - rosbags raises several kinds; one line
+        raise RecordingError(f'--bag: cannot read {path}: {_one_line(error)}') from None
+    try:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        wrench = find_topic(topics, wrench_topic)
+        command = find_topic(topics, cmd_topic)
+        if topics[wrench] != WRENCH_TYPE:
+            raise RecordingError(f'--bag: topic {wrench} is {topics[wrench]}, not '
+                                 f'{WRENCH_TYPE}')
+        command_type = topics[command]
+        if command_type not in COMMAND_TYPES:
+            raise RecordingError(f'--bag: topic {command} is {command_type}; the command must '
+                                 'be ' + ', '.join(COMMAND_TYPES))
+        connections = [c for c in reader.connections if c.topic in (wrench, command)]
+        w_log, w_stamp, w_force = [], [], []
+        c_log, c_stamp, c_value = [], [], []
+        for connection, timestamp, raw in reader.messages(connections=connections):
+            try:
+                msg = reader.deserialize(raw, connection.msgtype)
+            except Exception as error:  # noqa: BLE001 - a corrupt message: one line
+                raise RecordingError(f'--bag: cannot decode a {connection.msgtype} message '
+                                     f'on {connection.topic}: {_one_line(error)}') from None
+            if connection.topic == wrench:
+                w_log.append(timestamp)
+                w_stamp.append(_stamp_ns(msg.header))
+                w_force.append(force_sign * getattr(msg.wrench.force, axis))
+            elif command_type.endswith('Vector3Stamped'):
+                c_log.append(timestamp)
+                c_stamp.append(_stamp_ns(msg.header))
+                c_value.append(msg.vector.z)
+            else:
+                twist = msg.twist if command_type.endswith('TwistStamped') else msg
+                c_log.append(timestamp)
+                c_stamp.append(0)
+                c_value.append(force_sign * getattr(twist.linear, axis))
+    except RecordingError:
+        raise
+    except Exception as error:  # noqa: BLE001 - storage errors surface while iterating
+        raise RecordingError(f'--bag: cannot read {path}: {_one_line(error)}') from None
+    finally:
+        reader.close()
+    if not w_log:
+        raise RecordingError(f'--bag: no message on {wrench}')
+    if not c_log:
+        raise RecordingError(f'--bag: no message on {command}')
+    w_log = np.asarray(w_log, dtype=np.int64)
+    stamps = np.asarray(w_stamp, dtype=np.int64)
+    times_ns = np.where(stamps > 0, stamps, w_log)      # receive time for an unset stamp
+    order = np.argsort(w_log, kind='stable')          # receive order
+    forces = np.asarray(w_force, dtype=float)
+    values = np.asarray(c_value, dtype=float)
+    if command_type.endswith('Vector3Stamped'):
+        by_stamp = dict(zip(np.asarray(c_stamp, dtype=np.int64).tolist(), values))
+        commands = np.array([by_stamp.get(key, math.nan) for key in times_ns.tolist()])
+        pairing = 'stamp'
+    else:
+        c_log = np.asarray(c_log, dtype=np.int64)
+        c_order = np.argsort(c_log, kind='stable')
+        c_sorted, v_sorted = c_log[c_order], values[c_order]
+        next_log = np.append(w_log[order][1:], np.iinfo(np.int64).max)
+        index = np.searchsorted(c_sorted, next_log, side='left') - 1
+        paired = np.where(index >= 0, v_sorted[np.maximum(index, 0)], math.nan)
+        commands = np.empty(len(order))
+        commands[order] = paired
+        pairing = 'receive order'
+    origin_ns = int(np.min(times_ns))
+    times = (times_ns - origin_ns) * 1e-9
+    origin = origin_ns * 1e-9
+    info = {'bag': os.path.abspath(path), 'wrench_topic': wrench, 'command_topic': command,
+            'command_type': command_type, 'wrench_messages': int(len(w_log)),
+            'command_messages': int(len(c_log)), 'pairing': pairing,
+            'paired': int(np.count_nonzero(np.isfinite(commands))),
+            'time_origin': origin}
+    return BagSeries(t=times, command=commands, force=forces, wrench_topic=wrench,
+                     command_topic=command, command_type=command_type, info=info)
+
+
+def _one_line(error):
+    return ' '.join(str(error).split()) or type(error).__name__
+
+
+def write_series(path, t, command, force, *, storage='mcap', command_type='Twist', axis='x',
+                 force_sign=1.0, wrench_topic='/wrench', cmd_topic='/cmd_vel',
+                 command_delay=2e-4):
+    """
+    Write a time series as a rosbag2 bag, as the nodes would have published it.
+
+    For tests and conversions: each row becomes a ``WrenchStamped`` stamped ``t`` and a
+    command ``command_delay`` later (``Twist``, ``TwistStamped`` or the controller's
+    ``Vector3Stamped`` state), serialised by rosbags.
+
+    Parameters
+    ----------
+    path : str
+        New bag directory (must not exist).
+    t, command, force : array_like
+        Rows [s], [m/s] (into the surface), [N] (pressing).
+    storage : {'mcap', 'sqlite3'}
+    command_type : {'Twist', 'TwistStamped', 'Vector3Stamped'}
+    axis : str
+    force_sign : float
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    if storage not in STORAGES:
+        raise RecordingError(f'storage: must be one of {", ".join(STORAGES)} (got {storage!r})')
+    store = _typestore()
+    types = store.types
+    time_type = types['builtin_interfaces/msg/Time']
+    header_type = types['std_msgs/msg/Header']
+    vector = types['geometry_msgs/msg/Vector3']
+
+    def header(ns):
+        return header_type(stamp=time_type(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000),
+                           frame_id='')
+
+    def vec(value):
+        values = {'x': 0.0, 'y': 0.0, 'z': 0.0}
+        values[axis] = float(value)
+        return vector(**values)
+
+    msgtype = f'geometry_msgs/msg/{command_type}'
+    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+    base_ns = 1_700_000_000 * 1_000_000_000
+    delay_ns = int(round(command_delay * 1e9))
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        w_conn = writer.add_connection(wrench_topic, WRENCH_TYPE, typestore=store)
+        c_conn = writer.add_connection(cmd_topic, msgtype, typestore=store)
+        zero = vector(x=0.0, y=0.0, z=0.0)
+        for ti, ui, fi in zip(np.asarray(t, float), np.asarray(command, float),
+                              np.asarray(force, float)):
+            stamp = base_ns + int(round(ti * 1e9))
+            wrench = types[WRENCH_TYPE](header=header(stamp), wrench=types[
+                'geometry_msgs/msg/Wrench'](force=vec(force_sign * fi), torque=zero))
+            writer.write(w_conn, stamp, store.serialize_cdr(wrench, WRENCH_TYPE))
+            if command_type == 'Vector3Stamped':
+                msg = types[msgtype](header=header(stamp), vector=vector(x=fi, y=0.0, z=ui))
+            else:
+                twist = types['geometry_msgs/msg/Twist'](linear=vec(force_sign * ui),
+                                                          angular=zero)
+                msg = (types[msgtype](header=header(stamp + delay_ns), twist=twist)
+                       if command_type == 'TwistStamped' else twist)
+            writer.write(c_conn, stamp + delay_ns, store.serialize_cdr(msg, msgtype))
+
+
+class BagRecorder:
+    """
+    Record topics of a running ROS graph into a rosbag2 bag (MCAP by default).
+
+    A guest on the caller's node: it creates one ``raw=True`` subscription per topic and
+    writes each serialized message with its receive time (the node's clock) through
+    rosbags' writer.  The subscription's reliability follows the publishers' (reliable
+    when every publisher is, best effort otherwise), so it matches sensor drivers and the
+    nodes alike.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        Spins the subscriptions.
+    path : str
+        New bag directory (must not exist).
+    topics : mapping of str to str
+        Topic name -> message type (``'geometry_msgs/msg/WrenchStamped'``).
+    storage : {'mcap', 'sqlite3'}
+    depth : int
+        Queue depth of the subscriptions.
+    """
+
+    def __init__(self, node, path, topics, *, storage='mcap', depth=1000):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        if storage not in STORAGES:
+            raise RecordingError(f'--storage: must be one of {", ".join(STORAGES)} '
+                                 f'(got {storage!r})')
+        if os.path.exists(path):
+            raise RecordingError(f'{path}: exists already (a bag is written into a new '
+                                 'directory)')
+        self.node = node
+        self.path = os.path.abspath(path)
+        self._lock = threading.Lock()
+        self._store = _typestore()
+        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+        self._writer = Writer(self.path, version=9, storage_plugin=plugin)
+        self._writer.open()
+        self._closed = False
+        self.counts = {}
+        self._subscriptions = []
+        self._clock = node.get_clock()
+        for topic, msgtype in topics.items():
+            self.add(topic, msgtype, depth=depth)
+
+    def add(self, topic, msgtype, *, depth=1000):
+        """Record one more topic (its messages from now on)."""
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        if msgtype not in self._store.types:
+            raise RecordingError(f'{topic}: unknown message type {msgtype!r}')
+        package, _, name = msgtype.split('/')
+        msg_class = getattr(importlib.import_module(f'{package}.msg'), name)
+        resolved = self.node.resolve_topic_name(topic)
+        publishers = self.node.get_publishers_info_by_topic(resolved)
+        reliable = bool(publishers) and all(
+            info.qos_profile.reliability == ReliabilityPolicy.RELIABLE for info in publishers)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                         reliability=(ReliabilityPolicy.RELIABLE if reliable
+                                      else ReliabilityPolicy.BEST_EFFORT))
+        with self._lock:
+            connection = self._writer.add_connection(resolved, msgtype, typestore=self._store)
+            self.counts[resolved] = 0
+        clock = self._clock
+
+        def on_message(data, connection=connection, name=resolved):
+            stamp = clock.now().nanoseconds
+            with self._lock:
+                if self._closed:
+                    return
+                self._writer.write(connection, stamp, data)
+                self.counts[name] += 1
+
+        self._subscriptions.append(self.node.create_subscription(
+            msg_class, resolved, on_message, qos, raw=True))
+
+    def close(self):
+        """Stop recording and finish the bag (``metadata.yaml``); safe to call twice."""
+        for subscription in self._subscriptions:
+            self.node.destroy_subscription(subscription)
+        self._subscriptions = []
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._writer.close()
+        return self.path

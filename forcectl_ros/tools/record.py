@@ -1,0 +1,114 @@
+"""
+``forcectl record``: record a running controller's topics as a rosbag2 bag (MCAP).
+
+Joins the ROS graph (``ROS_DOMAIN_ID`` and discovery as the environment sets them),
+waits for the topics to appear, and records them with
+:class:`forcectl_ros.tools.bags.BagRecorder` until ``--duration`` has passed or Ctrl-C.
+The default topics are what identification and a replay need: ``wrench``, ``cmd_vel``,
+``/force_controller/state`` and ``/diagnostics``.  The bag opens in ``ros2 bag``,
+Foxglove and PlotJuggler, and ``forcectl identify --bag DIR`` reads it.
+"""
+
+import sys
+import time
+
+from ..base.errors import RecordingError
+
+__all__ = ['DEFAULT_TOPICS', 'add_arguments', 'run', 'record']
+
+DEFAULT_TOPICS = ('wrench', 'cmd_vel', '/force_controller/state', '/diagnostics')
+"""Topics ``forcectl record`` records unless ``--topic`` names others."""
+
+
+def add_arguments(parser):
+    """Add the options of ``forcectl record`` to its sub-parser."""
+    parser.add_argument('--out', metavar='DIR', required=True,
+                        help='bag directory to create (must not exist)')
+    parser.add_argument('--topic', action='append', default=[], metavar='TOPIC',
+                        help='topic to record (repeatable; default: ' + ', '.join(DEFAULT_TOPICS)
+                             + ')')
+    parser.add_argument('--duration', type=float, default=None, metavar='S',
+                        help='stop after this many seconds (default: at Ctrl-C)')
+    parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
+                        help='rosbag2 storage (default: mcap)')
+    parser.add_argument('--wait', type=float, default=10.0, metavar='S',
+                        help='wait this long for every topic to have a publisher (default: 10)')
+
+
+def _discover(node, topics, wait):
+    """Return ``{topic: type}`` once every topic has a publisher (or raise after ``wait``)."""
+    deadline = time.monotonic() + wait
+    resolved = {topic: node.resolve_topic_name(topic) for topic in topics}
+    while True:
+        known = dict(node.get_topic_names_and_types())
+        found = {topic: known[name][0] for topic, name in resolved.items() if known.get(name)}
+        if len(found) == len(topics):
+            return found
+        if time.monotonic() > deadline:
+            missing = ', '.join(resolved[t] for t in topics if t not in found)
+            raise RecordingError(f'record: no publisher of {missing} after {wait:g} s '
+                                 '(same ROS_DOMAIN_ID? node running?)')
+        time.sleep(0.1)
+
+
+def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10.0,
+           node_name='forcectl_record', log=None):
+    """
+    Record ``topics`` into a new bag ``out``; return ``{topic: messages}``.
+
+    Parameters
+    ----------
+    out : str
+        New bag directory.
+    topics : sequence of str
+    duration : float, optional
+        [s]; ``None`` until KeyboardInterrupt.
+    storage : {'mcap', 'sqlite3'}
+    wait : float
+        Longest wait for the topics' publishers [s].
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    from .bags import BagRecorder
+
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(node_name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    recorder = None
+    try:
+        types = _discover(node, list(topics), wait)
+        recorder = BagRecorder(node, out, types, storage=storage)
+        if log:
+            log(f'recording {", ".join(recorder.counts)} into {recorder.path}')
+        end = None if duration is None else time.monotonic() + duration
+        try:
+            while end is None or time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+        except KeyboardInterrupt:
+            pass
+        return dict(recorder.counts)
+    finally:
+        if recorder is not None:
+            recorder.close()
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def run(args):
+    """Run ``forcectl record``; return the exit status."""
+    from ..base.errors import ParameterError
+
+    if args.duration is not None and not args.duration > 0.0:
+        raise ParameterError('--duration', f'must be > 0 (got {args.duration!r})')
+    counts = record(args.out, args.topic or DEFAULT_TOPICS, duration=args.duration,
+                    storage=args.storage, wait=args.wait,
+                    log=lambda text: sys.stdout.write(f'forcectl record: {text}\n'))
+    for topic, count in counts.items():
+        sys.stdout.write(f'  {topic:<32} {count:>8} messages\n')
+    sys.stdout.write(f'bag written to {args.out}\n')
+    return 0
