@@ -80,13 +80,13 @@ def test_disabled_change_is_bumpless_and_keeps_the_tare_bias(ros):
     assert ros.call(Trigger, '/force_controller/tare', Trigger.Request()).success
     reference.tare_start(10)
     for _ in range(10):
-        send(3.0)
+        send(1.5)
     for _ in range(60):
-        send(13.0)                                      # 10 N after the bias: filter at ~7 N
+        send(11.5)                                      # 10 N after the bias: filter at ~7 N
     law, supervisor = node.law, node.supervisor
     filtered = law.filtered_force
     assert filtered == reference.law.filtered_force and filtered > 5.0
-    assert supervisor.bias == 3.0
+    assert supervisor.bias == 1.5
     change = {'filter.time_constant': 0.02, 'safety.contact_threshold': 1.0,
               'command.max_velocity': 0.2}
     (result,) = ros.set_parameters('force_controller', change, atomically=True)
@@ -95,14 +95,14 @@ def test_disabled_change_is_bumpless_and_keeps_the_tare_bias(ros):
     reference.law.configure(ControlLawSettings.from_params(changed))
     reference.configure(SafetySettings.from_params(changed))
     assert node.law is law and node.supervisor is supervisor   # configured, not rebuilt
-    assert law.filtered_force == filtered and supervisor.bias == 3.0
+    assert law.filtered_force == filtered and supervisor.bias == 1.5
     assert law.settings.filter_time_constant == 0.02
     assert supervisor.settings.contact_threshold == 1.0
     assert ros.call(SetBool, '/force_controller/enable', SetBool.Request(data=True)).success
     reference.enable(True)
     states = set()
     for i in range(300):
-        state, expected = send(13.0 + 40.0 * min(1.0, i / 100.0))
+        state, expected = send(11.5 + 40.0 * min(1.0, i / 100.0))
         assert state.vector.z == expected.normal
         assert (state.vector.x, state.vector.y) == (reference.law.filtered_force,
                                                     reference.law.error)
@@ -152,13 +152,13 @@ def test_live_changes_in_contact_are_bumpless_and_keep_the_tare_bias(ros):
     assert ros.call(Trigger, '/force_controller/tare', Trigger.Request()).success
     reference.tare_start(10)
     for _ in range(10):
-        send(3.0)
+        send(1.5)
     assert ros.call(SetBool, '/force_controller/enable', SetBool.Request(data=True)).success
     reference.enable(True)
     for _ in range(200):
-        send(13.0)                                     # 10 N after the bias
+        send(11.5)                                     # 10 N after the bias
     law, supervisor = node.law, node.supervisor
-    assert supervisor.state == 'contact' and supervisor.bias == 3.0
+    assert supervisor.state == 'contact' and supervisor.bias == 1.5
     before = law.command
     filtered = law.filtered_force
     assert before > 0.15 and 9.0 < filtered < 10.0     # Kp (50 - 9.8) = 0.17 m/s, unsaturated
@@ -169,9 +169,9 @@ def test_live_changes_in_contact_are_bumpless_and_keep_the_tare_bias(ros):
     assert node.law is law and node.supervisor is supervisor   # configured, not rebuilt
     assert law.filtered_force == filtered                      # the filter keeps its value
     assert law.command == 0.1 and supervisor.current_command().normal == 0.1   # cut at once
-    assert supervisor.state == 'contact' and supervisor.bias == 3.0
+    assert supervisor.state == 'contact' and supervisor.bias == 1.5
     assert supervisor.status().samples == samples
-    first = send(13.0).vector.z
+    first = send(11.5).vector.z
     assert first == 0.1                                # a slow-down, never a reversal
     # The filter went on from ~9.8 N with the new pole; a rebuilt one would restart at 0.
     alpha = 1.0 - math.exp(-0.001 / 0.02)
@@ -179,17 +179,17 @@ def test_live_changes_in_contact_are_bumpless_and_keep_the_tare_bias(ros):
 
     # 2. Derivative source and filter, rate limit, safety keys during a force ramp.
     for i in range(50):
-        send(13.0 + 40.0 * i / 100.0)
+        send(11.5 + 40.0 * i / 100.0)
     change({'pid.derivative_on': 'measurement', 'pid.derivative_filter_time_constant': 0.002,
             'command.max_acceleration': 2.0, 'safety.contact_threshold': 1.0,
             'safety.oscillation_window': 0.3})
-    assert supervisor.settings.contact_threshold == 1.0 and supervisor.bias == 3.0
+    assert supervisor.settings.contact_threshold == 1.0 and supervisor.bias == 1.5
     for i in range(50, 300):
-        send(13.0 + 40.0 * min(1.0, i / 100.0))
+        send(11.5 + 40.0 * min(1.0, i / 100.0))
 
     assert {state for _, _, state in trace[210:]} == {'contact'}
     for (previous, _, _), (command, max_acceleration, _) in zip(trace[209:], trace[210:]):
         assert abs(command) <= 0.1
         assert _within_bound(previous, command, max_acceleration), (previous, command)
-    assert node.supervisor.bias == 3.0
+    assert node.supervisor.bias == 1.5
     assert node.supervisor.status().samples == reference.status().samples == 511

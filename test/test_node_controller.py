@@ -154,16 +154,16 @@ def test_enable_tare_and_diagnostics(ros):
     loop = Loop(ros, {'sensor.tare_samples': 20, 'safety.wrench_timeout': 10.0,
                       'diagnostics.rate': 20.0})
     # Disabled: zero commands whatever the force.
-    assert loop.send({'x': 3.0})[0].vector.z == 0.0
+    assert loop.send({'x': 1.5})[0].vector.z == 0.0
     assert loop.node.state == 'disabled'
     reply = ros.call(Trigger, '/force_controller/tare', Trigger.Request())
     assert reply.success and '20 samples' in reply.message
     for _ in range(20):
-        loop.send({'x': 3.0})
-    assert loop.node.supervisor.bias == 3.0
+        loop.send({'x': 1.5})
+    assert loop.node.supervisor.bias == 1.5
     reply = ros.call(SetBool, '/force_controller/enable', SetBool.Request(data=True))
     assert reply.success and 'approach' in reply.message
-    state, cmd = loop.send({'x': 3.0})  # 3 N minus the 3 N bias: no force, approach speed
+    state, cmd = loop.send({'x': 1.5})  # 1.5 N minus the 1.5 N bias: no force, approach speed
     assert 0.0 < state.vector.z <= 0.01 and cmd.linear.x == state.vector.z
 
     def status():
@@ -179,7 +179,8 @@ def test_enable_tare_and_diagnostics(ros):
     for key in ('input_rate_hz', 'filtered_force', 'error_rms', 'latency_mean_us',
                 'dropped_bad_samples', 'dropped_stamp_samples', 'fault', 'tare_bias'):
         assert key in values
-    assert float(values['tare_bias']) == 3.0
+    assert float(values['tare_bias']) == 1.5
+    assert values['tare_result'] == 'tare done: bias 1.500 N from 20 samples'
     assert int(values['samples_received']) == 22
 
 

@@ -79,15 +79,29 @@ def test_every_schema_key_is_declared_and_described(ros, factory, scope, read_on
     ('pid.i_clamp_min', 1.0, 'pid.i_clamp_min: must be <= pid.i_clamp_max'),
     ('force_setpoint', -1.0, 'force_setpoint'),
     ('control.mode', 'timer', 'read-only'),
+    # The schema's words, not rclpy's (issue 10 item 6): its range and name checks come first.
+    ('plant.stiffness', -3.0, 'plant.stiffness: must be > 0 (got -3.0)'),
+    ('safety.wrench_timeout', 1e-12, 'safety.wrench_timeout: must be >= 2 / control.rate'),
+    ('safety.max_bad_samples', 10**18, 'safety.max_bad_samples: must be >= 1 and <= 1000'),
+    ('force_setpoint', 1e6, 'force_setpoint: must be < safety.max_force 200 N'),
+    ('force_setpoint', 1e308, 'force_setpoint: must be < safety.max_force 200 N'),
+    ('safety.force_limit', 500.0, 'safety.force_limit: must be <= safety.max_force 200 N'),
+    ('pid.kp', 'fast', "pid.kp: must be a number (got 'fast')"),
+    ('pid.kq', 0.1, "pid.kq: unknown parameter (did you mean 'pid.kp'?)"),
+    ('surface.profile', 'sine', 'surface.profile: not a parameter of force_controller'),
+    ('safety.max_force', 150.0, 'safety.max_force: read-only: set it at start'),
 ])
 def test_controller_rejects_invalid_updates_with_the_key(ros, key, value, needle):
     node = ros.add(ForceControllerNode(context=ros.context))
-    before = node.get_parameter(key).value
+    declared = node.has_parameter(key)
+    before = node.get_parameter(key).value if declared else None
     law = node.law
     (result,) = ros.set_parameters('force_controller', {key: value})
     assert not result.successful
-    assert needle in result.reason
-    assert node.get_parameter(key).value == before
+    assert needle in result.reason, result.reason
+    assert node.has_parameter(key) == declared
+    if declared:
+        assert node.get_parameter(key).value == before
     assert node.law is law and node.law.gains == (0.004211, 0.001111, 0.0)
 
 
@@ -156,7 +170,7 @@ def test_start_only_keys_are_read_only_at_run_time(ros):
     node = ros.add(ForceControllerNode(context=ros.context))
     values = {'control.mode': 'timer', 'control.rate': 500.0, 'command.stamped': True,
               'axis.normal': 'z', 'axis.tangential': 'z', 'force_sign': -1.0,
-              'autostart': True}
+              'autostart': True, 'safety.max_force': 150.0}
     assert set(values) == set(force_controller.READ_ONLY)
     assert not set(force_controller.READ_ONLY) & set(force_controller.LIVE_KEYS)
     assert set(force_controller.READ_ONLY) | set(force_controller.LIVE_KEYS) == set(

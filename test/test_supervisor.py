@@ -240,6 +240,142 @@ def test_commands_depend_on_stamps_only(params):
     assert sup.status().discontinuities == 2
 
 
+# ------------------------------------------------------------------ stamps that lie (issue 10)
+class Stream:
+    """Samples 1 ms apart on the receive clock whose stamps a lying driver chooses."""
+
+    def __init__(self, sup, t=0.0):
+        self.sup = sup
+        self.receive = t
+
+    def __call__(self, force, stamp):
+        self.receive += DT
+        command = self.sup.on_sample(force, stamp, self.receive)
+        return command if command is not None else self.sup.current_command()
+
+
+def _lie(kind, k, t0):
+    """Stamp of the k-th sample after the lie began at stamp t0 (None: a zero stamp)."""
+    return {'frozen': t0,
+            'frozen_after_jump': t0 + 3.0,
+            'nan': math.nan,
+            'creeping': t0 + k * 1e-9,              # advances, but by nothing (a ns as a us)
+            }[kind]
+
+
+@pytest.mark.parametrize('kind', ['frozen', 'frozen_after_jump', 'nan', 'creeping'])
+def test_stamps_that_stop_advancing_trip_sensor_timeout_within_the_timeout(kind):
+    sup = make()
+    feed = in_contact(sup)
+    feed(30.0, 50)                                    # the PD commands into the surface
+    stream = Stream(sup, feed.t)
+    fed = feed.t                                      # receive time of the last good sample
+    held = sup.current_command().normal
+    assert held > 0.01
+    for k in range(1, 200):
+        command = stream(30.0, _lie(kind, k, feed.t))
+        if command.fault:
+            break
+        assert command.normal == pytest.approx(held, abs=50.0 * DT * 2)   # the held command
+    assert command == Command(0.0, 0.0, 'fault', 'sensor_timeout')
+    age = stream.receive - fed
+    assert 0.05 < age <= 0.05 + DT + 1e-9            # within one sample of the timeout
+    assert 'dropped for their stamp' in sup.status().reason or kind == 'frozen_after_jump'
+    assert sup.watchdog_time == fed                   # no dropped sample fed it
+
+
+@pytest.mark.parametrize('kind, first', [
+    ('step_back', lambda t: t - 10.0),               # the sensor clock steps back 10 s
+    ('outlier', None),                                # one far-future stamp, then normal again
+    ('clock_switch', lambda t: 1e-3),                # another clock (sim time from 0)
+    ('zero_stamps', lambda t: 'none'),               # the driver stops stamping
+])
+def test_a_consistent_new_timeline_is_re_anchored_after_max_bad_samples(kind, first):
+    sup = make()                                       # safety.max_bad_samples = 10
+    feed = in_contact(sup)
+    stream = Stream(sup, feed.t)
+    t = feed.t
+    if kind == 'outlier':
+        assert stream(50.0, t + 1e6).fault == ''      # accepted: a jump, not confirmed
+        base = t
+    else:
+        base = first(t)
+    answers = []
+    for k in range(1, 30):
+        stamp = None if base == 'none' else base + k * DT
+        answers.append(stream(50.0, stamp))
+        if sup.status().reanchors:
+            break
+    status = sup.status()
+    assert status.reanchors == 1 and len(answers) == 10          # the 10th rejected sample
+    assert status.state == 'contact' and status.fault == ''      # no fault, loop goes on
+    assert sup.watchdog_time == stream.receive
+    fed = sup.status().samples - status.dropped_stamp - status.dropped_bad
+    for k in range(11, 60):
+        stamp = None if base == 'none' else base + k * DT
+        command = stream(50.0 + 0.1 * k, stamp)                   # every sample reaches the law
+    status = sup.status()
+    assert status.samples - status.dropped_stamp - status.dropped_bad == fed + 49
+    assert command.state == 'contact' and command.fault == ''
+
+
+def test_zero_stamps_mixed_with_real_ones_never_make_a_jump():
+    sup = make()
+    feed = in_contact(sup)
+    stream = Stream(sup, feed.t)
+    t = feed.t
+    before = sup.status().discontinuities
+    for k in range(1, 200):
+        stream(50.0, None if k % 2 else t + k * DT)              # every other stamp zero
+    status = sup.status()
+    assert status.discontinuities == before and status.reanchors == 0
+    assert status.dropped_stamp == 100 and status.fault == '' and status.state == 'contact'
+
+
+def test_a_lone_jump_feeds_no_watchdog_and_a_stream_of_jumps_times_out():
+    sup = make()
+    feed = in_contact(sup)
+    stream = Stream(sup, feed.t)
+    fed = feed.t
+    for k in range(1, 100):                             # each stamp 1 s after the previous
+        command = stream(50.0, feed.t + k * 1.0)
+        if command.fault:
+            break
+    assert command.fault == 'sensor_timeout' and 0.05 < stream.receive - fed <= 0.051
+    assert 'unconfirmed stamp jumps' in sup.status().reason
+
+
+stamp_lies = st.lists(st.tuples(
+    st.sampled_from(['ok', 'ok', 'ok', 'frozen', 'back', 'future', 'zero', 'nan', 'random',
+                     'nanforce', 'silence']),
+    st.floats(0.0, 120.0)), min_size=1, max_size=150)
+
+
+@settings(max_examples=150, deadline=None)
+@given(stream=stamp_lies, ticks=st.booleans())
+def test_property_no_command_stands_longer_than_the_timeout_without_a_fresh_sample(stream,
+                                                                                   ticks):
+    # Whatever the stamps do, a non-zero command is only ever published within
+    # safety.wrench_timeout of the newest sample that fed the watchdog (ticks or not).
+    sup = make()
+    feed = in_contact(sup)
+    receive, good = feed.t, feed.t
+    for kind, force in stream:
+        receive += 0.03 if kind == 'silence' else DT
+        good += DT
+        stamp = {'ok': good, 'frozen': good - 0.5, 'back': good - 10.0, 'future': good + 1e4,
+                 'zero': None, 'nan': math.nan, 'random': (force * 7919.0) % 13.0,
+                 'nanforce': good, 'silence': good}[kind]
+        value = math.nan if kind == 'nanforce' else force
+        command = sup.on_sample(value, stamp, receive) or sup.current_command()
+        if command.normal != 0.0 and command.state != 'fault':
+            assert receive - sup.watchdog_time <= 0.05 + 1e-9
+        if ticks:
+            tick = sup.on_tick(receive + 0.0005) or sup.current_command()
+            if tick.normal != 0.0 and tick.state != 'fault':
+                assert receive + 0.0005 - sup.watchdog_time <= 0.05 + 1e-9
+
+
 def test_stale_sensor_times_out_and_resumes():
     sup = make()
     feed = in_contact(sup)
@@ -249,6 +385,9 @@ def test_stale_sensor_times_out_and_resumes():
     assert sup.status().timeouts == 1
     assert sup.on_tick(feed.t + 0.1).normal == 0.0    # keeps publishing zero
     feed.t += 0.2
+    # The first sample after the silence jumps 0.2 s in its stamp: it reaches the law but
+    # clears nothing until the next sample confirms the new timeline.
+    assert feed(50.0).fault == 'sensor_timeout'
     command = feed(50.0)                              # fresh sample: resume in approach
     assert command.fault == '' and command.state in ('approach', 'contact')
     assert abs(command.normal) <= 0.01
@@ -295,8 +434,11 @@ def test_out_of_order_and_duplicate_stamps_never_reach_the_law():
     assert sup.on_sample(80.0, math.nan, feed.t + 0.0008) is None
     assert (sup.law.filtered_force, sup.law.command) == before
     assert sup.status().dropped_stamp == 3
-    command = sup.on_sample(50.0, None, feed.t + DT)     # no stamp: receive time
-    assert command is not None and sup.status().samples == 300 + 4
+    # An unstamped sample in a stamped stream is on another clock (its receive time): dropped.
+    assert sup.on_sample(50.0, None, feed.t + 0.0009) is None
+    assert sup.status().dropped_stamp == 4
+    command = sup.on_sample(50.0, feed.t + DT, feed.t + DT)
+    assert command is not None and sup.status().samples == 300 + 5
 
 
 def test_over_force_latches_and_reset_needs_the_force_back():
@@ -350,16 +492,78 @@ def test_tare_averages_raw_samples_and_is_refused_in_contact():
     sup = make()
     feed = Feed(sup)
     assert sup.tare_start(4) == (True, 'taring over the next 4 samples')
-    for force in (1.0, 2.0, 3.0, 6.0):
+    for force in (0.5, 1.0, 1.5, 2.0):
         feed(force)
-    assert not sup.tare_active and sup.bias == 3.0
+    assert not sup.tare_active and sup.bias == 1.25
+    assert sup.status().tare_result == 'tare done: bias 1.250 N from 4 samples'
     sup.enable(True)
-    feed(53.0, 700)
+    feed(51.25, 700)
     assert sup.state == 'contact'
     assert sup.law.filtered_force == pytest.approx(50.0, abs=0.01)
     assert sup.tare_start() == (False, 'cannot tare in contact')
     sup.tare_clear()
     assert sup.bias == 0.0
+
+
+def test_tare_in_an_over_force_fault_is_refused_and_cannot_hide_the_force():
+    # Issue 10 item 2: at 200 N in over_force a tare took 186 N as the bias and the reset
+    # then held 230 N of true force in contact.
+    sup = make()
+    feed = in_contact(sup)
+    assert feed(200.0, 30).fault == 'over_force'
+    ok, message = sup.tare_start(20)
+    assert not ok and message.startswith('cannot tare in fault over_force')
+    feed(200.0, 100)
+    assert sup.bias == 0.0
+    ok, reason = sup.reset()
+    assert not ok and 'still above the limit 100.0 N' in reason
+    assert feed(200.0).normal == 0.0
+
+
+@pytest.mark.parametrize('raw, ok', [(2.5, False), (1.9, True), (-30.0, True)])
+def test_tare_is_refused_while_the_raw_force_is_above_the_contact_threshold(raw, ok):
+    sup = make()
+    feed = Feed(sup)
+    feed(raw, 5)
+    result, message = sup.tare_start(10)
+    assert result == ok
+    if not ok:
+        assert message == (f'cannot tare: the raw force {raw:.1f} N is above '
+                           'safety.contact_threshold 2 N (a bias must not hide contact force)')
+
+
+def test_a_tare_in_progress_is_abandoned_when_force_comes():
+    sup = make()
+    feed = Feed(sup)
+    sup.enable(True)
+    assert sup.tare_start(50)[0]
+    feed(0.5, 10)
+    feed(30.0, 5)                                      # the tool touches while taring
+    status = sup.status()
+    assert status.bias == 0.0 and status.tare_pending == 0
+    assert status.tare_result.startswith('tare abandoned after 10 samples: raw force 30.0 N')
+    assert sup.drain_notes() == [status.tare_result]
+
+
+def test_the_over_force_latch_sees_the_force_a_bias_took_away():
+    sup = make()
+    feed = Feed(sup)
+    sup.tare_start(10)
+    feed(1.9, 10)                                      # the largest bias a tare may take
+    assert sup.bias == pytest.approx(1.9)
+    sup.enable(True)
+    feed(60.0, 300)
+    assert sup.state == 'contact'
+    command = feed(99.0, 800)                          # net 97.1 N, judged 99.0 N: no trip
+    assert command.fault == '' and sup.judged_force == pytest.approx(99.0, abs=1e-3)
+    command = feed(100.5, 300)                          # net 98.6 N, judged 100.5 N > 100 N
+    assert command.fault == 'over_force'
+    # The bias outlives a reset and a re-enable; the latch still judges it back in.
+    feed(50.0, 300)
+    assert sup.reset()[0] and sup.bias == pytest.approx(1.9)
+    sup.enable(False)
+    sup.enable(True)
+    assert feed(100.5, 300).fault == 'over_force'
 
 
 def test_status_and_transitions_logged_once():
@@ -381,21 +585,21 @@ def test_configure_keeps_state_bias_and_counters_and_applies_the_new_limits(para
     sup = make()
     feed = Feed(sup)
     sup.tare_start(4)
-    feed(3.0, 4)
+    feed(1.5, 4)
     feed(math.nan)
     sup.enable(True)
-    feed(53.0, 300)
+    feed(51.5, 300)
     assert sup.state == 'contact'
     law = sup.law
     before = (law.filtered_force, law.command, sup.status().transitions, sup.status().samples)
     sup.configure(SafetySettings.from_params(params, contact_threshold=30.0,
                                              tangential_velocity=0.004))
     status = sup.status()
-    assert (sup.state, sup.bias, status.dropped_bad) == ('contact', 3.0, 1)
+    assert (sup.state, sup.bias, status.dropped_bad) == ('contact', 1.5, 1)
     assert (law.filtered_force, law.command, status.transitions, status.samples) == before
     assert sup.current_command().tangential == 0.004     # cut to the new bound at once
     assert sup.settings.contact_threshold == 30.0
-    feed(23.0, 60)                                       # 20 N raw: below the new threshold
+    feed(21.5, 60)                                       # 20 N raw: below the new threshold
     assert sup.state == 'approach'
     assert 'below 30 N' in sup.status().reason
 
@@ -462,6 +666,37 @@ events = st.lists(st.tuples(
     min_size=1, max_size=120)
 
 
+class StampModel:
+    """An independent model of the stamp rules: which samples reach the law, with which dt."""
+
+    FLOOR = 0.01 * DT          # a smaller step is no step
+    TIMEOUT = 0.05             # safety.wrench_timeout
+
+    def __init__(self, reanchor_after):
+        self.reanchor_after = max(2, reanchor_after)
+        self.last = None
+        self.run = None        # (stamp, count) of rejected samples advancing regularly
+
+    def __call__(self, stamp):
+        """Return (accepted, dt, feeds)."""
+        if self.last is None:
+            self.last = stamp
+            return True, DT, True
+        step = stamp - self.last
+        if step >= self.FLOOR:
+            self.last, self.run = stamp, None
+            return (True, DT, False) if step > self.TIMEOUT else (True, step, True)
+        if self.run is not None and self.FLOOR <= stamp - self.run[0] <= self.TIMEOUT:
+            count = self.run[1] + 1
+        else:
+            count = 1
+        if count >= self.reanchor_after:
+            self.last, self.run = stamp, None
+            return True, DT, True
+        self.run = (stamp, count)
+        return False, None, False
+
+
 @settings(max_examples=120, deadline=None)
 @given(stream=events, retract=st.booleans(), latch=st.booleans())
 def test_property_supervisor_commands(stream, retract, latch):
@@ -470,7 +705,9 @@ def test_property_supervisor_commands(stream, retract, latch):
     sup = make(law_fields=dict(kp=0.02, kd=0.002, ki=0.5, **LIMITS), **safety)
     sup.enable(True)
     clock = 0.0
-    last_accepted = None                  # independent model of which samples are accepted
+    model = StampModel(3)
+    accepted_any = False
+    accepted_count = 0
     last = Command(0.0, 0.0, 'approach', '')
     for kind, force, delta in stream:
         if kind == 'gap':
@@ -493,24 +730,25 @@ def test_property_supervisor_commands(stream, retract, latch):
         else:
             stamp = clock + delta
             good = math.isfinite(force) and abs(force) <= 2000.0
-            accepted = good and (last_accepted is None or stamp > last_accepted)
-            if accepted:
-                dt = stamp - last_accepted if last_accepted is not None else 0.001
-                if dt > 0.05:              # a stamp discontinuity: one nominal period
-                    dt = min(0.001, 0.05)
-                last_accepted = stamp
+            accepted = False
+            if good:
+                accepted, dt, _ = model(stamp)
+                accepted_any |= accepted
+                accepted_count += accepted
             clock = max(clock, stamp)
             command = sup.on_sample(force, stamp, clock)
             if not good and command is not None:
-                assert command.fault == 'bad_samples' and command.normal == 0.0
-            if good and not accepted:
-                assert command is None
+                assert command.fault in ('bad_samples', 'sensor_timeout')
+                assert command.normal == 0.0
+            if good and not accepted:      # dropped: the previous command, or a timeout
+                assert command is None or (command.fault == 'sensor_timeout'
+                                           and command.normal == 0.0)
         if command is None:
             continue
         normal, tangential = command.normal, command.tangential
         assert math.isfinite(normal) and math.isfinite(tangential)
         assert abs(normal) <= 0.25 and 0.0 <= tangential <= 0.01
-        if last_accepted is None:
+        if not accepted_any:
             assert normal == 0.0 and tangential == 0.0             # before the first sample
         if command.state == 'fault':
             assert tangential == 0.0
@@ -527,6 +765,8 @@ def test_property_supervisor_commands(stream, retract, latch):
                 slowdown = new * old >= 0.0 and abs(new) <= abs(old)
                 assert slowdown or abs(new - old) <= 50.0 * dt * (1 + 1e-9) + 1e-15
         last = command
+    status = sup.status()
+    assert status.samples - status.dropped_bad - status.dropped_stamp == accepted_count
 
 
 jumps = st.lists(st.tuples(

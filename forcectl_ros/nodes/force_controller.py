@@ -75,7 +75,7 @@ __all__ = ['ForceControllerNode', 'main', 'NODE_NAME', 'READ_ONLY', 'LIVE_KEYS',
 NODE_NAME = 'force_controller'
 
 READ_ONLY = ('control.mode', 'control.rate', 'command.stamped', 'axis.normal',
-             'axis.tangential', 'force_sign', 'autostart')
+             'axis.tangential', 'force_sign', 'autostart', 'safety.max_force')
 """Keys fixed at start.
 
 ``control.mode`` and ``command.stamped`` choose the callbacks and the ``cmd_vel``
@@ -87,7 +87,8 @@ component's reading (an input step the filter and the PID cannot make bumpless).
 of the first sample and of a stamp discontinuity, and the sampled loop the
 gains were designed for; changing it would rebuild the timer in the middle of the
 loop (one irregular period in timer mode), so it is set at start.
-``autostart`` only means something at start."""
+``autostart`` only means something at start.  ``safety.max_force`` is the absolute force
+ceiling: no set-point or force limit may reach it, so no run-time change may move it."""
 
 LIVE_KEYS = tuple(name for name in specs_for(CONTROLLER) if name not in READ_ONLY)
 """Keys applied at once while running, also while enabled, in contact or in a fault.
@@ -107,11 +108,12 @@ _MIN_WATCHDOG_PERIOD_NS = 100_000
 """Shortest re-arm of the event-mode watchdog [ns]: a tick due sooner waits 0.1 ms."""
 
 _MARGIN_KEYS = ('pid.kp', 'pid.kd', 'pid.ki', 'plant.robot_time_constant', 'plant.delay',
-                'plant.stiffness', 'filter.time_constant', 'design.min_gain_margin',
-                'safety.allow_low_margin')
+                'plant.stiffness', 'filter.time_constant', 'design.min_gain_margin')
+_PLANT_KEYS = ('plant.robot_time_constant', 'plant.delay', 'plant.stiffness',
+               'filter.time_constant')
 
 
-def check_gain_margin(params, changed):
+def check_gain_margin(params, changed, reference=None):
     """
     Refuse gains whose gain margin on the configured plant is below ``design.min_gain_margin``.
 
@@ -122,26 +124,47 @@ def check_gain_margin(params, changed):
         ``design.min_gain_margin``, ``safety.allow_low_margin``).
     changed : tuple of str
         Keys being changed; nothing is computed unless one of them affects the margin.
+    reference : Mapping, optional
+        The parameters the node started with.  A run-time change is judged on the candidate
+        plant *and* on the start plant, against the larger of the two minimum margins: a
+        lower ``plant.stiffness`` (or a shorter delay, time constant, filter) set at run time
+        makes the gate stricter, never looser than at start, so it cannot let gains through
+        that the start plant would refuse.  A looser gate needs a restart with the new plant
+        (or ``safety.allow_low_margin``, the explicit override).
 
     Raises
     ------
     ParameterError
         Naming the first changed gain (or plant key), unless ``safety.allow_low_margin``.
     """
+    if reference is not None and 'design.min_gain_margin' in changed:
+        start = reference['design.min_gain_margin']
+        if params['design.min_gain_margin'] < start:
+            raise ParameterError('design.min_gain_margin', f'must be >= {start:g} at run time '
+                                 '(its value at start): restart the node to lower it (got '
+                                 f'{params["design.min_gain_margin"]!r})')
     if params['safety.allow_low_margin']:
         return
     relevant = [key for key in changed if key in _MARGIN_KEYS]
     if not relevant:
         return
-    margins = stability_margins(plant_from_params(params), gains_from_params(params))
+    gains = gains_from_params(params)
     limit = params['design.min_gain_margin']
-    if not margins.gain_margin >= limit:
-        gains = [key for key in relevant if key.startswith('pid.')]
-        key = (gains or relevant)[0]
-        raise ParameterError(
-            key, f'gain margin {margins.gain_margin:.3g} of kp={params["pid.kp"]:g} '
-            f'kd={params["pid.kd"]:g} ki={params["pid.ki"]:g} on this plant is below '
-            f'design.min_gain_margin {limit:g} (set safety.allow_low_margin to accept it)')
+    plants = [('this plant', params)]
+    if reference is not None:
+        limit = max(limit, reference['design.min_gain_margin'])
+        if any(params[key] != reference[key] for key in _PLANT_KEYS):
+            plants.append(('the plant of the start', reference))
+    names = [key for key in relevant if key.startswith('pid.')]
+    key = (names or relevant)[0]
+    for label, plant_params in plants:
+        margins = stability_margins(plant_from_params(plant_params), gains)
+        if not margins.gain_margin >= limit:
+            raise ParameterError(
+                key, f'gain margin {margins.gain_margin:.3g} of kp={params["pid.kp"]:g} '
+                f'kd={params["pid.kd"]:g} ki={params["pid.ki"]:g} on {label} '
+                f'(stiffness {plant_params["plant.stiffness"]:g} N/m) is below '
+                f'design.min_gain_margin {limit:g} (set safety.allow_low_margin to accept it)')
 
 
 class ForceControllerNode(Node):
@@ -166,6 +189,7 @@ class ForceControllerNode(Node):
         self._schema = NodeParameters(self, CONTROLLER, read_only=READ_ONLY,
                                       check=self._check, on_change=self._apply)
         p = self._schema.params
+        self._gate_reference = p   # the margin gate also judges on the plant of the start
         self._build_core(p)
         self._timer_mode = p['control.mode'] == 'timer'
         self._get_force = axis_reader(p['axis.normal'])
@@ -184,6 +208,7 @@ class ForceControllerNode(Node):
         self._reset_window()
         self.commands_published = 0
         self.frame_mismatches = 0
+        self._mismatched_frame = None   # frame of the last sample if it was the wrong one
         self._cmd_pub = self.create_publisher(self._writer.msg_type, 'cmd_vel', COMMAND_QOS)
         self._state_pub = self.create_publisher(Vector3Stamped, '~/state', STATE_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
@@ -195,15 +220,17 @@ class ForceControllerNode(Node):
         self.create_service(SetBool, '~/enable', self._on_enable)
         self.create_service(Trigger, '~/tare', self._on_tare)
         self.create_service(Trigger, '~/reset', self._on_reset)
-        # Event mode: the watchdog is due safety.wrench_timeout after the newest message. A
-        # sample only notes its receive time; the tick that finds a newer message re-arms the
-        # timer for newest + timeout (one tick per timeout at any input rate, no per-sample
-        # timer call). A tick that finds none trips the supervisor and ticks at control.rate
-        # (the zero/retract stream) until samples return. Steady clock: sim time cannot stop
-        # the watchdog. Timer mode: control.rate. (Costs measured in docs/benchmarks.md.)
+        # Event mode: the watchdog is due safety.wrench_timeout after the newest sample that
+        # fed the supervisor's watchdog (Supervisor.watchdog_time: accepted, with a stamp that
+        # continues the timeline; a dropped or badly stamped sample feeds nothing). The tick
+        # that finds a newer one re-arms the timer for it + timeout (one tick per timeout at
+        # any input rate, no per-sample timer call). A tick that finds none trips the
+        # supervisor and ticks at control.rate (the zero/retract stream) until fresh samples
+        # return. Steady clock: sim time cannot stop the watchdog. Timer mode: control.rate.
+        # (Costs measured in docs/benchmarks.md.)
         self._fast_period_ns = int(round(1e9 / p['control.rate']))
         self._tick_fast = self._timer_mode
-        self._last_message = time.monotonic()   # until a sample comes: counted from start
+        self._start_time = time.monotonic()   # until a sample feeds it: counted from start
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._tick_timer = self.create_timer(
             1.0 / p['control.rate'] if self._timer_mode else p['safety.wrench_timeout'],
@@ -237,7 +264,7 @@ class ForceControllerNode(Node):
 
     # ------------------------------------------------------------ parameters
     def _check(self, params, changed):
-        check_gain_margin(params, changed)
+        check_gain_margin(params, changed, getattr(self, '_gate_reference', None))
         # Build the new settings now so that their own checks can refuse the change.
         ControlLawSettings.from_params(params)
         SafetySettings.from_params(params)
@@ -274,24 +301,25 @@ class ForceControllerNode(Node):
             self._stamp_epoch_ns = stamp_ns
         return (stamp_ns - self._stamp_epoch_ns) / 1e9
 
+    def _watchdog_reference(self):
+        fed = self.supervisor.watchdog_time
+        return self._start_time if fed is None else fed
+
     def _arm_watchdog(self, now):
-        """Event mode: make the next tick due one timeout after the newest message."""
-        due_ns = (self._last_message + self.params['safety.wrench_timeout'] - now) * 1e9
+        """Event mode: make the next tick due one timeout after the newest fresh sample."""
+        due_ns = (self._watchdog_reference() + self.params['safety.wrench_timeout'] - now) * 1e9
         self._tick_timer.timer_period_ns = max(int(due_ns), _MIN_WATCHDOG_PERIOD_NS)
         self._tick_timer.reset()
 
     def _on_wrench(self, msg):
         start = time.perf_counter_ns()
         receive = time.monotonic()
-        self._last_message = receive
-        if self._tick_fast and not self._timer_mode:
-            self._tick_fast = False  # samples are back after a timeout
-            self._arm_watchdog(receive)
         self._have_sample = True
         self._window_samples += 1
         header = msg.header
         if self._frame_id and header.frame_id != self._frame_id:
             self.frame_mismatches += 1
+            self._mismatched_frame = header.frame_id
             command = self.supervisor.fault(
                 'frame_mismatch', f'wrench in frame {header.frame_id!r}, expected '
                 f'{self._frame_id!r}', receive)
@@ -300,10 +328,15 @@ class ForceControllerNode(Node):
                             receive, header.stamp)
             return
         else:
+            self._mismatched_frame = None
+            supervisor = self.supervisor
             force = self._sign * self._get_force(msg.wrench.force)
-            command = self.supervisor.on_sample(force, self._stamp(header), receive)
+            command = supervisor.on_sample(force, self._stamp(header), receive)
             if command is None:  # dropped sample: the previous command stands
-                command = self.supervisor.current_command()
+                command = supervisor.current_command()
+            elif self._tick_fast and supervisor.watchdog_time == receive:
+                self._tick_fast = False  # fresh samples are back after a timeout
+                self._arm_watchdog(receive)
         self._publish(command, header.stamp)
         elapsed = time.perf_counter_ns() - start
         self._window_latency_ns += elapsed
@@ -317,6 +350,7 @@ class ForceControllerNode(Node):
             latest = self._latest
             if latest is not None:
                 self._latest = None
+                self._mismatched_frame = None
                 force, stamp, receive, header_stamp = latest
                 command = supervisor.on_sample(force, stamp, receive)
                 if command is None:
@@ -324,8 +358,8 @@ class ForceControllerNode(Node):
                 self._publish(command, header_stamp)
                 return
         if not self._tick_fast:
-            if now - self._last_message < self.params['safety.wrench_timeout']:
-                self._arm_watchdog(now)  # a message came since the timer was armed
+            if now - self._watchdog_reference() < self.params['safety.wrench_timeout']:
+                self._arm_watchdog(now)  # a fresh sample came since the timer was armed
                 return
             # A whole timeout without a message: tick at control.rate until samples return.
             self._tick_fast = True
@@ -368,6 +402,11 @@ class ForceControllerNode(Node):
         supervisor = self.supervisor
         self._last_state, self._last_fault = supervisor.state, supervisor.fault_name
         logger = self.get_logger()
+        for note in supervisor.drain_notes():
+            if note.startswith('tare done'):
+                logger.info(note)
+            else:
+                logger.warning(note)
         for change in supervisor.drain_transitions():
             text = f'{change.from_state} -> {change.to_state}: {change.reason}'
             if change.to_state == 'fault':
@@ -385,12 +424,24 @@ class ForceControllerNode(Node):
 
     def _on_tare(self, request, response):
         ok, message = self.supervisor.tare_start(self.params['sensor.tare_samples'])
+        if not ok:
+            self.get_logger().warning(f'tare refused: {message}')
         response.success = bool(ok)
         response.message = message
         return response
 
     def _on_reset(self, request, response):
-        ok, reason = self.supervisor.reset(time.monotonic())
+        supervisor = self.supervisor
+        frame = self._mismatched_frame
+        if supervisor.fault_name == 'frame_mismatch' and frame is not None \
+                and frame != self._frame_id:
+            # The last sample was in the wrong frame too: a reset would fault again at once.
+            response.success = False
+            response.message = (f'wrench samples still arrive in frame {frame!r}, expected '
+                                f'{self._frame_id!r} (sensor.frame_id): fix the driver or the '
+                                'parameter, then reset')
+            return response
+        ok, reason = supervisor.reset(time.monotonic())
         self._log_transitions()
         response.success = bool(ok)
         response.message = reason
@@ -444,10 +495,13 @@ class ForceControllerNode(Node):
             ('sensor_timeouts', str(st.timeouts)),
             ('stamp_discontinuities', str(st.discontinuities)),
             ('last_stamp_discontinuity_s', f'{st.last_discontinuity:.6f}'),
+            ('stamp_reanchors', str(st.reanchors)),
+            ('approach_travel_m', f'{st.approach_travel:.6f}'),
             ('frame_mismatches', str(self.frame_mismatches)),
             ('commands_published', str(self.commands_published)),
             ('tare_bias', f'{st.bias:.6f}'),
             ('tare_pending', str(st.tare_pending)),
+            ('tare_result', st.tare_result),
             ('transitions', str(st.transitions)),
         ]
         status.values = [KeyValue(key=key, value=value) for key, value in values]

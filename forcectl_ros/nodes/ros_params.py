@@ -8,6 +8,14 @@ start values through :func:`forcectl_ros.base.params.resolve` (so ``-p``,
 messages), and guards later changes with the schema's own rules in an
 on-set callback that returns ``SetParametersResult(successful=False,
 reason=...)`` and never raises.
+
+Every refusal reads ``<key>: <rule>`` in the schema's words.  rclpy checks a
+request against the descriptors (read-only, type, range) and the declared names
+*before* any callback, with messages of its own ("Parameter plant.stiffness out
+of range Min: 0.0", "Wrong parameter type", and for an unknown name
+"undeclared parameter(s): []", its generator already consumed); so
+:class:`NodeParameters` answers the parameter services' requests itself first
+(:meth:`NodeParameters.refusal`) and hands only a request it accepts to rclpy.
 """
 
 import difflib
@@ -144,6 +152,17 @@ class NodeParameters:
         node.add_pre_set_parameters_callback(self._pre_set)
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
+        # The parameter services call node.set_parameters_atomically() for every request
+        # (SetParameters one parameter at a time): answer a refusal there, in the schema's
+        # words, before rclpy's descriptor checks and its undeclared-name exception.
+        rclpy_set = node.set_parameters_atomically
+
+        def set_parameters_atomically(parameter_list):
+            refusal = self.refusal(parameter_list)
+            return refusal if refusal is not None else rclpy_set(parameter_list)
+
+        set_parameters_atomically.__doc__ = rclpy_set.__doc__
+        node.set_parameters_atomically = set_parameters_atomically
 
     @property
     def params(self):
@@ -152,6 +171,43 @@ class NodeParameters:
 
     def __getitem__(self, key):
         return self._params[key]
+
+    def refusal(self, parameters):
+        """
+        Judge a set request by the schema before rclpy does.
+
+        Parameters
+        ----------
+        parameters : list of rclpy.parameter.Parameter
+
+        Returns
+        -------
+        SetParametersResult or None
+            A refusal naming the first bad key (unknown name, another program's key,
+            read-only, wrong type, broken rule), or ``None`` to go on (cross-key rules and
+            the node's own check follow in the on-set callback).
+        """
+        for parameter in parameters:
+            name = parameter.name
+            if _is_builtin(name):
+                continue
+            try:
+                if name not in self._specs:
+                    if name in SCHEMA:
+                        readers = ', '.join(sorted(SCHEMA[name].scopes))
+                        raise ForceCtlError(f'{name}: not a parameter of {self.scope} '
+                                            f'(read by {readers})')
+                    hint = difflib.get_close_matches(name, list(self._specs), n=1)
+                    raise UnknownParameterError(name, hint[0] if hint else '')
+                if name in self.read_only:
+                    raise ForceCtlError(f'{name}: read-only: set it at start (-p or '
+                                        '--params-file)')
+                if parameter.type_ == Parameter.Type.NOT_SET:
+                    raise ForceCtlError(f'{name}: cannot be undeclared')
+                validate_value(name, coerce_value(name, parameter.value))
+            except ForceCtlError as error:
+                return SetParametersResult(successful=False, reason=str(error))
+        return None
 
     def _pre_set(self, parameters):
         # Accept an integer for a float key: 'ros2 param set ... force_setpoint 40'.

@@ -87,13 +87,19 @@ __all__ = [
 STATES = ('disabled', 'approach', 'contact', 'fault')
 """Supervisor states."""
 
-FAULTS = ('sensor_timeout', 'bad_samples', 'over_force', 'oscillation', 'frame_mismatch')
+FAULTS = ('sensor_timeout', 'bad_samples', 'over_force', 'oscillation', 'frame_mismatch',
+          'no_contact', 'pulling_force')
 """Fault names."""
 
 _SUSTAIN = 0.9
 _HYSTERESIS = 0.1
 _TIME_TOLERANCE = 1e-9
 """Slack [s] on the contact timeout: stamps like ``(ns - ns0) / 1e9`` differ in the last bits."""
+_MIN_STEP_FRACTION = 0.01
+"""A stamp step below this fraction of ``1/control.rate`` is no step (a frozen clock)."""
+_HEADER = 'header'
+_RECEIVE = 'receive'
+"""Time bases of a stamp: the sample's header, or the receive time of an unstamped sample."""
 
 
 @dataclass(frozen=True)
@@ -129,6 +135,14 @@ class SafetySettings:
         Nominal sample period ``1/control.rate`` (``dt`` of the first sample) [s].
     tare_samples : int
         Samples averaged by a tare, >= 1.
+    max_force : float
+        Absolute force ceiling [N] (``safety.max_force``): the over-force limit never
+        exceeds it; ``force_setpoint`` must stay below it (:meth:`from_params`).
+    pull_force_limit : float
+        Filtered pulling force [N] beyond which ``pulling_force`` latches, > 0.
+    max_approach_distance : float
+        Commanded travel toward the surface without contact [m] after which
+        ``no_contact`` latches, > 0.
     """
 
     wrench_timeout: float = 0.05
@@ -149,12 +163,16 @@ class SafetySettings:
     max_acceleration: float = 5.0
     sample_period: float = 0.001
     tare_samples: int = 100
+    max_force: float = 200.0
+    pull_force_limit: float = 5.0
+    max_approach_distance: float = 0.01
 
     def __post_init__(self):
-        """Check every field (NaN-safe)."""
+        """Check every field (NaN-safe), including the physical bounds of the protections."""
         positive = ('wrench_timeout', 'sensor_range', 'contact_timeout', 'approach_velocity',
                     'oscillation_window', 'oscillation_threshold', 'max_velocity',
-                    'max_acceleration', 'sample_period')
+                    'max_acceleration', 'sample_period', 'max_force', 'pull_force_limit',
+                    'max_approach_distance')
         nonnegative = ('force_limit', 'retract_velocity', 'retract_time', 'contact_threshold',
                        'contact_hysteresis', 'tangential_velocity')
         for name in positive:
@@ -173,6 +191,16 @@ class SafetySettings:
             if getattr(self, name) > self.max_velocity:
                 raise ParameterError(self._key(name), 'must be <= command.max_velocity '
                                      f'(got {getattr(self, name)!r})')
+        # A watchdog faster than two control periods trips between two healthy samples.
+        if not self.wrench_timeout >= 2.0 * self.sample_period * (1.0 - 1e-12):
+            raise ParameterError('safety.wrench_timeout', 'must be >= 2 / control.rate = '
+                                 f'{2.0 * self.sample_period:g} s (got {self.wrench_timeout!r})')
+        if self.force_limit > self.max_force:
+            raise ParameterError('safety.force_limit', f'must be <= safety.max_force '
+                                 f'{self.max_force:g} N (got {self.force_limit!r})')
+        if self.max_force > self.sensor_range:
+            raise ParameterError('safety.max_force', f'must be <= safety.sensor_range '
+                                 f'{self.sensor_range:g} N (got {self.max_force!r})')
 
     @staticmethod
     def _key(name):
@@ -194,12 +222,19 @@ class SafetySettings:
         Reads ``safety.*``, ``task.tangential_velocity``,
         ``command.max_velocity/max_acceleration``, ``control.rate`` and
         ``sensor.tare_samples``; ``overrides`` replace fields.
+
+        Raises
+        ------
+        ParameterError
+            For a bad field, and for ``force_setpoint >= safety.max_force`` (no set-point
+            may reach the ceiling).
         """
         values = {name: params[f'safety.{name}'] for name in (
             'wrench_timeout', 'latch_sensor_timeout', 'sensor_range', 'max_bad_samples',
             'force_limit', 'retract_velocity', 'retract_time', 'contact_threshold',
             'contact_timeout', 'contact_hysteresis', 'approach_velocity',
-            'oscillation_window', 'oscillation_threshold')}
+            'oscillation_window', 'oscillation_threshold', 'max_force', 'pull_force_limit',
+            'max_approach_distance') if f'safety.{name}' in params}
         values['latch_sensor_timeout'] = bool(values['latch_sensor_timeout'])
         values['max_bad_samples'] = int(values['max_bad_samples'])
         values['tangential_velocity'] = float(params['task.tangential_velocity'])
@@ -208,7 +243,12 @@ class SafetySettings:
         values['sample_period'] = 1.0 / float(params['control.rate'])
         values['tare_samples'] = int(params.get('sensor.tare_samples', 100))
         values.update(overrides)
-        return cls(**values)
+        settings = cls(**values)
+        setpoint = params.get('force_setpoint', 0.0)
+        if not setpoint < settings.max_force:
+            raise ParameterError('force_setpoint', f'must be < safety.max_force '
+                                 f'{settings.max_force:g} N (got {setpoint!r})')
+        return settings
 
 
 @dataclass(frozen=True)
@@ -294,7 +334,16 @@ class SupervisorStatus:
         Accepted samples whose stamp step exceeded ``safety.wrench_timeout``
         (handled as one nominal sample period, derivative restarted).
     last_discontinuity : float
-        The last such stamp step [s] (``nan`` if none).
+        The last such stamp step [s] (``nan`` if none, or across time bases).
+    reanchors : int
+        Re-anchors of the stamp timeline: ``max(2, safety.max_bad_samples)`` rejected
+        samples in a row that advance on a clock of their own (a clock stepped back, a
+        stream behind one far-future stamp, stamps that turned zero); counted in
+        ``discontinuities`` too.
+    approach_travel : float
+        Commanded travel toward the surface since contact was last confirmed [m].
+    tare_result : str
+        Outcome of the last tare (``''`` before one).
     """
 
     state: str
@@ -318,6 +367,9 @@ class SupervisorStatus:
     last_transition: Transition = field(default=None)
     discontinuities: int = 0
     last_discontinuity: float = math.nan
+    reanchors: int = 0
+    approach_travel: float = 0.0
+    tare_result: str = ''
 
 
 class OscillationDetector:
@@ -471,7 +523,13 @@ class Supervisor:
         self._timeouts = 0
         self._consecutive_bad = 0
         self._last_stamp = None
-        self._last_receive = None
+        self._stamp_base = None
+        self._candidate = None        # (base, stamp, count) of rejected samples in a run
+        self._reanchors = 0
+        self._last_receive = None     # receive time of the newest sample that fed the watchdog
+        self._unfed = [0, 0, 0]       # since then: dropped for the stamp, bad, stamp jumps
+        self._last_raw = None
+        self._travel = 0.0
         self._skipped = 0.0
         self._discontinuities = 0
         self._last_discontinuity = math.nan
@@ -484,6 +542,8 @@ class Supervisor:
         self._tare_target = 0
         self._tare_sum = 0.0
         self._tare_count = 0
+        self._tare_result = ''
+        self._notes = []
         self._transitions = []
         self._transition_count = 0
         self._last_transition = None
@@ -532,9 +592,33 @@ class Supervisor:
 
     @property
     def force_limit(self):
-        """Effective over-force limit [N]."""
-        limit = self._s.force_limit
-        return limit if limit > 0.0 else 2.0 * self._law.setpoint
+        """Effective over-force limit [N]: ``force_limit`` (0: 2 f_d), at most ``max_force``."""
+        s = self._s
+        limit = s.force_limit if s.force_limit > 0.0 else 2.0 * self._law.setpoint
+        return min(limit, s.max_force)
+
+    @property
+    def judged_force(self):
+        """
+        The force the over-force latch judges [N]: filtered force plus a positive bias.
+
+        A tare bias lowers the force the PID sees; it never lowers this one, so a bias can
+        hide no real force from the latch (and a tare is refused above
+        ``safety.contact_threshold`` anyway).
+        """
+        bias = self._bias
+        return self._law.filtered_force + (bias if bias > 0.0 else 0.0)
+
+    @property
+    def watchdog_time(self):
+        """
+        Receive time [s] of the newest sample that fed the watchdog (``None`` before one).
+
+        Only accepted samples whose stamp continues the timeline (or re-anchors it) feed it:
+        a dropped, bad or lone far-jumping sample does not, so a stream of them trips
+        ``sensor_timeout`` one ``safety.wrench_timeout`` after the last fresh sample.
+        """
+        return self._last_receive
 
     def configure(self, settings):
         """
@@ -599,6 +683,17 @@ class Supervisor:
         out = self._transitions
         self._transitions = []
         return out
+
+    def drain_notes(self):
+        """Return the events that change no state (tare done or aborted, re-anchors), once."""
+        out = self._notes
+        self._notes = []
+        return out
+
+    def _note(self, text):
+        self._notes.append(text)
+        if len(self._notes) > 100:
+            del self._notes[:-100]
 
     def _clear_contact_timers(self):
         self._below_since = None
@@ -666,6 +761,8 @@ class Supervisor:
                 return False, f'in fault {self._fault}: call reset first'
             if self._enabled:
                 return True, f'already enabled ({self._state})'
+            if self._travel >= self._s.max_approach_distance:
+                return False, self._travel_text()
             self._enabled = True
             self._law.reset(filtered_force=self._law.filtered_force)
             self._detector.reset()
@@ -701,15 +798,27 @@ class Supervisor:
         fault = self._fault
         if not fault:
             return True, 'no fault'
+        s = self._s
         if fault == 'over_force':
-            force, limit = self._law.filtered_force, self.force_limit
+            force, limit = self.judged_force, self.force_limit
             if not force <= limit:
                 return False, (f'filtered force {force:.1f} N still above the limit '
                                f'{limit:.1f} N')
         if fault == 'sensor_timeout' and now is not None:
             last = self._last_receive
-            if last is None or not now - last <= self._s.wrench_timeout:
+            if last is None or not now - last <= s.wrench_timeout:
                 return False, 'force samples are still stale'
+        if fault == 'bad_samples' and self._consecutive_bad:
+            return False, (f'the samples are still bad ({self._consecutive_bad} in a row); '
+                           'reset when good ones come')
+        if fault == 'pulling_force':
+            force = self._law.filtered_force
+            if not force >= -s.pull_force_limit:
+                return False, (f'filtered force {force:.1f} N still pulls beyond '
+                               f'safety.pull_force_limit {s.pull_force_limit:g} N: check '
+                               'force_sign and axis.normal')
+        if fault == 'no_contact' and self._travel >= s.max_approach_distance:
+            return False, self._travel_text()
         self._fault = ''
         self._consecutive_bad = 0
         self._fault_time = None
@@ -770,14 +879,27 @@ class Supervisor:
         """
         Average the next ``count`` accepted raw samples (default ``sensor.tare_samples``) as bias.
 
-        Refused in contact: taring under load would hide the contact force.
+        A bias must never absorb real force, so the tare is refused in contact, in a fault
+        (the force that tripped it may be real) and while the last raw force is above
+        ``safety.contact_threshold``; a tare in progress is abandoned (the bias unchanged)
+        when a raw sample exceeds the threshold or the state becomes ``contact`` or
+        ``fault``.  The outcome is in :meth:`drain_notes` and ``status().tare_result``.
 
         Returns
         -------
         (bool, str)
         """
+        if self._fault:
+            return False, (f'cannot tare in fault {self._fault}: the force it sees may be real '
+                           '(reset first)')
         if self._state == 'contact':
             return False, 'cannot tare in contact'
+        threshold = self._s.contact_threshold
+        raw = self._last_raw
+        if raw is not None and raw > threshold:
+            return False, (f'cannot tare: the raw force {raw:.1f} N is above '
+                           f'safety.contact_threshold {threshold:g} N (a bias must not hide '
+                           'contact force)')
         count = self._s.tare_samples if count is None else count
         if not (isinstance(count, int) and count >= 1):
             return False, f'tare needs a sample count >= 1 (got {count!r})'
@@ -791,12 +913,24 @@ class Supervisor:
         self._bias = 0.0
         self._tare_target = 0
 
-    def _tare_feed(self, force):
-        self._tare_sum += force
+    def _tare_feed(self, raw):
+        threshold = self._s.contact_threshold
+        if raw > threshold or self._state in ('contact', 'fault'):
+            why = (f'raw force {raw:.1f} N above safety.contact_threshold {threshold:g} N'
+                   if raw > threshold else f'state {self._state}')
+            self._tare_target = 0
+            self._tare_result = f'tare abandoned after {self._tare_count} samples: {why}; ' \
+                                f'bias stays {self._bias:.3f} N'
+            self._note(self._tare_result)
+            return
+        self._tare_sum += raw
         self._tare_count += 1
         if self._tare_count >= self._tare_target:
             self._bias = self._tare_sum / self._tare_count
             self._tare_target = 0
+            self._tare_result = f'tare done: bias {self._bias:.3f} N from ' \
+                                f'{self._tare_count} samples'
+            self._note(self._tare_result)
 
     # -------------------------------------------------------------- samples
     def on_sample(self, force, stamp, receive_time):
@@ -808,53 +942,55 @@ class Supervisor:
         force : float
             Pressing force from the sensor (sign already applied) [N].
         stamp : float or None
-            Header stamp [s]; ``None``: the receive time is used.
+            Header stamp [s]; ``None``: an unstamped sample, timed by its receive time (a
+            time base of its own: the two are never compared).
         receive_time : float
-            Node time of reception [s].
+            Node time of reception [s] (steady clock).
 
         Returns
         -------
         Command or None
-            The command to publish; ``None`` for a dropped sample (the previous
-            command stands) unless the drop raised a fault.
+            The command to publish; ``None`` for a dropped sample (the previous command
+            stands) unless the drop raised a fault.
         """
         self._samples += 1
-        if stamp is None:
-            stamp = receive_time
-        if not _finite(force) or abs(force) > self._s.sensor_range:
+        s = self._s
+        if not _finite(force) or abs(force) > s.sensor_range:
             self._dropped_bad += 1
             self._consecutive_bad += 1
-            if self._consecutive_bad >= self._s.max_bad_samples and not self._fault:
+            self._unfed[1] += 1
+            if self._consecutive_bad >= s.max_bad_samples and not self._fault:
                 self._trip('bad_samples', f'{self._consecutive_bad} bad force samples in a '
                            f'row (last {force!r})', receive_time)
                 return self.current_command()
-            return None
-        if not _finite(stamp) or (self._last_stamp is not None and stamp <= self._last_stamp):
+            return self.current_command() if self._check_stale(receive_time) else None
+        if stamp is None:
+            judged = self._judge_stamp(receive_time, _RECEIVE)
+        else:
+            judged = self._judge_stamp(stamp, _HEADER)
+        if judged is None:
             self._dropped_stamp += 1
-            return None
+            self._unfed[0] += 1
+            return self.current_command() if self._check_stale(receive_time) else None
+        dt, jump, feeds = judged
         self._consecutive_bad = 0
-        force = float(force)
-        stamp = float(stamp)
-        s = self._s
         law = self._law
-        dt = stamp - self._last_stamp if self._last_stamp is not None else s.sample_period
-        self._last_stamp = stamp
-        jump = dt > s.wrench_timeout
-        if jump:
-            # A stamp step longer than the stale-sensor time is no elapsed time the law may
-            # integrate or rate-limit over: one nominal period, derivative restarted.
-            self._discontinuities += 1
-            self._last_discontinuity = dt
-            capped = min(s.sample_period, s.wrench_timeout)
-            self._skipped += dt - capped
-            dt = capped
-        now = stamp - self._skipped if self._skipped else stamp   # continuous stamp time
-        if _finite(receive_time):
-            self._last_receive = receive_time
+        now = self._last_stamp - self._skipped      # continuous stamp time
+        if feeds:
+            if _finite(receive_time):
+                self._last_receive = receive_time
+                self._unfed = [0, 0, 0]
+        else:
+            self._unfed[2] += 1
+            self._check_stale(receive_time)
+        raw = float(force)
+        self._last_raw = raw
         if self._tare_target:
-            self._tare_feed(force)
-        force -= self._bias
-        if self._fault == 'sensor_timeout' and not s.latch_sensor_timeout:
+            self._tare_feed(raw)
+        force = raw - self._bias
+        # Commanded travel of the previous command over dt (approach bound, retract: signed).
+        self._travel += self._normal * dt
+        if self._fault == 'sensor_timeout' and not s.latch_sensor_timeout and feeds:
             self._fault = ''
             self._fault_time = None
             law.reset(filtered_force=law.filtered_force)
@@ -888,28 +1024,7 @@ class Supervisor:
             u = law.update(force, dt, max_velocity=0.0, hold_integral=True, restart=jump)
         filtered = law.filtered_force
         if self._enabled and not self._fault:
-            limit = self.force_limit
-            if filtered > limit:
-                self._trip('over_force', f'filtered force {filtered:.1f} N above the limit '
-                           f'{limit:.1f} N', receive_time)
-            elif state == 'approach':
-                enter = s.contact_threshold + s.contact_hysteresis
-                if filtered > enter and force > enter:
-                    self._detector.reset()
-                    self._clear_contact_timers()
-                    self._go('contact', f'contact: filtered force {filtered:.1f} N, raw '
-                             f'{force:.1f} N', receive_time)
-            elif state == 'contact':
-                self._contact_loss(force, filtered, now, receive_time)
-                if excitation is not None:
-                    # The excitation oscillates on purpose within its own, tighter force
-                    # bound; the detector starts afresh when it ends.
-                    self._detector.reset()
-                elif self._state == 'contact':
-                    vmax = law.settings.max_velocity
-                    saturated = 1 if u >= vmax else (-1 if u <= -vmax else 0)
-                    if self._detector.feed(law.error, now, saturated):
-                        self._trip('oscillation', self._detector.cause, receive_time)
+            self._supervise(u, force, filtered, now, receive_time, excitation)
         state = self._state
         if state == 'contact':
             normal = u
@@ -938,6 +1053,137 @@ class Supervisor:
         if excitation is not None and excitation.active:
             excitation.record(now, normal, force, filtered)
         return Command(normal, target, state, self._fault)
+
+    def _supervise(self, u, force, filtered, now, receive_time, excitation=None):
+        # The protections judged on each accepted sample while enabled and without a fault.
+        s = self._s
+        state = self._state
+        limit = self.force_limit
+        judged = self.judged_force
+        if judged > limit:
+            self._trip('over_force', f'filtered force {judged:.1f} N above the limit '
+                       f'{limit:.1f} N', receive_time)
+            return
+        if filtered < -s.pull_force_limit:
+            self._trip('pulling_force', f'filtered force {filtered:.1f} N pulls beyond '
+                       f'safety.pull_force_limit {s.pull_force_limit:g} N while pressing: '
+                       'is force_sign or axis.normal wrong?', receive_time)
+            return
+        if state == 'approach':
+            enter = s.contact_threshold + s.contact_hysteresis
+            if filtered > enter and force > enter:
+                self._detector.reset()
+                self._clear_contact_timers()
+                self._travel = 0.0
+                self._go('contact', f'contact: filtered force {filtered:.1f} N, raw '
+                         f'{force:.1f} N', receive_time)
+                return
+        elif state == 'contact':
+            if force >= s.contact_threshold:
+                self._travel = 0.0            # contact confirmed by the force
+            self._contact_loss(force, filtered, now, receive_time)
+            if excitation is not None:
+                # The excitation oscillates on purpose within its own, tighter force
+                # bound; the detector starts afresh when it ends.
+                self._detector.reset()
+            elif self._state == 'contact':
+                vmax = self._law.settings.max_velocity
+                saturated = 1 if u >= vmax else (-1 if u <= -vmax else 0)
+                if self._detector.feed(self._law.error, now, saturated):
+                    self._trip('oscillation', self._detector.cause, receive_time)
+                    return
+        if self._travel > s.max_approach_distance:
+            self._trip('no_contact', self._travel_text(force), receive_time)
+
+    def _travel_text(self, force=None):
+        s = self._s
+        seen = '' if force is None else f', force {force:.1f} N'
+        return (f'no contact after {self._travel * 1e3:.1f} mm of commanded approach '
+                f'(safety.max_approach_distance {s.max_approach_distance * 1e3:g} mm{seen}): '
+                'is the sensor on axis.normal with the right force_sign? Raise the limit '
+                'to approach further')
+
+    def _judge_stamp(self, stamp, base):
+        """
+        Accept or reject a stamp; return ``(dt, jump, feeds)`` or ``None`` (rejected).
+
+        Accepted: the first sample; a step of at least ``_MIN_STEP_FRACTION / control.rate``
+        on the anchored time base (a step above ``safety.wrench_timeout`` is a jump: one
+        nominal period, and it feeds the watchdog only once the next sample confirms it);
+        or the ``max(2, safety.max_bad_samples)``-th rejected sample in a row that advances
+        regularly (steps between the minimum and ``wrench_timeout``) on its own clock: the
+        timeline re-anchors there, as a discontinuity.
+        """
+        if not _finite(stamp):
+            self._candidate = None
+            return None
+        s = self._s
+        stamp = float(stamp)
+        last = self._last_stamp
+        if last is None:
+            self._stamp_base = base
+            self._last_stamp = stamp
+            return s.sample_period, False, True
+        floor = _MIN_STEP_FRACTION * s.sample_period
+        if base == self._stamp_base:
+            step = stamp - last
+            if step >= floor:
+                self._candidate = None
+                self._last_stamp = stamp
+                if step > s.wrench_timeout:
+                    return self._discontinuity(step, step), True, False
+                return step, False, True
+        candidate = self._candidate
+        if candidate is not None and candidate[0] == base \
+                and floor <= stamp - candidate[1] <= s.wrench_timeout:
+            count = candidate[2] + 1
+        else:
+            count = 1
+        if count < max(2, s.max_bad_samples):
+            self._candidate = (base, stamp, count)
+            return None
+        # A consistent clock of its own: re-anchor the timeline on it.
+        self._candidate = None
+        self._reanchors += 1
+        step = stamp - last if base == self._stamp_base else math.nan
+        self._note(f'stamps re-anchored after {count} samples on another clock '
+                   + (f'(step {step:+.6f} s)' if _finite(step) else f'({base} time)'))
+        dt = self._discontinuity(step, stamp - last)
+        self._stamp_base = base
+        self._last_stamp = stamp
+        return dt, True, True
+
+    def _discontinuity(self, step, raw_step):
+        # A stamp step that is no elapsed time: the law gets one nominal period (derivative
+        # restarted) and the supervisor's timers skip the rest (continuous stamp time).
+        s = self._s
+        self._discontinuities += 1
+        self._last_discontinuity = step
+        capped = min(s.sample_period, s.wrench_timeout)
+        self._skipped += raw_step - capped
+        return capped
+
+    def _check_stale(self, now):
+        """Trip ``sensor_timeout`` if no sample fed the watchdog for ``wrench_timeout``."""
+        if not self._enabled or self._fault or self._last_receive is None or not _finite(now):
+            return False
+        age = now - self._last_receive
+        if not age > self._s.wrench_timeout:
+            return False
+        stamp, bad, jumps = self._unfed
+        why = []
+        if stamp:
+            why.append(f'{stamp} dropped for their stamp (not after the last accepted one: '
+                       'frozen, stepped back or on another clock)')
+        if bad:
+            why.append(f'{bad} bad')
+        if jumps:
+            why.append(f'{jumps} with unconfirmed stamp jumps')
+        self._timeouts += 1
+        self._trip('sensor_timeout', f'no fresh force sample for {age:.3f} s (timeout '
+                   f'{self._s.wrench_timeout:g} s)' + (f'; samples since: {", ".join(why)}'
+                                                      if why else ''), now)
+        return True
 
     def _contact_loss(self, force, filtered, now, receive_time):
         # Raw (accepted, tared) or filtered force below the threshold for contact_timeout.
@@ -994,10 +1240,7 @@ class Supervisor:
             return self.current_command()
         if self._last_receive is None:
             return self.current_command()
-        if now - self._last_receive > self._s.wrench_timeout:
-            self._timeouts += 1
-            self._trip('sensor_timeout', f'no force sample for {now - self._last_receive:.3f} s '
-                       f'(timeout {self._s.wrench_timeout:g} s)', now)
+        if self._check_stale(now):
             return self.current_command()
         return None
 
@@ -1014,4 +1257,5 @@ class Supervisor:
             bias=self._bias, tare_pending=max(0, self._tare_target - self._tare_count),
             transitions=self._transition_count, last_transition=self._last_transition,
             discontinuities=self._discontinuities,
-            last_discontinuity=self._last_discontinuity)
+            last_discontinuity=self._last_discontinuity, reanchors=self._reanchors,
+            approach_travel=self._travel, tare_result=self._tare_result)

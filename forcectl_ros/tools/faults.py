@@ -895,10 +895,11 @@ def scenario_contact_loss(quick=False):
     """
     Drop the surface 60 mm away: approach at <= safety.approach_velocity, then contact again.
 
-    The approach speed is raised to 0.05 m/s here so that the tool is back within a second.
+    The approach speed is raised to 0.05 m/s here so that the tool is back within a second,
+    and the approach may travel 0.1 m (the surface is 60 mm away).
     """
     with Loop({'task.tangential_velocity': 0.01, 'safety.approach_velocity': 0.05,
-               **_LENIENT}) as loop:
+               'safety.max_approach_distance': 0.1, **_LENIENT}) as loop:
         p = loop.params
         plant = loop.injector.plant
         loop.run(0.3)
