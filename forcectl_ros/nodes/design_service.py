@@ -166,7 +166,7 @@ def main(args=None):
     (about a second or two of computing) is running.
     """
     return run(DesignServiceNode, args, program='design_service',
-               executor_factory=MultiThreadedExecutor)
+               executor_factory=MultiThreadedExecutor, scope=DESIGN)
 
 
 if __name__ == '__main__':

@@ -269,7 +269,8 @@ class SimPlantNode(Node):
 
 def main(args=None):
     """Run the ``sim_plant`` node."""
-    return run(SimPlantNode, args, program='sim_plant', events_executor=True)
+    return run(SimPlantNode, args, program='sim_plant', events_executor=True, scope=PLANT,
+               read_only=READ_ONLY)
 
 
 if __name__ == '__main__':
