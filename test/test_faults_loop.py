@@ -116,6 +116,46 @@ def test_four_times_gains_trip_oscillation_before_force_limit():
     assert 0.5 <= result.details['time_to_trip_s'] < 4.0
 
 
+# ---------------------------------------------------------------- issue 10: lying sensors
+def test_frozen_stamp_trips_sensor_timeout_and_resumes():
+    result = faults.scenario_frozen_stamp(quick=True)
+    _assert_scenario(result)
+    assert 'dropped for their stamp' in result.details['reason']
+
+
+@pytest.mark.parametrize('scenario', ['zero_stamp', 'clock_step_back'])
+def test_a_stamp_timeline_that_moves_re_anchors_within_max_bad_samples(scenario):
+    result = faults.SCENARIOS[scenario](quick=True)
+    _assert_scenario(result)
+    assert result.details['reanchor_after_samples'] == 10
+
+
+def test_tare_in_an_over_force_fault_is_refused():
+    result = faults.scenario_tare_in_fault(quick=True)
+    _assert_scenario(result, timed=False)
+    assert result.details['tare_in_fault_reply'].startswith('cannot tare in fault over_force')
+
+
+def test_a_sign_flipped_sensor_trips_pulling_force():
+    result = faults.scenario_sign_flip(quick=True)
+    _assert_scenario(result)
+    assert result.details['true_force_rise_n'] < 5.0
+
+
+def test_a_sensor_on_the_wrong_axis_ends_in_no_contact_after_the_travel_limit():
+    result = faults.scenario_wrong_axis(quick=True)
+    _assert_scenario(result)
+    # 10 mm at 3000 N/m: at most 30 N more than the 50 N the loop held, under the 100 N limit.
+    assert result.details['true_force_rise_n'] <= 32.0
+
+
+def test_abusive_parameter_values_are_refused_with_key_and_rule():
+    result = faults.scenario_abusive_parameters(quick=True)
+    _assert_scenario(result, timed=False)
+    assert result.details['reasons']['plant.stiffness'] == \
+        'plant.stiffness: must be > 0 (got -3.0)'
+
+
 def test_command_violations_catches_unsafe_commands():
     params = resolve({}, scope=None)
     ok = {'normal': 0.0, 'tangential': 0.0, 'state': 'contact', 'fault': '', 'stamp': 0}

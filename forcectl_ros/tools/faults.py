@@ -62,6 +62,7 @@ __all__ = [
     'InjectorNode',
     'Loop',
     'command_violations',
+    'StampRules',
     'run_stream',
     'random_stream',
     'run_campaign',
@@ -209,7 +210,8 @@ def command_violations(records, settings):
         Commands in publication order with keys ``normal``, ``tangential`` [m/s],
         ``state``, ``fault`` (``'unknown'``: only the state-free bounds apply) and
         ``stamp``: the stamp [ns] of the last sample the law accepted when the command was
-        published (None: not known, no rate check).
+        published (None: not known, no rate check), and ``epoch``: the number of stamp
+        re-anchors before it (a change of epoch is a discontinuity: one nominal period).
     settings : Mapping
         Controller parameters (``command.*``, ``safety.*``).
 
@@ -246,8 +248,8 @@ def command_violations(records, settings):
                 and previous.get('stamp') is not None and normal != previous['normal']:
             change = normal - previous['normal']
             dt = (rec['stamp'] - previous['stamp']) * 1e-9
-            if dt > timeout:  # a stamp discontinuity counts as one nominal period
-                dt = min(period, timeout)
+            if dt > timeout or rec.get('epoch', 0) != previous.get('epoch', 0):
+                dt = min(period, timeout)  # a stamp discontinuity counts as one nominal period
             slow_down = (abs(normal) <= abs(previous['normal']) + _EPS
                          and normal * previous['normal'] >= 0.0)
             if abs(change) > amax * max(dt, 0.0) + 1e-7 and not slow_down:
@@ -255,6 +257,63 @@ def command_violations(records, settings):
                            f'command.max_acceleration {amax:g}')
         previous = rec
     return out
+
+
+class StampRules:
+    """
+    Which header stamps reach the law: the supervisor's rules, written again for the checks.
+
+    A stamp [ns] is accepted when it is after the last accepted one by at least 1 % of a
+    control period on the same time base; ``max(2, safety.max_bad_samples)`` rejected
+    stamps in a row that advance regularly (steps from that minimum to
+    ``safety.wrench_timeout``) on a base of their own re-anchor the timeline (``epoch``
+    counts them).  A zero stamp is an unstamped sample, timed by its receive time: a base
+    of its own, taken here as advancing by one period per sample (``unstamped`` is True
+    while the timeline is on it: no stamp dt to check the rate limit against).
+
+    Parameters
+    ----------
+    params : Mapping
+        Controller parameters (``control.rate``, ``safety.*``).
+    """
+
+    def __init__(self, params):
+        self.period = 1e9 / params['control.rate']
+        self.floor = 0.01 * self.period
+        self.timeout = params['safety.wrench_timeout'] * 1e9
+        self.reanchor_after = max(2, params['safety.max_bad_samples'])
+        self.last = None       # (base, stamp)
+        self.run = None        # (base, stamp, count)
+        self.epoch = 0
+        self._receive = 0.0
+
+    @property
+    def unstamped(self):
+        """True while the accepted timeline is the receive time of unstamped samples."""
+        return self.last is not None and self.last[0] == 'receive'
+
+    def __call__(self, stamp):
+        """Return True if the sample stamped ``stamp`` [ns] reaches the law."""
+        if stamp == 0:
+            self._receive += self.period
+            base, stamp = 'receive', self._receive
+        else:
+            base = 'header'
+        last = self.last
+        if last is None or (base == last[0] and stamp - last[1] >= self.floor):
+            self.last, self.run = (base, stamp), None
+            return True
+        run = self.run
+        if run is not None and run[0] == base and self.floor <= stamp - run[1] <= self.timeout:
+            count = run[2] + 1
+        else:
+            count = 1
+        if count >= self.reanchor_after:
+            self.last, self.run = (base, stamp), None
+            self.epoch += 1
+            return True
+        self.run = (base, stamp, count)
+        return False
 
 
 # ------------------------------------------------------------------------------ nodes
@@ -573,11 +632,12 @@ class Loop:
 
         ``cmd_vel`` and ``~/state`` are published together, so the n-th of each belong
         together.  A sample counts as accepted (it reaches the law) when its force is finite
-        and within ``safety.sensor_range`` and its stamp is after the last accepted one.
+        and within ``safety.sensor_range`` and :class:`StampRules` accept its stamp.
         """
         injector = self.injector
         published = injector.published
         limit = self.params['safety.sensor_range']
+        rules = StampRules(self.params)
         last = None
         pointer = 0
         records = []
@@ -596,11 +656,11 @@ class Loop:
                             # The controller may have taken the next sample of the burst
                             # before this command was heard: its state is not known.
                             rec['state'] = rec['fault'] = 'unknown'
-                        if (math.isfinite(force) and abs(force) <= limit
-                                and (last is None or stamp > last)):
+                        if math.isfinite(force) and abs(force) <= limit and rules(stamp):
                             last = stamp
                         break
-            rec['stamp'] = last
+            rec['stamp'] = None if rules.unstamped else last
+            rec['epoch'] = rules.epoch
             records.append(rec)
         return records
 
@@ -993,6 +1053,348 @@ def scenario_oscillation(quick=False):
                        checks, details)
 
 
+# ---------------------------------------------------- lying sensors, careless operators
+def scenario_frozen_stamp(quick=False):
+    """
+    Freeze the driver's stamp in contact: sensor_timeout one wrench_timeout later.
+
+    Every later sample is dropped as "stamp not after the last"; dropped samples feed no
+    watchdog, so the last command stands one ``safety.wrench_timeout`` at most.  The stamps
+    then advance again: the fault clears on the next confirmed sample and the loop resumes.
+    """
+    with Loop() as loop:
+        p = loop.params
+        bound = _bound(loop, p['safety.wrench_timeout'])
+        count = 1 if quick else 2
+        reactions, resumed, reasons, peaks, allowed = [], [], [], [], []
+        stiffness = p['plant.stiffness']
+        lag = p['safety.wrench_timeout'] + p['plant.robot_time_constant']
+        for i in range(count):
+            loop.run(0.6 if i == 0 else 0.3)
+            frozen = {}
+
+            def freeze(k, sample, frozen=frozen):
+                if 'stamp' not in frozen:
+                    frozen['stamp'] = loop.injector.published[-1][2]
+                    frozen['t'] = loop.injector.published[-1][0]
+                    frozen['force'] = loop.injector.plant.true_force
+                    frozen['command'] = loop.injector.v_normal
+                sample.stamp_ns = frozen['stamp']
+                return sample
+
+            loop.run(0.2, freeze)
+            rec = _first(loop.injector.commands, frozen['t'],
+                         lambda c: c['fault'] == 'sensor_timeout' and c['normal'] == 0.0)
+            if rec is not None:
+                reactions.append(rec['t'] - frozen['t'])
+            reasons.append(loop.controller.supervisor.status().reason)
+            # The true force while the last command stood (one timeout) and the robot
+            # stopped (its time constant): at most K |v| (timeout + tau) more.
+            peaks.append(max(f for t, f in loop.injector.true_forces if t >= frozen['t'])
+                         - frozen['force'])
+            allowed.append(stiffness * max(frozen['command'], 0.0) * lag + 1.0)
+            loop.run(0.3)
+            resumed.append(loop.controller.state in ('approach', 'contact'))
+        after = [c for c in loop.injector.commands if c['fault'] == 'sensor_timeout']
+        checks = {'fault_names_the_dropped_stamps': all('dropped for their stamp' in r
+                                                        for r in reasons),
+                  'zero_in_fault': all(c['normal'] == 0.0 for c in after),
+                  'resumes_when_stamps_advance': all(resumed),
+                  'true_force_within_the_timeout_allowance': all(
+                      rise <= bound_n for rise, bound_n in zip(peaks, allowed))}
+        details = {'reactions_s': reactions, 'reason': reasons[-1],
+                   'true_force_rise_n': peaks, 'allowed_rise_n': allowed}
+        return _result('frozen_stamp', loop, count, reactions, bound, checks, details)
+
+
+def _reanchor_run(loop, stamp_of, duration=0.3):
+    """Apply ``stamp_of(k0, k, sample)`` from now on; return (reaction s, commands)."""
+    injector = loop.injector
+    sup = loop.controller.supervisor
+    start = {}
+    seen = {}
+    before = sup.status().reanchors
+
+    def lie(k, sample):
+        if not start:
+            start['k'] = k
+            start['t'] = time.monotonic()
+            start['stamp'] = injector.published[-1][2]
+        if 't' not in seen and sup.status().reanchors > before:
+            seen['t'] = time.monotonic()
+        sample.stamp_ns = stamp_of(start['stamp'], k - start['k'] + 1, sample)
+        return sample
+
+    loop.run(duration, lie)
+    status = sup.status()
+    reaction = seen['t'] - start['t'] if 't' in seen else None
+    return reaction, status
+
+
+def scenario_zero_stamp(quick=False):
+    """
+    Zero stamps among real ones: never a jump; a driver that stops stamping: re-anchor.
+
+    A zero stamp used to become ``time.monotonic()`` while real stamps counted from the
+    first one, so mixing the two made a jump and then froze the loop.  Unstamped samples
+    are now a time base of their own: mixed with stamped ones they are dropped (the loop
+    runs on the real stamps), and ``safety.max_bad_samples`` of them in a row re-anchor the
+    timeline on their receive time.
+    """
+    with Loop(_LENIENT) as loop:
+        p = loop.params
+        n = max(2, p['safety.max_bad_samples'])
+        loop.run(0.2)
+        sup = loop.controller.supervisor
+        start = sup.status()
+
+        def every_other_zero(k, sample):
+            if k % 2:
+                sample.stamp_ns = 0
+            return sample
+
+        loop.run(0.2, every_other_zero)
+        mixed = sup.status()
+        reaction, status = _reanchor_run(loop, lambda stamp, j, sample: 0)
+        loop.run(0.2)
+        checks = {'mixed_no_jump': mixed.discontinuities == start.discontinuities,
+                  'mixed_no_fault': mixed.fault == '' and mixed.state == 'contact',
+                  'mixed_zero_dropped': mixed.dropped_stamp - start.dropped_stamp >= 50,
+                  're_anchored_once': status.reanchors == start.reanchors + 1,
+                  'no_fault': status.fault == '' and loop.controller.state == 'contact'}
+        details = {'reanchor_after_samples': n, 'reanchors': status.reanchors,
+                   'mixed_dropped': mixed.dropped_stamp - start.dropped_stamp}
+        period = 1.0 / p['sensor.rate']
+        return _result('zero_stamp', loop, 1, [reaction] if reaction is not None else [],
+                       _bound(loop, n * period), checks, details)
+
+
+def scenario_clock_step_back(quick=False):
+    """
+    Step the sensor clock back: the timeline re-anchors after ``safety.max_bad_samples``.
+
+    The clock steps back 10 s, or switches to a clock from 0, or one stamp is 11.6 days in
+    the future and the rest are normal.  The samples behind the last accepted stamp are
+    dropped until ``safety.max_bad_samples`` of them advance regularly: then they are the
+    timeline (a discontinuity), no fault, the loop goes on.
+    """
+    lies = {
+        'step_back': lambda stamp, j, sample: stamp - 10**10 + j * 1_000_000,
+        'clock_switch': lambda stamp, j, sample: j * 1_000_000,
+        'future_outlier': lambda stamp, j, sample: stamp + (10**15 if j == 1 else j * 1_000_000),
+    }
+    if quick:
+        lies = {k: lies[k] for k in ('step_back', 'future_outlier')}
+    with Loop(_LENIENT) as loop:
+        p = loop.params
+        n = max(2, p['safety.max_bad_samples'])
+        sup = loop.controller.supervisor
+        reactions, checks, details = [], {}, {}
+        for name, lie in lies.items():
+            loop.run(0.15)
+            before = sup.status()
+            reaction, status = _reanchor_run(loop, lie, 0.15)
+            if reaction is not None:
+                reactions.append(reaction)
+            loop.run(0.1)
+            checks[f'{name}_re_anchored'] = status.reanchors == before.reanchors + 1
+            checks[f'{name}_no_fault'] = status.fault == '' and status.state == 'contact'
+            details[f'{name}_reaction_s'] = reaction
+            # Jumps and the re-anchor are restarts of the timeline, nothing more: a clock
+            # stepped back is the new timeline from then on.
+            if name == 'step_back':
+                loop.injector.t0_ns -= 10**10
+            elif name == 'clock_switch':
+                loop.injector.t0_ns = -loop.injector.k * loop.injector.period_ns
+        details['reanchor_after_samples'] = n
+        period = 1.0 / p['sensor.rate']
+        return _result('clock_step_back', loop, len(lies), reactions,
+                       _bound(loop, n * period), checks, details)
+
+
+def scenario_tare_in_fault(quick=False):
+    """
+    ``~/tare`` in an over_force fault (and in contact, and at rest under load) is refused.
+
+    A tare then would take the over-force as its bias, and a reset would go back into contact
+    holding that force unseen: the tare is refused, the bias stays 0, the reset waits for
+    the force to come back below the limit.
+    """
+    with Loop({'diagnostics.rate': 50.0, **_LENIENT}) as loop:
+        plant = loop.injector.plant
+        limit = loop.params.force_limit
+        sup = loop.controller.supervisor
+        loop.run(0.3)
+        in_contact = loop.call(Trigger, 'tare', Trigger.Request())
+        base = plant.surface
+        plant.surface = ShiftedSurface(base, 0.05)   # +150 N: 200 N > 100 N
+        loop.run(0.4, until=lambda: sup.fault_name != '')
+        loop.run(0.05)
+        in_fault = loop.call(Trigger, 'tare', Trigger.Request())
+        loop.run(0.2)                                  # what the tare would have averaged
+        refused, refused_msg = loop.reset()
+        plant.surface = base
+        loop.run(0.3)
+        ok, message = loop.reset()
+        start = time.monotonic()
+        loop.run(1.0)
+        after = [f for t, f in loop.injector.true_forces if t >= start + 0.5]
+        checks = {'tare_refused_in_contact': not in_contact.success,
+                  'tare_refused_in_fault': not in_fault.success
+                  and 'in fault over_force' in in_fault.message,
+                  'bias_never_absorbed_force': sup.bias == 0.0,
+                  'reset_refused_above_limit': not refused,
+                  'reset_after_force_back': ok,
+                  'true_force_at_setpoint_after': bool(after)
+                  and max(after) < loop.params['force_setpoint'] + 5.0}
+        details = {'tare_in_contact_reply': in_contact.message,
+                   'tare_in_fault_reply': in_fault.message, 'refused_reset': refused_msg,
+                   'max_true_force_after_reset_n': max(after) if after else math.nan,
+                   'limit_n': limit}
+        return _result('tare_in_fault', loop, 2, [0.0, 0.0], math.nan, checks, details)
+
+
+def scenario_sign_flip(quick=False):
+    """
+    Flip the sensor's sign in contact: fault pulling_force, not an endless approach.
+
+    Without the fault the controller would see no contact and approach at
+    ``safety.approach_velocity`` for ever (50 -> 199 N of true force in 5 s).  The reaction is
+    bounded by the filter: the filtered force falls from f to -f and crosses
+    ``-safety.pull_force_limit`` after ``tau_LP ln(2 f / (f - limit))``.
+    """
+    with Loop(_LENIENT) as loop:
+        p = loop.params
+        loop.run(0.3)
+        flip = {}
+
+        def flipped(k, sample):
+            if not flip:
+                flip['t'] = time.monotonic()
+                flip['force'] = loop.injector.plant.true_force
+            sample.force = -sample.force
+            return sample
+
+        loop.run(0.5, flipped, until=lambda: loop.controller.supervisor.fault_name != '')
+        loop.run(0.2, flipped)
+        rec = _first(loop.injector.commands, flip['t'],
+                     lambda c: c['fault'] == 'pulling_force' and c['normal'] == 0.0)
+        rise = max(f for t, f in loop.injector.true_forces if t >= flip['t']) - flip['force']
+        reason = loop.controller.supervisor.status().reason
+        refused, refused_msg = loop.reset()
+        f, limit = p['force_setpoint'], p['safety.pull_force_limit']
+        tau = p['filter.time_constant']
+        bound = _bound(loop, tau * math.log(2.0 * f / (f - limit)))
+        checks = {'fault_pulling_force': rec is not None,
+                  'reason_names_sign_and_axis': 'force_sign' in reason
+                  and 'axis.normal' in reason,
+                  'reset_refused_while_pulling': not refused,
+                  'true_force_held': rise < 5.0}
+        details = {'true_force_rise_n': rise, 'reason': reason, 'refused_reset': refused_msg}
+        return _result('sign_flip', loop, 1, [rec['t'] - flip['t']] if rec else [], bound,
+                       checks, details)
+
+
+def scenario_wrong_axis(quick=False):
+    """
+    Lose the force from the normal axis in contact: bounded approach, then no_contact.
+
+    A sensor on another axis reads nothing: the approach is bounded by
+    ``safety.max_approach_distance``.  The true force can rise by at most
+    ``plant.stiffness * max_approach_distance`` (30 N with the defaults), well below the
+    2 f_d over-force limit the controller cannot see.
+    """
+    with Loop(_LENIENT) as loop:
+        p = loop.params
+        loop.run(0.3)
+        lost = {}
+
+        def zero(k, sample):
+            if not lost:
+                lost['t'] = time.monotonic()
+                lost['force'] = loop.injector.plant.true_force
+            sample.force = 0.0
+            return sample
+
+        loop.run(2.0, zero, until=lambda: loop.controller.supervisor.fault_name != '')
+        loop.run(0.1, zero)
+        rec = _first(loop.injector.commands, lost['t'],
+                     lambda c: c['fault'] == 'no_contact' and c['normal'] == 0.0)
+        rise = max(f for t, f in loop.injector.true_forces if t >= lost['t']) - lost['force']
+        status = loop.controller.supervisor.status()
+        refused, refused_msg = loop.reset()
+        enable_off = loop.enable(False)
+        enable_on = loop.enable(True)
+        distance = p['safety.max_approach_distance']
+        bound = _bound(loop, distance / p['safety.approach_velocity'])
+        checks = {'fault_no_contact': rec is not None,
+                  'travel_at_the_limit': abs(status.approach_travel - distance) < 0.0005,
+                  'true_force_rise_bounded': rise <= p['plant.stiffness'] * distance + 2.0,
+                  'below_the_force_limit': lost['force'] + rise < p.force_limit,
+                  'reset_refused': not refused and 'max_approach_distance' in refused_msg,
+                  'enable_refused': enable_off[0] and not enable_on[0]}
+        details = {'true_force_rise_n': rise, 'travel_m': status.approach_travel,
+                   'reason': status.reason, 'refused_reset': refused_msg,
+                   'enable_reply': enable_on[1]}
+        return _result('wrong_axis', loop, 1, [rec['t'] - lost['t']] if rec else [], bound,
+                       checks, details)
+
+
+_ABUSIVE_UPDATES = (
+    # (parameters, atomically, text the refusal must contain)
+    ({'force_setpoint': 1e6}, False, 'force_setpoint: must be < safety.max_force'),
+    ({'force_setpoint': 1e308}, False, 'force_setpoint: must be < safety.max_force'),
+    ({'safety.force_limit': 1e6}, False, 'safety.force_limit: must be <= safety.max_force'),
+    ({'safety.max_force': 1e4}, False, 'safety.max_force: read-only'),
+    ({'safety.max_bad_samples': 10**18}, False, 'safety.max_bad_samples: must be >= 1 and '
+     '<= 1000'),
+    ({'safety.wrench_timeout': 1e-12}, False, 'safety.wrench_timeout: must be >= 2 / '
+     'control.rate'),
+    ({'safety.max_approach_distance': 1e3}, False, 'safety.max_approach_distance: must be'),
+    ({'plant.stiffness': -3.0}, False, 'plant.stiffness: must be > 0 (got -3.0)'),
+    ({'pid.kq': 0.01}, False, "pid.kq: unknown parameter (did you mean 'pid.kp'?)"),
+    ({'design.min_gain_margin': 1.01}, False, 'design.min_gain_margin: must be >= 2 at run'),
+)
+
+
+def scenario_abusive_parameters(quick=False):
+    """
+    Set values that defeat a protection while the loop runs in contact: all refused.
+
+    Each one is a valid number that would switch a protection off (a set-point of 1e6 N, a
+    watchdog of 1e-12 s, 1e18 bad samples, ...).  Each refusal names its key and rule; then the
+    margin gate's two-step bypass (lower ``plant.stiffness`` 10x, then 10x gains) is refused
+    too.
+    """
+    with Loop(_LENIENT) as loop:
+        p = loop.params
+        loop.run(0.2)
+        law = loop.controller.law
+        gains = law.gains
+        refused, reasons = 0, {}
+        for values, atomically, needle in _ABUSIVE_UPDATES:
+            [(ok, reason)] = loop.set_parameters(values, atomically=atomically)
+            key = next(iter(values))
+            reasons[key] = reason
+            refused += (not ok) and needle in reason
+            loop.run(0.02)
+        [(soft_ok, soft_reason)] = loop.set_parameters(
+            {'plant.stiffness': p['plant.stiffness'] / 10.0})
+        [(ten_ok, ten_reason)] = loop.set_parameters(
+            {'pid.kp': 10 * p['pid.kp'], 'pid.kd': 10 * p['pid.kd']}, atomically=True)
+        loop.run(0.2)
+        checks = {'every_abuse_refused_with_key_and_rule': refused == len(_ABUSIVE_UPDATES),
+                  'gains_unchanged': law.gains == gains and loop.controller.law is law,
+                  'softer_plant_accepted': soft_ok,
+                  'ten_times_gains_refused_on_the_start_plant': not ten_ok
+                  and 'the plant of the start' in ten_reason,
+                  'still_in_contact': loop.controller.state == 'contact'}
+        details = {'reasons': reasons, 'softer_plant_reason': soft_reason,
+                   'ten_times_gains_reason': ten_reason}
+        return _result('abusive_parameters', loop, len(_ABUSIVE_UPDATES) + 1,
+                       [math.nan] * (refused + (not ten_ok)), math.nan, checks, details)
+
+
 def _start_process(executable, namespace, *params):
     args = [os.path.join(_VENV_BIN, executable), '--ros-args', '-r', f'__ns:={namespace}']
     for key, value in params:
@@ -1197,6 +1599,13 @@ SCENARIOS = {
     'plant_death': scenario_plant_death,
     'controller_death': scenario_controller_death,
     'random_streams': scenario_random_streams,
+    'frozen_stamp': scenario_frozen_stamp,
+    'zero_stamp': scenario_zero_stamp,
+    'clock_step_back': scenario_clock_step_back,
+    'tare_in_fault': scenario_tare_in_fault,
+    'sign_flip': scenario_sign_flip,
+    'wrong_axis': scenario_wrong_axis,
+    'abusive_parameters': scenario_abusive_parameters,
 }
 """Scenario name -> function ``(quick=False) -> ScenarioResult``."""
 
