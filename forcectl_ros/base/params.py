@@ -264,7 +264,7 @@ _SPECS = [
     # protection off (docs/safety.md, "Bounds of the protective keys").
     _p('safety.wrench_timeout', float, 0.05,
        'No fresh force sample for this long (receive time) -> fault sensor_timeout; '
-       'at least 2 / control.rate [s].', gt=0.0, le=10.0, scopes=_C),
+       'at least 2 / control.rate [s].', gt=0.0, le=60.0, scopes=_C),
     _p('safety.latch_sensor_timeout', bool, False,
        'Keep sensor_timeout until ~/reset instead of resuming on fresh samples.', scopes=_C),
     _p('safety.sensor_range', float, 2000.0,

@@ -14,9 +14,11 @@ sample; ``qos_overrides./<ns>/wrench.subscription.*`` change it at start)
     The pressing force is ``force_sign * wrench.force.<axis.normal>``; with
     ``sensor.frame_id`` set, a sample in another frame raises the latched fault
     ``frame_mismatch``.  The filter and the derivative use the interval between
-    header stamps (receive time when the stamp is zero).  A sample the supervisor
-    drops (non-finite, out of range, stamp not after the last) republishes the
-    previous command; before the first sample nothing is published.
+    header stamps (a zero stamp is an unstamped sample, timed by its receive
+    time, a clock of its own).  A sample the supervisor drops (non-finite, out of
+    range, stamp not after the last) republishes the previous command, for at
+    most ``safety.wrench_timeout`` after the last fresh sample (then
+    ``sensor_timeout``); before the first sample nothing is published.
 ``cmd_vel`` (out, geometry_msgs/Twist or TwistStamped with ``command.stamped``;
 reliable, depth 10)
     ``linear.<axis.normal> = force_sign * v_normal`` (positive = into the
@@ -27,27 +29,31 @@ reliable, depth 10)
     velocity command [m/s]; stamp of the sample.
 ``/diagnostics`` (out, diagnostic_msgs/DiagnosticArray at ``diagnostics.rate``)
     State, fault reason, input rate, filtered force, error RMS, processing
-    latency, dropped-sample counters, stamp discontinuities.
+    latency, dropped-sample counters, stamp discontinuities and re-anchors,
+    approach travel, tare bias and outcome.
 
 Services
 --------
 ``~/enable`` (std_srvs/SetBool), ``~/tare`` (std_srvs/Trigger: average the next
-``sensor.tare_samples`` samples as the bias), ``~/reset`` (std_srvs/Trigger:
-clear a latched fault).
+``sensor.tare_samples`` samples as the bias; refused in a fault, in contact and
+above ``safety.contact_threshold``), ``~/reset`` (std_srvs/Trigger: clear a
+latched fault; refused, with the reason, while its cause persists).
 
 Timing
 ------
 ``control.mode: event`` (default) runs the law on each sample;
-``control.mode: timer`` at ``control.rate`` on the latest sample.  In both
-modes a timer at ``control.rate`` runs the watchdog, judged by receive time on
-the steady clock (never by header stamps).
+``control.mode: timer`` at ``control.rate`` on the latest sample.  The watchdog
+runs on the steady clock, judged by the receive time of the newest fresh sample
+(accepted, with a stamp that continues the timeline: a frozen or stepped-back
+stamp feeds nothing); see docs/safety.md, "Stamps".
 
 Parameters
 ----------
 Every schema key of the ``force_controller`` scope is declared; the keys in
 :data:`READ_ONLY` are set at start, every other key (:data:`LIVE_KEYS`) changes at
 run time, in any state, through ``configure`` on the law and the supervisor
-(bumpless, tare bias kept).  An invalid value is refused with a reason.
+(bumpless, tare bias kept).  An invalid value is refused with the key and the
+schema's rule; gains are judged on the start plant too (docs/safety.md).
 """
 
 import time
@@ -518,7 +524,8 @@ class ForceControllerNode(Node):
 
 def main(args=None):
     """Run the ``force_controller`` node."""
-    return run(ForceControllerNode, args, program='force_controller', events_executor=True)
+    return run(ForceControllerNode, args, program='force_controller', events_executor=True,
+               scope=CONTROLLER, read_only=READ_ONLY)
 
 
 if __name__ == '__main__':

@@ -3,35 +3,64 @@ Safety supervisor around the force control law: a pure state machine, no clock.
 
 States ``'disabled' | 'approach' | 'contact' | 'fault'``; faults
 ``'sensor_timeout' | 'bad_samples' | 'over_force' | 'oscillation' |
-'frame_mismatch'``.  Every time is passed in as float seconds: the header
-stamp of a sample (``dt`` is the difference of stamps) and the receive time
-(the node's clock, for the stale-sensor watchdog and the retract).
+'frame_mismatch' | 'no_contact' | 'pulling_force'``.  Every time is passed in as
+float seconds: the header stamp of a sample (``dt`` is the difference of stamps)
+and the receive time (the node's steady clock, for the stale-sensor watchdog and
+the retract).  Given the same samples, stamps, receive times and calls, it does
+the same thing, in the node and in the offline simulator.
 
 Behaviour
 ---------
 - Disabled (the start) or before the first sample: only zero commands.
-- Stale sensor: no accepted sample for ``safety.wrench_timeout`` (receive
-  time, checked in :meth:`Supervisor.on_tick`) -> fault ``sensor_timeout``,
-  zero command; cleared by the next fresh sample, or only by :meth:`reset`
-  when ``safety.latch_sensor_timeout``.
+- Stale sensor: no sample *fed the watchdog* for ``safety.wrench_timeout``
+  (receive time; checked by :meth:`Supervisor.on_tick` and by every sample that
+  does not feed it) -> fault ``sensor_timeout``, zero command; cleared by the next
+  sample that feeds it, or only by :meth:`reset` when
+  ``safety.latch_sensor_timeout``.  Only accepted samples whose stamp continues the
+  timeline feed it (:attr:`Supervisor.watchdog_time`): a stream of dropped, bad or
+  lone far-jumping samples never keeps a stale command alive.
 - Non-finite samples or ``|f| > safety.sensor_range``: dropped and counted;
   ``safety.max_bad_samples`` in a row -> fault ``bad_samples`` (latched).
-- Stamps not after the last accepted one (out of order, duplicate): dropped and
-  counted; so ``dt > 0`` always reaches the law.  The first sample's ``dt`` is
-  the nominal ``1/control.rate``.
-- Stamp discontinuity: a stamp step larger than ``safety.wrench_timeout`` (a
-  sensor clock step, a driver restart, the first sample after a silence) is
-  not elapsed time.  The law gets ``dt = min(1/control.rate, wrench_timeout)``
-  for its filter, integral and rate limit, its derivative restarts (no kick),
-  the tangential rate limit uses the same ``dt``, and the supervisor's own
-  timers (contact timeout, oscillation windows) run on the stamps minus the
-  skipped time.  Counted in ``status().discontinuities``.  Deterministic from
-  the stamps alone (receive times never enter ``dt``).
-- Over-force: filtered force above the limit (``safety.force_limit``, 0 =
-  2 * f_d) -> fault ``over_force`` (latched), zero command, optionally a
-  bounded retract at ``-safety.retract_velocity`` for ``safety.retract_time``
-  (reached at ``command.max_acceleration`` on the receive clock).
-  :meth:`reset` refuses while the filtered force is still above the limit.
+- Stamps (a sensor clock can lie: zero, far future, stepped back, frozen,
+  creeping, NaN, switched to another clock).  An unstamped sample (``stamp=None``)
+  is timed by its receive time, a time base of its own that is never compared
+  with header stamps.  A sample is accepted when its stamp is after the last
+  accepted one by at least 1 % of ``1/control.rate`` on the same base (anything
+  less, duplicates and frozen or creeping clocks included, is no step); otherwise
+  it is dropped and counted, so ``dt > 0`` always reaches the law.  When
+  ``max(2, safety.max_bad_samples)`` dropped samples in a row advance regularly
+  among themselves (steps between that minimum and ``wrench_timeout``) on a clock
+  of their own -- a clock stepped back, a stream behind one far-future stamp,
+  stamps that turned zero, another clock -- the timeline re-anchors on them (a
+  discontinuity, ``status().reanchors``).  A stream that advances on no clock
+  (frozen, NaN, random) re-anchors never and trips ``sensor_timeout``.
+- Stamp discontinuity: a forward stamp step larger than ``wrench_timeout`` (a
+  sensor clock step, a driver restart, the first sample after a silence) or a
+  re-anchor is not elapsed time.  The law gets ``dt = min(1/control.rate,
+  wrench_timeout)`` for its filter, integral and rate limit, its derivative
+  restarts (no kick), the tangential rate limit uses the same ``dt``, and the
+  supervisor's own timers (contact timeout, oscillation windows) run on the
+  stamps minus the skipped time.  A forward jump feeds the watchdog only once the
+  next sample continues from it (a lone far-future stamp is an outlier until
+  then).  Counted in ``status().discontinuities``.
+- Over-force: the filtered force plus a positive tare bias
+  (:attr:`Supervisor.judged_force`) above the limit (``safety.force_limit``, 0 =
+  2 * f_d, never above ``safety.max_force``) -> fault ``over_force`` (latched),
+  zero command, optionally a bounded retract at ``-safety.retract_velocity`` for
+  ``safety.retract_time`` (reached at ``command.max_acceleration`` on the receive
+  clock).  :meth:`reset` refuses while that force is still above the limit.
+- Pulling force: enabled and the filtered force below ``-safety.pull_force_limit``
+  -> fault ``pulling_force`` (latched): pressing was expected, the sensor sign
+  (``force_sign``) or axis (``axis.normal``) is wrong.
+- No contact: the commanded normal velocity integrated over the stamps since
+  contact was last confirmed by the force (in ``contact`` with the raw force at or
+  above ``contact_threshold``), signed (a retract counts back), kept across
+  disable/enable and resets; above ``safety.max_approach_distance`` -> fault
+  ``no_contact`` (latched; :meth:`reset` and :meth:`enable` refuse until the
+  limit is raised).  A sensor on the wrong axis reads nothing: the approach
+  would push without bound.
+- Tare: refused in a fault, in contact and while the raw force is above
+  ``contact_threshold``; abandoned when force comes while averaging.
 - Contact: after enable (and after a reset) the state is ``approach``
   (tangential 0, integral frozen, ``|v| <= safety.approach_velocity``) until
   both the filtered and the raw (accepted, tared) force exceed
@@ -53,6 +82,9 @@ Behaviour
   window's (rising or sustained), or the command swings between the two
   saturations (a saturated limit cycle; see :class:`OscillationDetector`).
   A decaying step response or a steady offset never trips.
+- :meth:`reset` refuses while the cause of the fault is still there (over-force,
+  stale or bad samples, a pulling force, an exhausted approach); the reason says
+  so.
 
 Command bounds (what the property tests check)
 ----------------------------------------------
@@ -64,7 +96,18 @@ change is either within ``command.max_acceleration * dt`` (``dt`` the stamp
 difference, ``min(1/control.rate, wrench_timeout)`` after a stamp
 discontinuity) or a slow-down: the same sign (or zero) and a smaller magnitude.
 A stop or a tightened bound is immediate because standing still is always safe
-(a stale sensor cannot wait for samples to ramp down).
+(a stale sensor cannot wait for samples to ramp down).  A non-zero command is
+never given more than ``wrench_timeout`` after the newest sample that fed the
+watchdog.
+
+The per-sample path
+-------------------
+:meth:`Supervisor.on_sample` is, in order: value check, stamp judgement
+(:meth:`Supervisor._judge_stamp`), watchdog feed, tare, travel, the law's update under the
+state's bound, the protections (``_supervise``: over-force, pulling force, contact entry or
+loss, oscillation, approach travel), then the command under the state's bounds.  A hook
+that changes the command in contact (an identification excitation, a gain schedule) belongs
+in the law's update or right after it, before ``_supervise``, so every protection judges it.
 """
 
 import math
