@@ -110,7 +110,9 @@ def test_a_lying_stamp_never_freezes_the_loop(ros, lie):
         # No accepted sample: sensor_timeout one wrench_timeout after the last fresh one.
         assert status.fault == 'sensor_timeout'
         assert 'dropped for their stamp' in status.reason
-        assert command.linear.x == 0.0
+        # The trip may come from the watchdog tick between two samples: its zero command
+        # follows the last answer.
+        ros.spin_until(lambda: driver.commands[-1].linear.x == 0.0, 5.0, 'the zero command')
         tripped = status.last_transition.time
         assert 0.05 < tripped - supervisor.watchdog_time < 0.05 + 0.1  # + scheduling allowance
     else:

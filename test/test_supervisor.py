@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from forcectl_ros.base.errors import ParameterError
@@ -564,6 +564,159 @@ def test_the_over_force_latch_sees_the_force_a_bias_took_away():
     sup.enable(False)
     sup.enable(True)
     assert feed(100.5, 300).fault == 'over_force'
+
+
+# ------------------------------------------------------- a wrong sensor, a bounded approach
+def test_a_sign_flipped_sensor_trips_pulling_force_within_the_filter_time():
+    sup = make()
+    feed = in_contact(sup)
+    feed(50.0, 500)
+    commands = []
+    for _ in range(200):
+        commands.append(feed(-50.0))                   # the sensor's sign flips
+        if commands[-1].fault:
+            break
+    assert commands[-1] == Command(0.0, 0.0, 'fault', 'pulling_force')
+    # The filtered force falls from 50 toward -50 N and crosses -5 N after
+    # tau_LP ln(100 / 45) = 39.9 ms; the approach bound holds the tool meanwhile.
+    assert len(commands) == math.ceil(0.05 * math.log(100.0 / 45.0) / DT)
+    assert all(abs(c.normal) <= 0.01 for c in commands[:-1])
+    assert 'force_sign or axis.normal' in sup.status().reason
+    ok, reason = sup.reset()
+    assert not ok and 'still pulls' in reason
+    feed(50.0, 300)
+    assert sup.reset()[0]
+
+
+def test_pressing_against_nothing_ends_in_no_contact_after_the_travel_limit():
+    # A sensor on the wrong axis reads ~0 N: in approach the tool would push for ever.
+    sup = make()
+    feed = in_contact(sup)
+    travelled = 0.0
+    for _ in range(3000):
+        command = feed(0.0)
+        if command.fault:
+            break
+        travelled += command.normal * DT
+    assert command == Command(0.0, 0.0, 'fault', 'no_contact')
+    assert travelled == pytest.approx(0.01, abs=2e-5)       # safety.max_approach_distance
+    status = sup.status()
+    assert status.approach_travel == pytest.approx(0.01, abs=2e-5)
+    assert 'axis.normal' in status.reason and 'max_approach_distance 10 mm' in status.reason
+    # A careless operator cannot buy more travel with resets or re-enables.
+    ok, reason = sup.reset()
+    assert not ok and 'max_approach_distance' in reason
+    assert sup.enable(False)[0] and not sup.enable(True)[0]
+    # Raising the limit is the explicit way on; the next approach stops at the new limit.
+    sup.configure(SafetySettings.from_params(
+        resolve(load_params_file(default_params_path())), max_approach_distance=0.015))
+    assert sup.reset()[0] and sup.enable(True)[0]
+    for _ in range(1000):
+        if feed(0.0).fault:
+            break
+    assert sup.fault_name == 'no_contact'
+    assert sup.status().approach_travel == pytest.approx(0.015, abs=2e-5)
+
+
+def test_the_approach_travel_restarts_only_when_the_force_confirms_contact():
+    sup = make()
+    feed = in_contact(sup)
+    feed(0.0, 400)                                          # 4 mm without force
+    assert sup.state == 'approach'
+    assert sup.status().approach_travel == pytest.approx(0.004, abs=1e-4)
+    feed(50.0, 300)                                         # the surface is there after all
+    assert sup.state == 'contact' and sup.status().approach_travel == 0.0
+
+
+def test_the_force_ceiling_caps_every_limit_and_every_set_point(params):
+    with pytest.raises(ParameterError, match=r'^force_setpoint: must be < safety.max_force '
+                                             r'200 N \(got 1000000.0\)$'):
+        SafetySettings.from_params(params.replace(force_setpoint=1e6))
+    with pytest.raises(ParameterError, match='safety.force_limit: must be <= safety.max_force'):
+        SafetySettings(force_limit=300.0)
+    with pytest.raises(ParameterError, match='safety.max_force: must be <= safety.sensor_range'):
+        SafetySettings(max_force=3000.0)
+    sup = make(params)
+    sup.law.set_setpoint(150.0)                             # 2 f_d would be 300 N
+    assert sup.force_limit == 200.0
+
+
+@pytest.mark.parametrize('field, value, message', [
+    ('wrench_timeout', 1e-12, 'safety.wrench_timeout: must be >= 2 / control.rate = 0.002 s'),
+    ('wrench_timeout', 0.0019, 'safety.wrench_timeout: must be >= 2 / control.rate'),
+    ('max_approach_distance', 0.0, 'safety.max_approach_distance: must be > 0'),
+    ('pull_force_limit', math.nan, 'safety.pull_force_limit: must be > 0'),
+])
+def test_protective_settings_have_physical_bounds(field, value, message):
+    with pytest.raises(ParameterError, match=message):
+        SafetySettings(**{field: value})
+    SafetySettings(wrench_timeout=0.002)                    # exactly two periods: fine
+
+
+adversary = st.lists(st.tuples(
+    st.sampled_from(['ok', 'ok', 'ok', 'frozen', 'back', 'future', 'zero', 'nan', 'silence',
+                     'duplicate', 'flip', 'axis', 'tare', 'reset', 'toggle']),
+    st.integers(1, 600)), min_size=1, max_size=12)
+
+
+@settings(max_examples=80, deadline=None)
+@given(phases=adversary, start=st.sampled_from([0.0, 50.0]))
+@example(phases=[('axis', 2500)], start=50.0)      # a wrong axis: the approach pushed on
+@example(phases=[('frozen', 4000)], start=0.0)     # a frozen stamp: the command stood
+@example(phases=[('ok', 300), ('back', 20), ('axis', 3000)], start=0.0)
+def test_property_the_true_force_stays_below_the_limit_whatever_the_driver_and_operator_do(
+        params, phases, start):
+    # The measure of done: a robot and surface (PlantSimulator, the paper's plant) under the
+    # supervisor, a sensor driver that lies about stamps, drops samples, sends NaN, flips the
+    # sign or reads another axis, and an operator calling tare, reset and enable at any time.
+    # The true force never exceeds the over-force limit (2 f_d = 100 N): each protection
+    # reacts in time (a wrong axis can add K * max_approach_distance = 30 N to the 50 N held).
+    values = dict(params)
+    values.update({'plant.initial_penetration': start / 3000.0, 'surface.profile': 'flat'})
+    p = resolve(values)
+    plant = PlantSimulator.from_params(p, dt=DT)
+    sup = make(p)
+    sup.enable(True)
+    receive = good = 0.0
+    peak = plant.true_force
+    command = sup.current_command()
+    for kind, length in phases:
+        if kind == 'tare':
+            sup.tare_start(20)
+        elif kind == 'reset':
+            sup.reset(receive)
+        elif kind == 'toggle':
+            sup.enable(False)
+            sup.enable(True)
+        for j in range(length):
+            plant.step(command.normal, command.tangential)
+            peak = max(peak, plant.true_force)
+            receive += DT
+            good += DT
+            force = plant.measured_force
+            stamp = {'frozen': good - DT * (j + 1), 'back': good - 10.0,
+                     'future': good + (1e4 if j == 0 else 0.0), 'zero': None,
+                     'duplicate': good - DT * (j % 2)}.get(kind, good)
+            if kind == 'nan':
+                force = math.nan
+            elif kind == 'flip':
+                force = -force
+            elif kind == 'axis':
+                force = 0.0
+            if kind != 'silence':
+                answer = sup.on_sample(force, stamp, receive)
+                command = answer if answer is not None else sup.current_command()
+            tick = sup.on_tick(receive + 0.0005)
+            if tick is not None:
+                command = tick
+    for _ in range(200):                                   # and the robot comes to rest
+        plant.step(command.normal, command.tangential)
+        peak = max(peak, plant.true_force)
+        receive += DT
+        tick = sup.on_tick(receive)
+        if tick is not None:
+            command = tick
+    assert peak < sup.force_limit, (peak, sup.status().fault, sup.status().reason)
 
 
 def test_status_and_transitions_logged_once():
