@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from forcectl_ros.analysis.disturbance import ramp_error_trace
 from forcectl_ros.analysis.margins import stability_margins
 from forcectl_ros.analysis.model import PidGains, Plant
 from forcectl_ros.analysis.stepmetrics import closed_loop_step, step_metrics
-from forcectl_ros.base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
+from forcectl_ros.base.errors import ParameterError, ParameterTypeError
 from forcectl_ros.base.jsonio import to_json
 from forcectl_ros.design.tuning import loop_filter, measured_step, tune
 
@@ -81,7 +82,7 @@ def test_table1_targets_are_met(tuned, structure):
 @pytest.mark.parametrize('structure, tolerance', [('P', 0.02), ('PD', 0.02), ('PID', 0.10)])
 def test_table1_gains_are_recovered(tuned, structure, tolerance):
     # P and PD: the solution is (nearly) unique and pidTuner's; measured 0.01 % and 0.3 %.
-    # PID: the double-zero family comes within 2 %, 4.4 %, 0.1 % of pidTuner's gains
+    # PID: the double-zero family (tried first) comes within 2 %, 4.4 %, 0.1 % of pidTuner's
     # (its zeros are a nearly double pair), so 10 % is a loose, stated bound.
     _, _, (kp, kd, ki) = TABLE1[structure]
     gains = tuned[structure].gains
@@ -146,17 +147,124 @@ def test_tuning_is_repeatable():
     assert first.gains == second.gains
 
 
-@pytest.mark.parametrize('structure, settling, overshoot, pattern', [
-    # faster than any stable PD: the closest reaches 0.285 s
-    ('PD', 0.01, 14.4, r'^tune\.settling_time: no stable PD gains reach a settling time of '
-                       r'0\.01 s with 14\.4 % overshoot \(closest: 0\.2\d+ s'),
-    # one gain cannot do both: the compromise misses both (the key names the worse one)
-    ('P', 0.3, 14.8, r'^tune\.(settling_time|overshoot): no stable P gains reach a settling '
-                     r'time of 0\.3 s'),
+def _pade_metrics(gains, settling_time, order=6):
+    """
+    Overshoot [%] and 2 % settling time [s] of the measured-force step, independently.
+
+    python-control: L = K Gc G G_LP with an order-6 Pade delay (8 is ill-conditioned here), the
+    closed loop L/(1 + L), its step response on a 0.2 ms grid; metrics computed here.
+    """
+    import control
+
+    s = control.tf('s')
+    num, den = control.pade(PAPER.delay, order)
+    loop = (PAPER.stiffness * (gains.kd * s ** 2 + gains.kp * s + gains.ki)
+            / (s ** 2 * (PAPER.robot_time_constant * s + 1.0)
+               * (PAPER.filter_time_constant * s + 1.0)) * control.tf(num, den))
+    t = np.arange(0.0, 3.0 * settling_time + 1.0, 2e-4)
+    _, y = control.step_response(control.feedback(loop, 1), t)
+    outside = np.nonzero(np.abs(y - 1.0) > 0.02)[0]
+    return 100.0 * (np.max(y) - 1.0), float(t[outside[-1] + 1])
+
+
+def test_the_issue_13_target_is_met():
+    # the issue: "no stable PID reaches 1.2 s with 2 % (closest 2.47 s)", while
+    # kp 0.004, kd 0.0005, ki 0.001 gives 1.75 % and 0.358 s on the same loop
+    counter = _reference_metrics(PidGains(0.004, 0.0005, 0.001), 1.2)
+    assert counter.overshoot_percent == pytest.approx(1.75, abs=0.01)
+    assert counter.settling_time == pytest.approx(0.358, abs=0.001)
+    result = tune(PAPER, 'PID', 1.2, 2.0)
+    assert result.converged and result.reason == ''
+    assert result.gains.kp > 0.0 and result.gains.kd > 0.0 and result.gains.ki > 0.0
+    metrics = _reference_metrics(result.gains, 1.2)
+    assert abs(metrics.overshoot_percent - 2.0) <= 0.5
+    assert abs(metrics.settling_time - 1.2) <= 0.03 * 1.2
+    assert result.margins.stable and result.gain_margin > 2.0
+    # second method: python-control with a Pade delay agrees on both metrics
+    overshoot, settling = _pade_metrics(result.gains, 1.2)
+    assert overshoot == pytest.approx(metrics.overshoot_percent, abs=0.1)
+    assert settling == pytest.approx(metrics.settling_time, abs=0.005)
+
+
+@pytest.mark.parametrize('structure', ['P', 'PD', 'PID'])
+def test_table1_results_hold_in_python_control(tuned, structure):
+    settling, overshoot, _ = TABLE1[structure]
+    measured, settled = _pade_metrics(tuned[structure].gains, settling)
+    assert abs(measured - overshoot) <= 0.5 + 0.1
+    assert abs(settled - settling) <= 0.03 * settling + 0.005
+
+
+@pytest.mark.parametrize('structure, gains', [
+    ('PID', PidGains(0.004, 0.0005, 0.001)),      # the issue's gains: 1.75 %, 0.358 s
+    ('PI', PidGains(0.002, 0.0, 0.004)),          # a PI with a fast integral
+    ('PD', PidGains(0.008, 0.0003)),              # a PD with little derivative action
 ])
-def test_infeasible_targets(structure, settling, overshoot, pattern):
-    with pytest.raises(InfeasibleDesignError, match=pattern):
-        tune(PAPER, structure, settling, overshoot)
+def test_a_target_that_gains_reach_is_met(structure, gains):
+    # the target is what real gains of the structure give, so it exists
+    reference = _reference_metrics(gains, 1.0)
+    settling = round(reference.settling_time, 3)
+    overshoot = round(reference.overshoot_percent, 2)
+    result = tune(PAPER, structure, settling, overshoot)
+    assert result.converged, result.reason
+    metrics = _reference_metrics(result.gains, settling)
+    assert abs(metrics.overshoot_percent - overshoot) <= 0.5
+    assert abs(metrics.settling_time - settling) <= 0.03 * settling
+
+
+def test_unreachable_pd_target_returns_the_nearest_and_says_how_far():
+    # faster than any stable PD: the nearest settles in about a quarter second
+    result = tune(PAPER, 'PD', 0.01, 14.4)
+    assert not result.converged
+    metrics = _reference_metrics(result.gains, 0.01)
+    assert result.margins.stable
+    assert result.settling_deviation == pytest.approx(metrics.settling_time - 0.01, abs=1e-9)
+    assert result.overshoot_deviation == pytest.approx(metrics.overshoot_percent - 14.4,
+                                                       abs=1e-9)
+    assert 0.15 < metrics.settling_time < 0.3
+    assert re.fullmatch(r'tune\.settling_time: no stable PD gains reach a settling time of '
+                        r'0\.01 s with 14\.4 % overshoot \(nearest: 0\.\d+ s \(\+0\.\d+ s\), '
+                        r'[\d.]+ % \([+-][\d.e-]+ points\), \d+ tolerances away\)', result.reason)
+    document = json.loads(to_json(result.to_dict()))
+    assert document['converged'] is False and document['reason'] == result.reason
+    assert document['deviation']['settling_time'] == pytest.approx(result.settling_deviation)
+    assert document['tolerance'] == {'overshoot_percent': 0.5,
+                                     'settling_time': pytest.approx(0.03 * 0.01)}
+
+
+def test_unreachable_p_target_is_the_least_squares_nearest():
+    # one gain cannot do both: the result is the compromise, checked against a dense scan
+    result = tune(PAPER, 'P', 0.3, 14.8)
+    assert not result.converged
+    assert result.reason.startswith('tune.overshoot: no stable P gains reach a settling time '
+                                    'of 0.3 s with 14.8 % overshoot (nearest: ')
+
+    def cost(kp):
+        metrics = _reference_metrics(PidGains(kp), 0.3)
+        return (((metrics.overshoot_percent - 14.8) / 0.5) ** 2
+                + ((metrics.settling_time - 0.3) / (0.03 * 0.3)) ** 2)
+
+    scan = min(cost(kp) for kp in np.geomspace(2e-4, 5e-3, 60))
+    assert result.cost <= scan * 1.001
+
+
+def test_cli_tune_meets_the_issue_target_and_exits_1_when_it_cannot(capsys):
+    from forcectl_ros.tools.cli import main
+
+    status = main(['tune', '--structure', 'PID', '--settling-time', '1.2', '--overshoot', '2',
+                   '--json'])
+    captured = capsys.readouterr()
+    assert status == 0, captured.err
+    document = json.loads(captured.out)
+    assert document['converged'] is True
+    assert abs(document['step']['settling_time'] - 1.2) <= 0.036
+    status = main(['tune', '--structure', 'PD', '--settling-time', '0.01'])
+    captured = capsys.readouterr()
+    assert status == 1
+    assert 'targets met' in captured.out and 'NO (nearest gains found)' in captured.out
+    assert captured.err.startswith('forcectl: error: tune.settling_time: no stable PD gains '
+                                   'reach a settling time of 0.01 s with 14.4 % overshoot '
+                                   '(nearest: ')
+    assert len(captured.err.splitlines()) == 1
 
 
 @pytest.mark.parametrize('kwargs, error, key', [

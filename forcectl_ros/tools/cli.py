@@ -240,11 +240,15 @@ def _tuning_rows(doc):
         ('  target', doc['target']['overshoot_percent'], '%'),
         ('settling time (2 %)', doc['step']['settling_time'], 's'),
         ('  target', doc['target']['settling_time'], 's'),
+        ('targets met', 'yes' if doc.get('converged') else 'NO (nearest gains found)', ''),
+        ('  overshoot off by', doc['deviation']['overshoot_percent'],
+         f"points (tolerance {_fmt(doc['tolerance']['overshoot_percent'])})"),
+        ('  settling time off by', doc['deviation']['settling_time'],
+         f"s (tolerance {_fmt(doc['tolerance']['settling_time'])})"),
         ('stability', None, ''),
         ('gain margin', doc['gain_margin'], ''),
         ('gain margin', doc['gain_margin_db'], 'dB'),
         ('phase margin', doc['phase_margin_deg'], 'deg'),
-        ('targets met', doc.get('converged'), ''),
     ]
 
 
@@ -408,6 +412,9 @@ def _cmd_tune(args):
         raise ParameterError('--overshoot', f'must be >= 0 and < 100 (got {overshoot!r})')
     doc = tuning_summary(params, structure, settling, overshoot)
     _emit(args, doc, _tuning_rows(doc), 'forcectl tune')
+    if not doc['converged']:  # the nearest gains are printed; the targets are not met
+        _error(doc['reason'])
+        return EXIT_FAILURE
     return EXIT_OK
 
 

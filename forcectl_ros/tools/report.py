@@ -274,15 +274,16 @@ def _tuning_section(plant):
             result = tune(plant, name, row['settling_time'], row['overshoot'])
         except ForceCtlError as error:
             rows.append((name, row['kp'], row['kd'], row['ki'], '-', '-', '-',
-                         row['overshoot'], '-', row['settling_time'], str(error)))
+                         row['overshoot'], '-', row['settling_time'], '-', str(error)))
             continue
         gains = result.gains
         rows.append((name, row['kp'], row['kd'], row['ki'], gains.kp, gains.kd, gains.ki,
                      row['overshoot'], result.step.overshoot_percent, row['settling_time'],
-                     result.step.settling_time))
+                     result.step.settling_time,
+                     'yes' if result.converged else f'no: {result.reason}'))
     header = ('structure', 'paper kp', 'paper kd', 'paper ki', 'tuned kp', 'tuned kd',
               'tuned ki', 'target OS [%]', 'achieved OS [%]', 'target ts [s]',
-              'achieved ts [s]')
+              'achieved ts [s]', 'targets met')
     return ('<p>Gains tuned from the Table 1 specs (measured-force step, 2 % settling) '
             "beside the paper's pidTuner gains.</p>" + html_table(header, rows))
 
