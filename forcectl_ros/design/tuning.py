@@ -42,7 +42,7 @@ and ``r_ts = (ts - ts*)/(settling_tolerance ts*)``; ``max |r| <= 1`` means met.
 
 Every stable gain (when the shape families above miss)
     A shape family covers one line of shapes only; a target it misses may still be met
-    elsewhere (the issue-13 example: no zero-pair PID settles in 1.2 s with 2 %
+    elsewhere (e.g. no double-zero PID settles in 1.2 s with 2 %
     overshoot, a PID with a slow integral does).  The whole stable gain space of the
     structure is then searched as families of shapes that span it - PD: ``Td = Kd/Kp`` in
     ``tau [0.005, 40]``; PI: ``Ti = Kp/Ki`` in ``ts* [0.01, 300]``; PID: rows of ``Ti`` at
