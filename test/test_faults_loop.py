@@ -152,7 +152,7 @@ def test_a_sensor_on_the_wrong_axis_ends_in_no_contact_after_the_travel_limit():
 def test_abusive_parameter_values_are_refused_with_key_and_rule():
     result = faults.scenario_abusive_parameters(quick=True)
     _assert_scenario(result, timed=False)
-    assert result.details['reasons']['plant.stiffness'] == \
+    assert result.details['reasons']['plant.stiffness=-3.0'] == \
         'plant.stiffness: must be > 0 (got -3.0)'
 
 

@@ -90,6 +90,11 @@ def test_every_schema_key_is_declared_and_described(ros, factory, scope, read_on
     ('pid.kq', 0.1, "pid.kq: unknown parameter (did you mean 'pid.kp'?)"),
     ('surface.profile', 'sine', 'surface.profile: not a parameter of force_controller'),
     ('safety.max_force', 150.0, 'safety.max_force: read-only: set it at start'),
+    # Protective bounds may tighten at run time, never loosen beyond their start values.
+    ('command.max_velocity', 0.3, 'command.max_velocity: must be <= 0.25 at run time'),
+    ('command.max_acceleration', 6.0, 'command.max_acceleration: must be <= 5 at run time'),
+    ('safety.wrench_timeout', 0.06, 'safety.wrench_timeout: must be <= 0.05 at run time'),
+    ('safety.max_bad_samples', 11, 'safety.max_bad_samples: must be <= 10 at run time'),
 ])
 def test_controller_rejects_invalid_updates_with_the_key(ros, key, value, needle):
     node = ros.add(ForceControllerNode(context=ros.context))

@@ -80,11 +80,14 @@ def _in_contact(driver, samples=250):
     assert driver.node.state == 'contact'
 
 
-@pytest.mark.parametrize('lie', ['frozen', 'step_back', 'future_outlier', 'zero_stamps'])
-def test_a_lying_stamp_never_freezes_the_loop(ros, lie):
+@pytest.mark.parametrize('lie, mode', [('frozen', 'event'), ('frozen', 'timer'),
+                                       ('step_back', 'event'), ('future_outlier', 'event'),
+                                       ('zero_stamps', 'event'), ('step_back', 'timer')])
+def test_a_lying_stamp_never_freezes_the_loop(ros, lie, mode):
     # Issue 10 item 1: after one badly stamped sample every later sample was dropped, the
     # node's watchdog was fed by the dropped ones and the last command stood for ever.
-    driver = Driver(ros, {'autostart': True, 'safety.wrench_timeout': 0.05})
+    driver = Driver(ros, {'autostart': True, 'safety.wrench_timeout': 0.05,
+                          'control.mode': mode})
     _in_contact(driver)
     supervisor = driver.node.supervisor
     last_good = EPOCH_NS + (driver.k - 1) * 1_000_000

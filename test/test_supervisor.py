@@ -628,6 +628,40 @@ def test_the_approach_travel_restarts_only_when_the_force_confirms_contact():
     assert sup.state == 'contact' and sup.status().approach_travel == 0.0
 
 
+def test_the_travel_limit_pushes_at_most_the_force_ceiling_into_the_modelled_surface(params):
+    # 10 mm into 30 kN/m would be 300 N: the limit is capped at max_force / K = 6.67 mm.
+    sup = make(params.replace(**{'plant.stiffness': 30000.0}), law_fields=dict(kp=0.0004,
+                                                                               kd=0.0001))
+    assert sup.settings.approach_limit == pytest.approx(200.0 / 30000.0)
+    feed = in_contact(sup)
+    travelled = 0.0
+    for _ in range(2000):
+        command = feed(0.0)
+        if command.fault:
+            break
+        travelled += command.normal * DT
+    assert command.fault == 'no_contact'
+    assert travelled == pytest.approx(200.0 / 30000.0, abs=2e-5)
+    assert 'capped at safety.max_force / plant.stiffness = 6.67 mm' in sup.status().reason
+
+
+def test_a_crawling_stamp_clock_cannot_slow_the_over_force_latch():
+    # Stamps 20 us apart while samples come every ms: the filter runs 50x slow in real time
+    # and would need ~1 s to see a 200 N contact; the raw force above the limit for one
+    # filter time constant of samples (50) latches over_force on its own.
+    sup = make()
+    feed = in_contact(sup)
+    stream = Stream(sup, feed.t)
+    for k in range(1, 200):
+        command = stream(200.0, feed.t + k * 20e-6)
+        if command.fault:
+            break
+    assert command.fault == 'over_force' and k == 50
+    assert sup.status().reason.startswith('force 200.0 N above the limit 100.0 N for 50 '
+                                          'samples in a row')
+    assert sup.law.filtered_force < 100.0                    # the filter had not seen it
+
+
 def test_the_force_ceiling_caps_every_limit_and_every_set_point(params):
     with pytest.raises(ParameterError, match=r'^force_setpoint: must be < safety.max_force '
                                              r'200 N \(got 1000000.0\)$'):

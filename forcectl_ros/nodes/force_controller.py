@@ -75,8 +75,8 @@ from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, axis_reader, 
 from .ros_params import NodeParameters
 from .runner import run
 
-__all__ = ['ForceControllerNode', 'main', 'NODE_NAME', 'READ_ONLY', 'LIVE_KEYS',
-           'check_gain_margin', 'STATE_CODES']
+__all__ = ['ForceControllerNode', 'main', 'NODE_NAME', 'READ_ONLY', 'LIVE_KEYS', 'ENVELOPE',
+           'check_gain_margin', 'check_envelope', 'STATE_CODES']
 
 NODE_NAME = 'force_controller'
 
@@ -171,6 +171,45 @@ def check_gain_margin(params, changed, reference=None):
                 f'kd={params["pid.kd"]:g} ki={params["pid.ki"]:g} on {label} '
                 f'(stiffness {plant_params["plant.stiffness"]:g} N/m) is below '
                 f'design.min_gain_margin {limit:g} (set safety.allow_low_margin to accept it)')
+
+
+ENVELOPE = ('command.max_velocity', 'command.max_acceleration', 'safety.approach_velocity',
+            'safety.wrench_timeout', 'safety.max_bad_samples', 'safety.sensor_range',
+            'safety.pull_force_limit', 'safety.contact_timeout', 'safety.oscillation_window',
+            'safety.oscillation_threshold')
+"""Protective bounds a larger value loosens: at run time each may fall, never rise above its
+value at start (the envelope the integrator started the node with; a looser one needs a
+restart).  ``safety.latch_sensor_timeout`` may be set, not cleared, at run time likewise."""
+
+
+def check_envelope(params, changed, reference):
+    """
+    Refuse a run-time change that loosens a protective bound beyond its start value.
+
+    Parameters
+    ----------
+    params : Mapping
+        Candidate parameters.
+    changed : tuple of str
+        Keys being changed.
+    reference : Mapping or None
+        The parameters the node started with (``None`` at start: nothing to judge).
+
+    Raises
+    ------
+    ParameterError
+        Naming the first key that would loosen the envelope.
+    """
+    if reference is None:
+        return
+    for key in changed:
+        if key in ENVELOPE and params[key] > reference[key]:
+            raise ParameterError(key, f'must be <= {reference[key]:g} at run time (its value '
+                                 'at start; a looser protection needs a restart) '
+                                 f'(got {params[key]!r})')
+    key = 'safety.latch_sensor_timeout'
+    if key in changed and reference[key] and not params[key]:
+        raise ParameterError(key, 'was true at start: it cannot be cleared at run time')
 
 
 class ForceControllerNode(Node):
@@ -269,18 +308,29 @@ class ForceControllerNode(Node):
         return self.supervisor.state
 
     # ------------------------------------------------------------ parameters
+    def _safety_settings(self, params):
+        # The approach travel is capped by max_force / stiffness with the stiffest plant the
+        # node has been told of: a lower plant.stiffness at run time never loosens it.
+        reference = getattr(self, '_gate_reference', None)
+        stiffness = params['plant.stiffness']
+        if reference is not None:
+            stiffness = max(stiffness, reference['plant.stiffness'])
+        return SafetySettings.from_params(params, stiffness=stiffness)
+
     def _check(self, params, changed):
-        check_gain_margin(params, changed, getattr(self, '_gate_reference', None))
+        reference = getattr(self, '_gate_reference', None)   # None at start
+        check_envelope(params, changed, reference)
+        check_gain_margin(params, changed, reference)
         # Build the new settings now so that their own checks can refuse the change.
         ControlLawSettings.from_params(params)
-        SafetySettings.from_params(params)
+        self._safety_settings(params)
 
     def _apply(self, params, changed):
         # Bumpless: filter, integral, command, state, fault, tare bias and counters stay.
         law_settings = ControlLawSettings.from_params(params)
         if law_settings != self.law.settings:
             self.law.configure(law_settings)
-        safety_settings = SafetySettings.from_params(params)
+        safety_settings = self._safety_settings(params)
         if safety_settings != self.supervisor.settings:
             self.supervisor.configure(safety_settings)
         self._frame_id = params['sensor.frame_id']

@@ -45,7 +45,10 @@ Behaviour
   then).  Counted in ``status().discontinuities``.
 - Over-force: the filtered force plus a positive tare bias
   (:attr:`Supervisor.judged_force`) above the limit (``safety.force_limit``, 0 =
-  2 * f_d, never above ``safety.max_force``) -> fault ``over_force`` (latched),
+  2 * f_d, never above ``safety.max_force``), or the raw force (plus that bias)
+  above it for one filter time constant's worth of samples in a row (counted in
+  samples, so a stamp clock that crawls and slows the filter cannot slow this
+  backstop) -> fault ``over_force`` (latched),
   zero command, optionally a bounded retract at ``-safety.retract_velocity`` for
   ``safety.retract_time`` (reached at ``command.max_acceleration`` on the receive
   clock).  :meth:`reset` refuses while that force is still above the limit.
@@ -55,7 +58,8 @@ Behaviour
 - No contact: the commanded normal velocity integrated over the stamps since
   contact was last confirmed by the force (in ``contact`` with the raw force at or
   above ``contact_threshold``), signed (a retract counts back), kept across
-  disable/enable and resets; above ``safety.max_approach_distance`` -> fault
+  disable/enable and resets; above ``safety.max_approach_distance`` (at most
+  ``safety.max_force / plant.stiffness``) -> fault
   ``no_contact`` (latched; :meth:`reset` and :meth:`enable` refuse until the
   limit is raised).  A sensor on the wrong axis reads nothing: the approach
   would push without bound.
@@ -186,6 +190,10 @@ class SafetySettings:
     max_approach_distance : float
         Commanded travel toward the surface without contact [m] after which
         ``no_contact`` latches, > 0.
+    stiffness : float
+        Modelled surface stiffness [N/m] (``plant.stiffness``; 0 = unknown): the travel
+        limit is at most ``max_force / stiffness``, so an approach the sensor does not see
+        pushes at most the force ceiling into the surface.
     """
 
     wrench_timeout: float = 0.05
@@ -209,6 +217,7 @@ class SafetySettings:
     max_force: float = 200.0
     pull_force_limit: float = 5.0
     max_approach_distance: float = 0.01
+    stiffness: float = 0.0
 
     def __post_init__(self):
         """Check every field (NaN-safe), including the physical bounds of the protections."""
@@ -217,7 +226,7 @@ class SafetySettings:
                     'max_acceleration', 'sample_period', 'max_force', 'pull_force_limit',
                     'max_approach_distance')
         nonnegative = ('force_limit', 'retract_velocity', 'retract_time', 'contact_threshold',
-                       'contact_hysteresis', 'tangential_velocity')
+                       'contact_hysteresis', 'tangential_velocity', 'stiffness')
         for name in positive:
             value = getattr(self, name)
             if not (_finite(value) and value > 0.0):
@@ -245,8 +254,17 @@ class SafetySettings:
             raise ParameterError('safety.max_force', f'must be <= safety.sensor_range '
                                  f'{self.sensor_range:g} N (got {self.max_force!r})')
 
+    @property
+    def approach_limit(self):
+        """Travel without contact that trips ``no_contact`` [m]: the distance, capped by K."""
+        if self.stiffness > 0.0:
+            return min(self.max_approach_distance, self.max_force / self.stiffness)
+        return self.max_approach_distance
+
     @staticmethod
     def _key(name):
+        if name == 'stiffness':
+            return 'plant.stiffness'
         if name == 'tangential_velocity':
             return 'task.tangential_velocity'
         if name in ('max_velocity', 'max_acceleration'):
@@ -285,6 +303,7 @@ class SafetySettings:
         values['max_acceleration'] = float(params['command.max_acceleration'])
         values['sample_period'] = 1.0 / float(params['control.rate'])
         values['tare_samples'] = int(params.get('sensor.tare_samples', 100))
+        values['stiffness'] = float(params.get('plant.stiffness', 0.0))
         values.update(overrides)
         settings = cls(**values)
         setpoint = params.get('force_setpoint', 0.0)
@@ -572,6 +591,7 @@ class Supervisor:
         self._last_receive = None     # receive time of the newest sample that fed the watchdog
         self._unfed = [0, 0, 0]       # since then: dropped for the stamp, bad, stamp jumps
         self._last_raw = None
+        self._raw_over = 0            # accepted samples in a row with the raw force over the limit
         self._travel = 0.0
         self._skipped = 0.0
         self._discontinuities = 0
@@ -750,6 +770,7 @@ class Supervisor:
     def _trip(self, fault, reason, time):
         if fault not in FAULTS:
             raise ValueError(f'unknown fault {fault!r}; one of {", ".join(FAULTS)}')
+        self._raw_over = 0
         self._fault_time = time if _finite(time) else None
         self._clear_contact_timers()
         self._detector.reset()
@@ -804,7 +825,7 @@ class Supervisor:
                 return False, f'in fault {self._fault}: call reset first'
             if self._enabled:
                 return True, f'already enabled ({self._state})'
-            if self._travel >= self._s.max_approach_distance:
+            if self._travel >= self._s.approach_limit:
                 return False, self._travel_text()
             self._enabled = True
             self._law.reset(filtered_force=self._law.filtered_force)
@@ -860,7 +881,7 @@ class Supervisor:
                 return False, (f'filtered force {force:.1f} N still pulls beyond '
                                f'safety.pull_force_limit {s.pull_force_limit:g} N: check '
                                'force_sign and axis.normal')
-        if fault == 'no_contact' and self._travel >= s.max_approach_distance:
+        if fault == 'no_contact' and self._travel >= s.approach_limit:
             return False, self._travel_text()
         self._fault = ''
         self._consecutive_bad = 0
@@ -1107,6 +1128,20 @@ class Supervisor:
             self._trip('over_force', f'filtered force {judged:.1f} N above the limit '
                        f'{limit:.1f} N', receive_time)
             return
+        raw = force + (self._bias if self._bias > 0.0 else 0.0)
+        if raw > limit:
+            # Counted in samples, not stamp time: a stamp clock that crawls slows the filter,
+            # never this backstop (one filter time constant of samples above the limit).
+            self._raw_over += 1
+            samples = max(2, math.ceil(self._law.settings.filter_time_constant
+                                       / s.sample_period - 1e-9))
+            if self._raw_over >= samples:
+                self._trip('over_force', f'force {raw:.1f} N above the limit {limit:.1f} N '
+                           f'for {self._raw_over} samples in a row (filtered {judged:.1f} N)',
+                           receive_time)
+                return
+        else:
+            self._raw_over = 0
         if filtered < -s.pull_force_limit:
             self._trip('pulling_force', f'filtered force {filtered:.1f} N pulls beyond '
                        f'safety.pull_force_limit {s.pull_force_limit:g} N while pressing: '
@@ -1135,16 +1170,19 @@ class Supervisor:
                 if self._detector.feed(self._law.error, now, saturated):
                     self._trip('oscillation', self._detector.cause, receive_time)
                     return
-        if self._travel > s.max_approach_distance:
+        if self._travel > s.approach_limit:
             self._trip('no_contact', self._travel_text(force), receive_time)
 
     def _travel_text(self, force=None):
         s = self._s
         seen = '' if force is None else f', force {force:.1f} N'
+        limit = s.approach_limit
+        cap = '' if limit == s.max_approach_distance else (
+            f', capped at safety.max_force / plant.stiffness = {limit * 1e3:.3g} mm')
         return (f'no contact after {self._travel * 1e3:.1f} mm of commanded approach '
-                f'(safety.max_approach_distance {s.max_approach_distance * 1e3:g} mm{seen}): '
-                'is the sensor on axis.normal with the right force_sign? Raise the limit '
-                'to approach further')
+                f'(safety.max_approach_distance {s.max_approach_distance * 1e3:g} mm{cap}'
+                f'{seen}): is the sensor on axis.normal with the right force_sign? Raise the '
+                'limit to approach further')
 
     def _judge_stamp(self, stamp, base):
         """

@@ -956,10 +956,12 @@ def scenario_contact_loss(quick=False):
     Drop the surface 60 mm away: approach at <= safety.approach_velocity, then contact again.
 
     The approach speed is raised to 0.05 m/s here so that the tool is back within a second,
-    and the approach may travel 0.1 m (the surface is 60 mm away).
+    and the approach may travel 0.1 m (the surface is 60 mm away; at 3000 N/m that needs a
+    force ceiling ``safety.max_force`` of 300 N or more).
     """
     with Loop({'task.tangential_velocity': 0.01, 'safety.approach_velocity': 0.05,
-               'safety.max_approach_distance': 0.1, **_LENIENT}) as loop:
+               'safety.max_approach_distance': 0.1, 'safety.max_force': 400.0,
+               **_LENIENT}) as loop:
         p = loop.params
         plant = loop.injector.plant
         loop.run(0.3)
@@ -1351,6 +1353,8 @@ _ABUSIVE_UPDATES = (
     ({'safety.wrench_timeout': 1e-12}, False, 'safety.wrench_timeout: must be >= 2 / '
      'control.rate'),
     ({'safety.max_approach_distance': 1e3}, False, 'safety.max_approach_distance: must be'),
+    ({'command.max_velocity': 5.0}, False, 'command.max_velocity: must be <= 0.25 at run time'),
+    ({'safety.wrench_timeout': 30.0}, False, 'safety.wrench_timeout: must be <= 0.25 at run'),
     ({'plant.stiffness': -3.0}, False, 'plant.stiffness: must be > 0 (got -3.0)'),
     ({'pid.kq': 0.01}, False, "pid.kq: unknown parameter (did you mean 'pid.kp'?)"),
     ({'design.min_gain_margin': 1.01}, False, 'design.min_gain_margin: must be >= 2 at run'),
@@ -1374,8 +1378,8 @@ def scenario_abusive_parameters(quick=False):
         refused, reasons = 0, {}
         for values, atomically, needle in _ABUSIVE_UPDATES:
             [(ok, reason)] = loop.set_parameters(values, atomically=atomically)
-            key = next(iter(values))
-            reasons[key] = reason
+            key, value = next(iter(values.items()))
+            reasons[f'{key}={value!r}'] = reason
             refused += (not ok) and needle in reason
             loop.run(0.02)
         [(soft_ok, soft_reason)] = loop.set_parameters(
