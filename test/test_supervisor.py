@@ -588,6 +588,25 @@ def test_a_sign_flipped_sensor_trips_pulling_force_within_the_filter_time():
     assert sup.reset()[0]
 
 
+def test_a_sensor_reading_below_zero_at_rest_can_be_reset_disabled_and_tared():
+    # Enabled before taring a -10 N offset: pulling_force. Reset is refused while enabled
+    # and pulling, a tare in a fault too; disabled, the reset goes through and the tare fixes
+    # the offset (taring a negative reading hides no pressing force).
+    sup = make()
+    feed = Feed(sup)
+    sup.enable(True)
+    assert feed(-10.0, 100).fault == 'pulling_force'
+    assert not sup.reset()[0] and not sup.tare_start(20)[0]
+    sup.enable(False)
+    assert sup.reset() == (True, 'pulling_force cleared; state disabled')
+    assert sup.tare_start(20)[0]
+    feed(-10.0, 20)
+    assert sup.bias == -10.0
+    feed(-10.0, 300)                                       # the filter follows the new zero
+    assert sup.enable(True)[0]
+    assert feed(-10.0, 200).fault == ''
+
+
 def test_pressing_against_nothing_ends_in_no_contact_after_the_travel_limit():
     # A sensor on the wrong axis reads ~0 N: in approach the tool would push for ever.
     sup = make()

@@ -175,8 +175,8 @@ def check_gain_margin(params, changed, reference=None):
 
 ENVELOPE = ('command.max_velocity', 'command.max_acceleration', 'safety.approach_velocity',
             'safety.wrench_timeout', 'safety.max_bad_samples', 'safety.sensor_range',
-            'safety.pull_force_limit', 'safety.contact_timeout', 'safety.oscillation_window',
-            'safety.oscillation_threshold')
+            'safety.pull_force_limit', 'safety.contact_timeout', 'safety.contact_threshold',
+            'safety.oscillation_window', 'safety.oscillation_threshold')
 """Protective bounds a larger value loosens: at run time each may fall, never rise above its
 value at start (the envelope the integrator started the node with; a looser one needs a
 restart).  ``safety.latch_sensor_timeout`` may be set, not cleared, at run time likewise."""

@@ -875,12 +875,15 @@ class Supervisor:
         if fault == 'bad_samples' and self._consecutive_bad:
             return False, (f'the samples are still bad ({self._consecutive_bad} in a row); '
                            'reset when good ones come')
-        if fault == 'pulling_force':
+        if fault == 'pulling_force' and self._enabled:
+            # Disabled, nothing presses: the reset is allowed, so that a sensor that reads
+            # below zero at rest can be tared (a tare is refused in a fault).
             force = self._law.filtered_force
             if not force >= -s.pull_force_limit:
                 return False, (f'filtered force {force:.1f} N still pulls beyond '
                                f'safety.pull_force_limit {s.pull_force_limit:g} N: check '
-                               'force_sign and axis.normal')
+                               'force_sign and axis.normal (or disable, reset and tare a '
+                               'sensor that reads below zero at rest)')
         if fault == 'no_contact' and self._travel >= s.approach_limit:
             return False, self._travel_text()
         self._fault = ''
