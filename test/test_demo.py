@@ -50,34 +50,76 @@ def quick_demo(tmp_path_factory):
     return out, result
 
 
-def test_demo_runs_the_scenario_and_matches_the_predictions(quick_demo):
+def _rows(document):
+    return {(row['phase'], row['quantity'].split(',')[0]): row for row in document['rows']}
+
+
+def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
     out, result = quick_demo
     assert result.returncode == 0, result.stdout + result.stderr
     assert 'Traceback' not in result.stderr
     for phase in ('enable the controller', 'step the set-point', 'sinusoidal surface',
                   'ramp surface', 'designed gains'):
         assert phase in result.stdout, phase
-    assert re.search(r'^ramp e_ss \[N\], configured gains', result.stdout, re.MULTILINE)
+    assert re.search(r'^phase +quantity +ROS \(DDS\) +reference +tolerance +verdict',
+                     result.stdout, re.MULTILINE)
+    assert re.search(r'^demo .*all \d+ rows pass', result.stdout, re.MULTILINE)
     document = json.loads((out / 'demo.json').read_text())
-    measured, predicted = document['measured'], document['predicted']
-    # Fig. 9 over DDS: e_ss = M/Kp = 0.00314/0.004211 = 0.746 N (real-time jitter: 10 %).
-    assert predicted['ramp_steady_state_error'] == pytest.approx(0.7457, abs=1e-3)
-    assert measured['ramp_steady_state_error'] == pytest.approx(
-        predicted['ramp_steady_state_error'], rel=0.1)
-    # The designed gains were pushed to the controller and lower the ramp error as predicted.
-    applied = document['design']['applied']
-    assert applied['successful'] is True and applied['node'].endswith('force_controller')
-    assert measured['ramp_steady_state_error_designed'] == pytest.approx(
-        predicted['ramp_steady_state_error_designed'], rel=0.15)
-    # Sine at 2.5 rad/s (second period): the exact amplitude |K/(1+L)| A within 15 %.
-    assert predicted['sine_amplitude'] == pytest.approx(4.747, abs=0.01)
-    assert measured['sine_amplitude'] == pytest.approx(predicted['sine_amplitude'], rel=0.15)
-    # Step of the filtered force: the offline twin runs the very same law at 1 ms.
-    assert measured['step_overshoot_percent'] == pytest.approx(
-        predicted['step_overshoot_percent_offline'], abs=3.0)
-    assert document['samples']['truth'] > 5000
+    assert document['passed'] is True and document['failed'] == []
+    rows = _rows(document)
+    assert {phase for phase, _ in rows} == {'approach', 'step', 'sine', 'ramp', 'design', 'all'}
+    assert all(row['verdict'] == 'pass' for row in document['rows'])
+    # Like for like: the offline replay of the same run, not the linear model. The PD's
+    # derivative kick is clipped by the command limit on both sides: 0 % overshoot, and
+    # the unclipped model's 14.5 % stands beside it with the reason.
+    step = rows[('step', 'overshoot of the filtered force')]
+    assert step['measured'] == pytest.approx(0.0, abs=1.0)
+    assert step['reference'] == pytest.approx(0.0, abs=1.0)
+    assert step['others'][0]['value'] == pytest.approx(14.5, abs=0.2)
+    assert 'clip' in step['note'] and 'kick' in step['note']
+    # The sine row's reference is a simulation; Eq. (6) and the exact amplitude are beside.
+    sine = rows[('sine', 'force error amplitude')]
+    assert sine['reference_kind'].startswith('offline replay')
+    labels = {item['label']: item['value'] for item in sine['others']}
+    assert labels['exact linear |K/(1+L(jw))| A'] == pytest.approx(4.747, abs=0.01)
+    assert labels["the paper's Eq. (6) A/(|Gc||G|)"] == pytest.approx(5.013, abs=0.01)
+    assert sine['measured'] == pytest.approx(sine['reference'], rel=0.05)
+    # e = f_d - f everywhere: the rising ramp pushes the force above f_d (Fig. 9: -M/Kp).
+    ramp = rows[('ramp', 'steady ramp error e = f_d - f')]
+    assert ramp['measured'] < 0 and ramp['reference'] < 0
+    assert ramp['measured'] == pytest.approx(-0.7457, rel=0.1)
+    # The surface switch makes no force step (a 4-14 N jump before).
+    switch = rows[('ramp', 'largest change of the true force in one sample at the sine -> '
+                           'ramp switch')]
+    assert switch['measured'] < 0.2
+    designed = rows[('design', 'steady ramp error e = f_d - f')]
+    assert designed['measured'] == pytest.approx(-0.00314 / document['design']['gains']['kp'],
+                                                 rel=0.1)
+    assert document['design']['applied']['successful'] is True
+    assert rows[('all', 'faults raised by the nodes (/diagnostics)')]['measured'] == 0
+    assert document['faults'] == []
+    assert document['samples']['truth'] > 5000 and document['samples']['diagnostics'] > 10
     assert (out / 'force.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert (out / 'recording.npz').exists()
     assert (out / 'logs' / 'sim_plant.log').exists()
+
+
+def test_a_plant_that_differs_from_the_model_fails_its_rows_and_exits_1(tmp_path):
+    # sim_plant three times as stiff as the controller and every reference assume.
+    result = subprocess.run(_command('demo', '--quick', '--no-report', '--phases', 'step',
+                                     '--plant-set', 'plant.stiffness=9000', '--out',
+                                     str(tmp_path)), cwd=ROOT, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 1, result.stdout + result.stderr
+    document = json.loads((tmp_path / 'demo.json').read_text())
+    assert document['passed'] is False
+    assert {row['phase'] for row in document['rows']} == {'approach', 'step', 'all'}
+    assert 'step: 2 % settling time of the filtered force' in document['failed']
+    assert re.search(r'FAIL', result.stdout)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('forcectl: error: demo: ')
+    assert 'rows failed' in lines[0] and 'settling time' in lines[0]
+    assert document['plant_set'] == ['plant.stiffness=9000']
 
 
 def test_demo_leaves_no_process_behind(quick_demo):

@@ -41,7 +41,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ..base.params import PLANT
-from ..runtime.plant import PlantSimulator, Surface
+from ..runtime.plant import PlantSimulator
 from .msgs import COMMAND_QOS, SENSOR_PUBLISHER_QOS, STATE_QOS, WrenchWriter, twist_reader
 from .ros_params import NodeParameters
 from .runner import run
@@ -149,15 +149,12 @@ class SimPlantNode(Node):
 
     def _apply(self, params, changed):
         plant = self.plant
+        # The core applies them (a surface change is continuous under the tool: the new
+        # profile is shifted to the height there now), as the offline simulator does.
+        offset = plant.configure(params, changed)
         if any(key.startswith('surface.') for key in changed):
-            # Continuous under the tool: the new profile is shifted to the height there now.
-            offset = plant.set_surface(Surface.from_params(params))
             self.get_logger().info(f'surface changed at y={plant.y:.6f} m: offset '
                                    f'{offset:.6g} m keeps x_d={plant.surface_x:.6g} m')
-        plant.stiffness = float(params['plant.stiffness'])
-        plant.robot_time_constant = float(params['plant.robot_time_constant'])
-        plant.noise_std = float(params['sensor.noise_std'])
-        plant.bias = float(params['sensor.bias'])
         self._writer.msg.header.frame_id = params['sensor.frame_id']
         self._command_timeout_ns = round(params['command.timeout'] * 1e9)
         self.get_logger().info('parameters changed: ' + ', '.join(

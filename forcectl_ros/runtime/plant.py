@@ -336,6 +336,34 @@ class PlantSimulator:
         self._f = self._force()
         return self._offset
 
+    def configure(self, params, changed=None):
+        """
+        Apply changed parameters while the plant runs (what ``sim_plant`` does live).
+
+        Parameters
+        ----------
+        params : Mapping
+            The full, validated parameter set after the change.
+        changed : iterable of str, optional
+            The keys that changed (default: all).  A ``surface.*`` key rebuilds the
+            surface through :meth:`set_surface` (continuous under the tool); the
+            stiffness, robot time constant, noise and bias take their new values.  The
+            delay, the step and the initial state stay (fixed at start).
+
+        Returns
+        -------
+        float
+            :attr:`surface_offset` after the change [m].
+        """
+        keys = set(params) if changed is None else set(changed)
+        if any(key.startswith('surface.') for key in keys):
+            self.set_surface(Surface.from_params(params))
+        self.stiffness = float(params['plant.stiffness'])
+        self.robot_time_constant = float(params['plant.robot_time_constant'])
+        self.noise_std = float(params.get('sensor.noise_std', self.noise_std))
+        self.bias = float(params.get('sensor.bias', self.bias))
+        return self._offset
+
     @property
     def surface_offset(self):
         """Shift of the surface profile since the last :meth:`set_surface` [m]."""

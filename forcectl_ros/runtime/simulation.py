@@ -65,6 +65,7 @@ __all__ = [
     'SCENARIOS',
     'SCENARIO_METRICS',
     'Scenario',
+    'ParameterChange',
     'FaultEvent',
     'SimulationSummary',
     'SimulationResult',
@@ -180,6 +181,36 @@ class Scenario:
         return cls(name=name, duration=float(duration), setpoint=f_d, initial_force=f_d,
                    surface=surface, tangential_velocity=v_y,
                    y0=surface.start - v_y * _ONSET, onset=_ONSET, period=period)
+
+
+@dataclass(frozen=True)
+class ParameterChange:
+    """
+    A parameter change during a run, applied as the node it is meant for applies it.
+
+    Attributes
+    ----------
+    time : float
+        When [s]: applied before the first sample at or after it.
+    node : str
+        ``'force_controller'`` (the law's and the supervisor's ``configure``, bumpless,
+        as the node's parameter callback) or ``'sim_plant'``
+        (:meth:`~forcectl_ros.runtime.plant.PlantSimulator.configure`: a surface change is
+        continuous under the tool).
+    values : dict
+        Dotted key -> new value.
+    """
+
+    time: float
+    node: str
+    values: dict
+
+    def __post_init__(self):
+        if self.node not in ('force_controller', 'sim_plant'):
+            raise ParameterError('node', f'must be force_controller or sim_plant '
+                                 f'(got {self.node!r})')
+        if not math.isfinite(self.time):
+            raise ParameterError('time', f'must be finite (got {self.time!r})')
 
 
 @dataclass(frozen=True)
@@ -348,7 +379,7 @@ def _gains_tuple(gains, params):
 
 
 def simulate(params, scenario='step', duration=None, *, supervised=False, gains=None,
-             excitation=None, excitation_start=0.0):
+             excitation=None, excitation_start=0.0, changes=()):
     """
     Run the nonlinear closed loop sample by sample.
 
@@ -372,6 +403,11 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
         With ``supervised``: an identification experiment the supervisor starts at
         the first sample in contact at or after ``excitation_start`` [s]
         (:func:`forcectl_ros.runtime.excitation.run_experiment`).
+    changes : sequence of ParameterChange
+        Parameter changes during the run (a set-point step, new gains, a new surface),
+        each applied before the first sample at or after its time, the way the node it
+        names applies it.  The summary is that of the scenario (the changes are the
+        caller's: ``forcectl demo`` replays its phases this way).
 
     Returns
     -------
@@ -388,6 +424,11 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
     kp, kd, ki = _gains_tuple(gains, params)
     settings = ControlLawSettings.from_params(params, kp=kp, kd=kd, ki=ki,
                                               force_setpoint=scenario.setpoint)
+    pending = sorted(changes, key=lambda change: change.time)
+    if pending:
+        controller_params = params.replace(**{'pid.kp': kp, 'pid.kd': kd, 'pid.ki': ki,
+                                              'force_setpoint': scenario.setpoint})
+        plant_params = params
     law = ForceControlLaw(settings)
     law.reset(filtered_force=scenario.initial_force)
     stiffness = float(params['plant.stiffness'])
@@ -413,10 +454,32 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
     xd = [0.0] * n
     step = plant.step
     v_t = scenario.tangential_velocity
+    apply_at = [int(math.ceil(change.time * rate - 1e-9)) for change in pending]
+
+    def apply(index):
+        nonlocal controller_params, plant_params
+        change = pending[index]
+        if change.node == 'sim_plant':
+            plant_params = plant_params.replace(**change.values)
+            plant.configure(plant_params, change.values)
+            return
+        controller_params = controller_params.replace(**change.values)
+        law.configure(ControlLawSettings.from_params(controller_params))
+        if supervisor is not None:
+            from .supervisor import SafetySettings
+
+            supervisor.configure(SafetySettings.from_params(controller_params))
+
+    next_change = 0
+    next_k = apply_at[0] if apply_at else n
     if supervisor is None:
         update = law.update
         snapshot = plant.snapshot
         for k in range(n):
+            while k >= next_k:
+                apply(next_change)
+                next_change += 1
+                next_k = apply_at[next_change] if next_change < len(apply_at) else n
             m, true[k], xs[k], ys[k], xd[k] = snapshot()
             meas[k] = m
             u = update(m, dt)
@@ -437,6 +500,10 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
         w = 0.0
         snapshot = plant.snapshot
         for k in range(n):
+            while k >= next_k:
+                apply(next_change)
+                next_change += 1
+                next_k = apply_at[next_change] if next_change < len(apply_at) else n
             stamp = k * dt
             m, true[k], xs[k], ys[k], xd[k] = snapshot()
             meas[k] = m
@@ -462,7 +529,11 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
         states = tuple(states)
         faults = tuple(faults)
     t = np.arange(n) * dt
-    arrays = dict(t=t, setpoint=np.full(n, scenario.setpoint), true_force=np.array(true),
+    setpoint = np.full(n, scenario.setpoint)
+    for at, change in zip(apply_at, pending):
+        if change.node == 'force_controller' and 'force_setpoint' in change.values:
+            setpoint[at:] = float(change.values['force_setpoint'])
+    arrays = dict(t=t, setpoint=setpoint, true_force=np.array(true),
                   measured_force=np.array(meas), filtered_force=np.array(filt),
                   command=np.array(cmd), tangential_command=np.array(tan), x=np.array(xs),
                   y=np.array(ys), surface_x=np.array(xd))

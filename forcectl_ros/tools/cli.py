@@ -597,8 +597,12 @@ def build_parser(argv=()):
     p = sub.add_parser('demo', help="the three ROS 2 nodes running the paper's scenario",
                        description=_wrap('Start sim_plant, force_controller and '
                                          'design_service as processes on a private ROS '
-                                         "domain, run the paper's scenario, print measured "
-                                         'vs predicted, write the plot and the report.'),
+                                         "domain, run the paper's scenario phase by phase, "
+                                         'compare each quantity measured over DDS with the '
+                                         'offline simulation of the same phase (a verdict '
+                                         'with its tolerance per row), report every fault '
+                                         'the nodes raised, write the plot and the report. '
+                                         'Exits 1 when a phase or a row fails.'),
                        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--params', metavar='FILE', default=None,
                    help='ROS 2 parameters file (default: config/paper.yaml)')
@@ -609,6 +613,12 @@ def build_parser(argv=()):
     p.add_argument('--no-report', action='store_true', help='skip the HTML report')
     p.add_argument('--lockstep', action='store_true',
                    help='sim_plant steps once per command (deterministic) instead of real time')
+    p.add_argument('--phases', nargs='+', metavar='PHASE', default=None,
+                   help='run only these phases (approach always runs first): approach, '
+                        'step, sine, ramp, design, ...')
+    p.add_argument('--plant-set', metavar='KEY=VALUE', action='append', default=[],
+                   help='run sim_plant with this parameter changed (repeatable): a plant '
+                        'that differs from what the controller and the references assume')
     _debug(p)
     p.set_defaults(func=_cmd_demo)
 

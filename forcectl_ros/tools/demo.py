@@ -4,25 +4,36 @@
 Starts ``sim_plant``, ``force_controller`` and ``design_service`` as separate
 processes (each ``--ros-args --params-file <file> -p ...``, in its own process
 group, on a private ``ROS_DOMAIN_ID`` with localhost-only discovery), then runs
-the paper's scenario from a small rclpy client node in this process:
+the phases of :data:`PHASES` from a small rclpy client node in this process:
 
-1. enable the controller (``~/enable``); it approaches the surface from a small gap
-   and settles at a low force;
-2. step the set-point to ``force_setpoint`` (parameter service): overshoot and 2 %
-   settling of the filtered force;
-3. a sinusoidal surface (``sim_plant`` ``surface.*`` changed at run time): force error
-   amplitude;
-4. a ramp surface, switched in at a zero of the sine: steady-state error ``M/Kp``;
-5. ask ``force_design`` for gains (``design.apply_to: force_controller`` pushes them)
-   and keep the ramp going: the error with the designed gains.
+1. ``approach``: enable the controller (``~/enable``); it approaches the surface from
+   a 2 mm gap and holds a low force;
+2. ``step``: the set-point to ``force_setpoint`` (parameter service): overshoot and
+   2 % settling of the filtered force;
+3. ``sine``: a sinusoidal surface (``sim_plant`` ``surface.*`` changed at run time):
+   force error amplitude;
+4. ``ramp``: a ramp surface, switched in at a zero of the sine: the steady error and
+   the force change at the switch (a surface change is continuous under the tool);
+5. ``design``: ask ``force_design`` for gains (``design.apply_to: force_controller``
+   pushes them) and keep the ramp going: the error with the designed gains.
 
-It prints measured against predicted values, writes ``force.png``, ``demo.json``,
-the nodes' logs and the report into the output folder, and stops its processes on
-exit, on Ctrl-C and on SIGTERM.  A failure names the process that died and shows
-its last log lines.
+The client records ``~/truth``, ``~/state``, ``/diagnostics`` and
+``/parameter_events``.  After the nodes stopped, the whole run is replayed offline
+(:func:`offline_twin`: the same law, supervisor and plant from the same start, every
+parameter change the nodes announced at the time it was heard), and each phase
+compares what it measured over DDS with the same quantity of the replay: one
+:class:`~forcectl_ros.tools.demo_phase.Row` per quantity with its tolerance and
+verdict; the linear model and the paper's Eq. (6) are shown beside, as further
+references.  Every fault the nodes reported on ``/diagnostics`` is listed (a fault
+status, or a sensor timeout counted between two statuses) and makes a row fail.
+
+It prints the rows, writes ``force.png``, ``demo.json`` (rows, faults, facts),
+``recording.npz`` (the streams), the nodes' logs and the report into the output
+folder, and exits 1 when a phase or a row fails.  It stops its processes on exit, on
+Ctrl-C and on SIGTERM; a failure names the process that died and shows its last log
+lines.  :mod:`forcectl_ros.tools.demo_phase` says how to add a phase.
 """
 
-import json
 import math
 import os
 import shutil
@@ -36,8 +47,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..base.errors import ForceCtlError
+from .demo_phase import (
+    Phase,
+    PhaseContext,
+    Recording,
+    Row,
+    format_rows,
+    relative_tolerance,
+    rows_html,
+)
 
-__all__ = ['DemoError', 'DemoTiming', 'NodeProcess', 'stop_all', 'run_demo', 'demo_domain_id']
+__all__ = ['DemoError', 'DemoTiming', 'NodeProcess', 'stop_all', 'run_demo', 'demo_domain_id',
+           'PHASES', 'select_phases', 'node_faults', 'diagnostic_records', 'offline_twin']
 
 _NODES = ('sim_plant', 'force_controller', 'design_service')
 _GAP = 0.002                  # initial gap to the surface: the approach [m]
@@ -204,10 +225,13 @@ class _Recorder:
     """The demo's rclpy client: records ``~/truth`` and ``~/state``, calls services."""
 
     def __init__(self, context, processes):
+        from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import Vector3Stamped
+        from rcl_interfaces.msg import ParameterEvent
         from rcl_interfaces.srv import SetParameters
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
+        from rclpy.qos import qos_profile_parameter_events
         from std_msgs.msg import Float64MultiArray
         from std_srvs.srv import SetBool, Trigger
 
@@ -217,10 +241,16 @@ class _Recorder:
         self.node = Node('forcectl_demo', context=context)
         self.truth = []     # (time, true_force, measured_force, x, y, surface_x, recv)
         self.state = []     # (stamp, filtered_force, error, command, recv)
+        self.diagnostics = []   # dicts: node, name, level, message, values, receive, sim_time
+        self.parameter_events = []   # (receive, node, {name: value}) of changed parameters
         self.node.create_subscription(Float64MultiArray, '/sim_plant/truth', self._on_truth,
                                       STATE_QOS)
         self.node.create_subscription(Vector3Stamped, '/force_controller/state',
                                       self._on_state, STATE_QOS)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                      100)
+        self.node.create_subscription(ParameterEvent, '/parameter_events',
+                                      self._on_parameter_event, qos_profile_parameter_events)
         self.enable = self.node.create_client(SetBool, '/force_controller/enable')
         self.controller_params = self.node.create_client(
             SetParameters, '/force_controller/set_parameters')
@@ -250,6 +280,17 @@ class _Recorder:
         data = msg.data
         self.truth.append((data[0], data[1], data[2], data[3], data[4], data[5],
                            time.monotonic()))
+
+    def _on_parameter_event(self, msg):
+        from rclpy.parameter import parameter_value_to_python
+
+        if msg.changed_parameters:
+            values = {item.name: parameter_value_to_python(item.value)
+                      for item in msg.changed_parameters}
+            self.parameter_events.append((time.monotonic(), msg.node.lstrip('/'), values))
+
+    def _on_diagnostics(self, msg):
+        self.diagnostics += diagnostic_records(msg, time.monotonic(), self.sim_time())
 
     def _on_state(self, msg):
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
@@ -312,13 +353,15 @@ class _Recorder:
             i -= 1
         return truth[i:]
 
-    def wait_settled(self, minimum, longest, window, tolerance, what):
+    def wait_settled(self, minimum, longest, window, tolerance, what, near=None):
         """
         Wait ``minimum`` s of simulated time, then until the true force is steady.
 
-        Steady: its peak-to-peak over the last ``window`` s is at most ``tolerance`` N;
-        give up waiting (and go on) after ``longest`` s.  A loop slowed down by a busy
-        machine then still reaches its steady state before it is measured.
+        Steady: its peak-to-peak over the last ``window`` s is at most ``tolerance`` N
+        (and, with ``near``, its mean within 0.5 N of ``near``: a tool that lost
+        contact is steady at 0 N but not settled); give up waiting (and go on) after
+        ``longest`` s.  A loop slowed down by a busy machine then still reaches its
+        steady state before it is measured.
         """
         start = self.sim_time()
 
@@ -329,6 +372,8 @@ class _Recorder:
             if now >= start + longest:
                 return True
             forces = [row[1] for row in self.tail(window)]
+            if near is not None and forces and abs(sum(forces) / len(forces) - near) > 0.5:
+                return False
             return len(forces) > 10 and max(forces) - min(forces) <= tolerance
 
         self.wait_until(settled, max(10.0, 6.0 * longest), what)
@@ -376,94 +421,6 @@ def _state_time(truth, state):
     return state[:, 0] - offset
 
 
-def _step_predictions(params, low_force):
-    """Step metrics of the linear model and of the offline twin (same law, 1 ms)."""
-    from ..analysis.model import gains_from_params, plant_from_params
-    from ..analysis.stepmetrics import step_metrics, step_response_metrics
-    from ..runtime.plant import Surface
-    from ..runtime.simulation import Scenario, simulate
-
-    plant = plant_from_params(params)
-    gains = gains_from_params(params)
-    f_d = params['force_setpoint']
-    model = step_response_metrics(plant, gains, setpoint=f_d, duration=3.0)
-    twin = Scenario(name='ramp', duration=3.0, setpoint=f_d, initial_force=low_force,
-                    surface=Surface('flat'), tangential_velocity=0.0, y0=0.0, onset=0.0,
-                    period=math.nan)
-    offline = simulate(params, twin)
-    metrics = step_metrics(offline.t, offline.filtered_force - low_force,
-                           final=f_d - low_force)
-    return {
-        'step_overshoot_percent': model.overshoot_percent,
-        'step_settling_time': model.settling_time,
-        'step_overshoot_percent_offline': metrics.overshoot_percent,
-        'step_settling_time_offline': metrics.settling_time,
-    }
-
-
-class _Background(threading.Thread):
-    """Compute the step predictions and import matplotlib while the design service works."""
-
-    def __init__(self, params):
-        super().__init__(daemon=True)
-        self._params = params
-        self.result = None
-        self.error = None
-
-    def run(self):
-        try:
-            self.result = _step_predictions(self._params, _LOW_FORCE)
-            from . import plots  # noqa: F401 - warm import for the final plot
-        except Exception as error:  # noqa: BLE001 - re-raised in the main thread
-            self.error = error
-
-    def get(self):
-        """Return the step predictions (computed here if the thread never started)."""
-        if self.ident is None:
-            self.run()
-        else:
-            self.join()
-        if self.error is not None:
-            raise self.error
-        return self.result
-
-
-def _predictions(params, gains_designed, omega, amplitude, step):
-    from ..analysis.disturbance import (
-        ramp_steady_state_error,
-        sine_force_error_amplitude,
-        sine_force_error_amplitude_paper,
-    )
-    from ..analysis.model import gains_from_params, plant_from_params
-
-    plant = plant_from_params(params)
-    gains = gains_from_params(params)
-    rate = params['surface.slope'] * params['task.tangential_velocity']
-    predicted = dict(step)
-    predicted.update({
-        'sine_amplitude': sine_force_error_amplitude(plant, gains, omega, amplitude),
-        'sine_amplitude_paper': sine_force_error_amplitude_paper(plant, gains, omega,
-                                                                 amplitude),
-        'ramp_steady_state_error': ramp_steady_state_error(gains, rate),
-    })
-    if gains_designed is not None:
-        predicted['ramp_steady_state_error_designed'] = ramp_steady_state_error(
-            gains_designed, rate)
-    return predicted
-
-
-def _table(rows):
-    lines = [f'{"quantity":<40} {"ROS":>10} {"model":>10} {"offline":>10}  note']
-    for name, measured, predicted, offline, note in rows:
-        def fmt(value):
-            if value is None:
-                return '-'
-            return 'nan' if math.isnan(value) else f'{value:.4g}'
-        lines.append(f'{name:<40} {fmt(measured):>10} {fmt(predicted):>10} '
-                     f'{fmt(offline):>10}  {note}')
-    return '\n'.join(lines)
-
-
 _T0 = [time.monotonic()]
 
 
@@ -474,129 +431,529 @@ def _say(text):
     sys.stdout.flush()
 
 
-def _scenario(recorder, params, timing, marks, facts, on_design=None):
-    """Drive the nodes through the phases, filling ``facts`` (times, design reply) as it goes."""
-    from std_srvs.srv import SetBool, Trigger
+def _fmt(value, digits=4):
+    return '-' if value is None else f'{value:.{digits}g}'
 
-    f_d = params['force_setpoint']
-    v_y = params['task.tangential_velocity']
+
+# --------------------------------------------------------------------------------------------
+# The phases (see demo_phase.py for how to add one)
+# --------------------------------------------------------------------------------------------
+
+def _run_approach(ctx):
+    from std_srvs.srv import SetBool
+
+    recorder = ctx.recorder
     recorder.wait_until(lambda: len(recorder.truth) > 0, 20.0, 'the first ~/truth sample')
-
-    _say('demo: enable the controller (approach from a 2 mm gap)')
-    marks.append(('approach', recorder.sim_time()))
+    ctx.say(f'demo: enable the controller (approach from a {_GAP * 1000:g} mm gap, '
+            f'hold {_LOW_FORCE:g} N)')
+    ctx.mark('approach')
+    ctx.facts['start'] = recorder.sim_time()
     response = recorder.call(recorder.enable, SetBool.Request(data=True), 5.0,
                              '/force_controller/enable')
     if not response.success:
         raise DemoError(f'/force_controller/enable refused: {response.message}')
     recorder.wait_until(lambda: recorder.latest()[1] > 0.5 * _LOW_FORCE, 15.0,
                         'contact (true force above half the low set-point)')
-    marks.append((f'hold {_LOW_FORCE:g} N', recorder.sim_time()))
-    recorder.wait_sim(timing.settle, 'the low-force hold')
+    ctx.facts['contact'] = recorder.sim_time()
+    ctx.mark(f'hold {_LOW_FORCE:g} N')
+    recorder.wait_settled(ctx.timing.settle, 4.0 * ctx.timing.settle, 0.3, 0.02,
+                          'the low-force hold', near=_LOW_FORCE)
+    ctx.facts['end'] = recorder.sim_time()
 
-    _say(f'demo: step the set-point {_LOW_FORCE:g} -> {f_d:g} N (parameter service)')
-    marks.append((f'step to {f_d:g} N', recorder.sim_time()))
-    facts['step_request_wall'] = time.monotonic()
-    recorder.set_parameters(recorder.controller_params, {'force_setpoint': float(f_d)})
-    recorder.wait_sim(timing.step, 'the step response')
 
-    amplitude = params['surface.amplitude']
+def _run_step(ctx):
+    recorder = ctx.recorder
+    f_d = float(ctx.params['force_setpoint'])
+    ctx.say(f'demo: step the set-point {_LOW_FORCE:g} -> {f_d:g} N (parameter service)')
+    ctx.mark(f'step to {f_d:g} N')
+    ctx.facts['start'] = recorder.sim_time()
+    recorder.set_parameters(recorder.controller_params, {'force_setpoint': f_d})
+    recorder.wait_sim(ctx.timing.step, 'the step response')
+    ctx.facts['end'] = recorder.sim_time()
+
+
+def _run_sine(ctx):
+    recorder = ctx.recorder
+    params = ctx.params
+    f_d = float(params['force_setpoint'])
+    v_y = float(params['task.tangential_velocity'])
+    amplitude = float(params['surface.amplitude'])
     wavelength = v_y * _SINE_PERIOD
-    facts['sine_wavelength'] = wavelength
-    facts['sine_amplitude'] = amplitude
     start = recorder.latest()[4] + 0.002
-    _say(f'demo: sinusoidal surface A = {amplitude:g} m, lambda = {wavelength:g} m '
-         f'(omega = {2 * math.pi / _SINE_PERIOD:.3g} rad/s at v_y = {v_y:g} m/s)')
+    ctx.say(f'demo: sinusoidal surface A = {amplitude:g} m, lambda = {wavelength:g} m '
+            f'(omega = {2 * math.pi / _SINE_PERIOD:.3g} rad/s at v_y = {v_y:g} m/s)')
     recorder.set_parameters(recorder.plant_params, {
-        'surface.amplitude': float(amplitude), 'surface.wavelength': float(wavelength),
+        'surface.amplitude': amplitude, 'surface.wavelength': float(wavelength),
         'surface.start': float(start), 'surface.profile': 'sine'})
     recorder.wait_until(lambda: recorder.latest()[4] >= start, 10.0,
                         'the tool reaching the sine')
-    marks.append(('sine', recorder.sim_time()))
-    facts['sine_start_time'] = recorder.sim_time()
-    periods = max(1, math.ceil(timing.sine_periods))
+    ctx.mark('sine')
+    ctx.facts.update(start=recorder.sim_time(), start_y=start, wavelength=wavelength,
+                     amplitude=amplitude)
+    periods = max(1, math.ceil(ctx.timing.sine_periods))
     while True:
         zero = start + periods * wavelength   # a zero of the sine, rising
-        # Poll fast: the ramp replaces the sine at its zero, the sooner the smaller the jump.
+        # Poll fast: the next phase switches the surface at this zero.
         recorder.wait_until(lambda end=zero: recorder.latest()[4] >= end,
                             max(20.0, 6.0 * _SINE_PERIOD), 'the end of a sine period',
                             poll=0.001)
-        if periods >= 2 * max(2, math.ceil(timing.sine_periods)) or \
+        if periods >= 2 * max(2, math.ceil(ctx.timing.sine_periods)) or \
                 recorder.sine_periods_agree(zero, wavelength, f_d):
             break
         periods += 1   # not steady yet (a slow loop on a busy machine): one more period
-    facts['sine_periods'] = periods
-    facts['sine_end_time'] = recorder.sim_time()
+    ctx.facts.update(periods=periods, zero=zero, end=recorder.sim_time())
 
-    slope = params['surface.slope']
-    _say(f'demo: ramp surface slope {slope:g} (M = {slope * v_y:.3g} m/s)')
+
+def _run_ramp(ctx):
+    recorder = ctx.recorder
+    params = ctx.params
+    slope = float(params['surface.slope'])
+    v_y = float(params['task.tangential_velocity'])
+    sine = ctx.all_facts.get('sine', {})
+    start = sine.get('zero', recorder.latest()[4] + 0.002)
+    ctx.say(f'demo: ramp surface slope {slope:g} (M = {slope * v_y:.3g} m/s)')
+    ctx.facts['switch_request'] = recorder.sim_time()
     recorder.set_parameters(recorder.plant_params, {
-        'surface.slope': float(slope), 'surface.start': float(zero),
-        'surface.profile': 'ramp'})
-    marks.append(('ramp', recorder.sim_time()))
-    recorder.wait_settled(timing.ramp, 3.0 * timing.ramp, timing.average, 0.05, 'the ramp')
-    facts['ramp_end_time'] = recorder.sim_time()
+        'surface.slope': slope, 'surface.start': float(start), 'surface.profile': 'ramp'})
+    ctx.facts['switch'] = recorder.sim_time()
+    ctx.mark('ramp')
+    recorder.wait_settled(ctx.timing.ramp, 3.0 * ctx.timing.ramp, ctx.timing.average, 0.05,
+                          'the ramp')
+    ctx.facts.update(start=ctx.facts['switch'], end=recorder.sim_time())
 
-    _say('demo: ask force_design for gains (apply_to force_controller)')
-    if on_design is not None:
-        on_design()   # our own post-processing work overlaps the design, not a measurement
+
+def _run_design(ctx):
+    import json as json_module
+
+    from std_srvs.srv import Trigger
+
+    recorder = ctx.recorder
+    ctx.say('demo: ask force_design for gains (apply_to force_controller)')
+    started = time.monotonic()
     reply = recorder.call(recorder.design, Trigger.Request(), 60.0, '/force_design/design')
+    ctx.facts['latency'] = time.monotonic() - started
     if not reply.success:
         raise DemoError(f'/force_design/design failed: {reply.message}')
     try:
-        design = json.loads(reply.message)
+        design = json_module.loads(reply.message)
     except ValueError:
         raise DemoError(f'/force_design/design answered no JSON: {reply.message[:200]}') \
             from None
     applied = design.get('applied') or {}
     if applied and not applied.get('successful', False):
         raise DemoError(f'the designed gains were not applied: {applied.get("reason")}')
-    facts['design'] = design
-    facts['design_time'] = recorder.sim_time()
-    marks.append(('designed gains', recorder.sim_time()))
-    _say('demo: designed gains kp={kp:.5g} kd={kd:.5g} ki={ki:.5g} applied'.format(
+    ctx.facts['design'] = design
+    ctx.facts['start'] = recorder.sim_time()
+    ctx.mark('designed gains')
+    ctx.say('demo: designed gains kp={kp:.5g} kd={kd:.5g} ki={ki:.5g} applied'.format(
         **design['gains']))
-    recorder.wait_settled(timing.ramp_designed, 3.0 * timing.ramp_designed, timing.average,
-                          0.05, 'the ramp with the designed gains')
-    facts['end_time'] = recorder.sim_time()
-    recorder.call(recorder.enable, SetBool.Request(data=False), 5.0,
-                  '/force_controller/enable (off)')
+    if 'ramp' not in ctx.all_facts:   # run on its own: put the ramp under the tool
+        recorder.set_parameters(recorder.plant_params, {
+            'surface.slope': float(ctx.params['surface.slope']),
+            'surface.start': float(recorder.latest()[4]), 'surface.profile': 'ramp'})
+    recorder.wait_settled(ctx.timing.ramp_designed, 3.0 * ctx.timing.ramp_designed,
+                          ctx.timing.average, 0.05, 'the ramp with the designed gains')
+    ctx.facts['end'] = recorder.sim_time()
 
 
-def _measure(truth, state_t, state, facts, f_d, low_force, v_y, timing):
+# --------------------------------------------------------------------------------------------
+# The reference: the whole demo replayed offline, then each phase's rows
+# --------------------------------------------------------------------------------------------
+
+def offline_twin(params, recording):
+    """
+    Replay the demo offline: the same law, supervisor and plant, the same parameter changes.
+
+    The run starts at the sample where the controller's first non-zero command went out
+    (the enable), from the demo's start state (``_GAP`` off a flat surface, the low
+    set-point), supervised like the node, and applies every parameter change the nodes
+    announced on ``/parameter_events`` (the set-point step, the surfaces, the designed
+    gains, and those of any added phase) at the simulated time it was heard.
+
+    Parameters
+    ----------
+    params : ParameterSet
+        The demo's parameters file (what the controller assumes).
+    recording : Recording
+        Streams and parameter events of the run.
+
+    Returns
+    -------
+    (SimulationResult, float) or (None, nan)
+        The offline run and the plant time of its first sample [s].
+    """
+    from ..runtime.simulation import ParameterChange, simulate
+
+    start = recording.facts.get('approach', {}).get('start')
+    state, state_t = recording.state, recording.state_time
+    if start is None or not len(state):
+        return None, math.nan
+    moving = np.nonzero((state_t >= start - 0.01) & (state[:, 3] != 0.0))[0]
+    end = recording.facts.get('end_time')
+    if not moving.size or end is None:
+        return None, math.nan
+    t0 = float(state_t[moving[0]])
+    changes = [ParameterChange(sim_time - t0, node, values)
+               for sim_time, node, values in recording.parameter_events
+               if node in ('force_controller', 'sim_plant') and sim_time >= t0]
+    twin = params.replace(**{'force_setpoint': _LOW_FORCE, 'plant.initial_penetration': -_GAP,
+                             'surface.profile': 'flat'})
+    return simulate(twin, 'step', end - t0, supervised=True, changes=changes), t0
+
+
+def _window(recording, start, end):
+    """Masks of the ROS truth rows and of the offline samples with ``start < t <= end``."""
+    t = recording.truth[:, 0]
+    ros = (t > start) & (t <= end)
+    offline = recording.offline
+    if offline is None:
+        return ros, None
+    shifted = offline.t + recording.offline_t0
+    return ros, (shifted > start + 1e-9) & (shifted <= end + 1e-9)
+
+
+def _mean_force(recording, start, end):
+    ros, offline = _window(recording, start, end)
+    measured = float(np.mean(recording.truth[ros, 1])) if np.count_nonzero(ros) > 10 else None
+    reference = None
+    if offline is not None and np.count_nonzero(offline) > 10:
+        reference = float(np.mean(recording.offline.true_force[offline]))
+    return measured, reference
+
+
+_TWIN = 'offline replay of the demo (same law, supervisor, plant, parameter changes; 1 ms)'
+
+
+def _rows_approach(recording):
+    facts = recording.facts.get('approach', {})
+    if 'end' not in facts:
+        return []
+    measured, reference = _mean_force(recording, facts['end'] - 0.2, facts['end'])
+    ros, offline = _window(recording, facts['start'], facts['end'])
+    peak = float(np.max(recording.truth[ros, 1])) if np.any(ros) else None
+    peak_offline = (float(np.max(recording.offline.true_force[offline]))
+                    if offline is not None and np.any(offline) else None)
+    return [
+        Row('approach', f'contact force held at the {_LOW_FORCE:g} N set-point', 'N',
+            measured, reference, 0.1, reference_kind=_TWIN,
+            others=(('set-point', _LOW_FORCE),)),
+        Row('approach', 'peak true force of the touch-down and hold', 'N', peak, peak_offline,
+            relative_tolerance(peak_offline, 0.05, 0.3), reference_kind=_TWIN,
+            note='the supervisor approaches at safety.approach_velocity until contact'),
+    ]
+
+
+def _step_metrics_from(t, y, start, window, low, size):
     from ..analysis.stepmetrics import step_metrics
 
-    measured = {}
-    # Step: the first controller sample whose error jumps above half the step.
-    step_size = f_d - low_force
-    jump = np.nonzero(state[:, 2] > 0.5 * step_size)[0]
+    inside = (t >= start) & (t <= start + window)
+    if np.count_nonzero(inside) <= 10:
+        return None
+    return step_metrics(t[inside] - start, y[inside] - low, final=size)
+
+
+def _rows_step(recording):
+    from ..analysis.model import gains_from_params, plant_from_params
+    from ..analysis.stepmetrics import step_response_metrics
+
+    facts = recording.facts.get('step', {})
+    if 'end' not in facts:
+        return []
+    params = recording.params
+    f_d = float(params['force_setpoint'])
+    size = f_d - _LOW_FORCE
+    window = recording.timing.step
+    state, state_t = recording.state, recording.state_time
+    measured = reference = None
+    # The step: the first controller sample after the request whose error jumps above half.
+    jump = np.nonzero((state_t >= facts['start'] - 0.05) & (state[:, 2] > 0.5 * size))[0]
     if jump.size:
-        i0 = jump[0]
-        t = state_t[i0:] - state_t[i0]
-        y = state[i0:, 1] - low_force
-        inside = t <= timing.step
-        if np.count_nonzero(inside) > 10:
-            metrics = step_metrics(t[inside], y[inside], final=step_size)
-            measured['step_overshoot_percent'] = metrics.overshoot_percent
-            measured['step_settling_time'] = metrics.settling_time
-    if len(truth) == 0:
-        return measured
-    time_axis = truth[:, 0]
-    error = f_d - truth[:, 1]
+        measured = _step_metrics_from(state_t, state[:, 1], state_t[jump[0]], window,
+                                      _LOW_FORCE, size)
+    offline = recording.offline
+    if offline is not None:
+        stepped = np.nonzero(offline.setpoint == f_d)[0]
+        if stepped.size:
+            reference = _step_metrics_from(offline.t, offline.filtered_force,
+                                           offline.t[stepped[0]], window, _LOW_FORCE, size)
+    model = step_response_metrics(plant_from_params(params), gains_from_params(params),
+                                  setpoint=size, duration=3.0)
+    kick = float(params['pid.kd']) * size * float(params['control.rate'])
+    limits = (f"command.max_velocity {params['command.max_velocity']:g} m/s, "
+              f"max_acceleration {params['command.max_acceleration']:g} m/s^2")
+    clipped = kick > float(params['command.max_velocity'])
+    why = (f'The PD differentiates the error: the {size:g} N set-point step kicks '
+           f'Kd*{size:g} N*rate = {kick:.3g} m/s for one sample. '
+           + ('The robot limits (' + limits + ') clip that kick on the nodes and in the '
+              "offline replay alike, so neither shows the linear model's overshoot (Table 1 "
+              'is the unclipped loop: forcectl simulate --set command.max_velocity=100 --set '
+              'command.max_acceleration=1e6)' if clipped else 'It fits within the limits.'))
 
-    def window(end, length):
-        return (time_axis > end - length) & (time_axis <= end)
+    def value(metrics, name):
+        return None if metrics is None else getattr(metrics, name)
 
-    if 'sine_end_time' in facts:
-        sine = window(facts['sine_end_time'], facts['sine_wavelength'] / v_y)
-        if np.count_nonzero(sine) > 10:
-            measured['sine_amplitude'] = float(np.ptp(error[sine]) / 2.0)
-    for key, name in (('ramp_end_time', 'ramp_steady_state_error'),
-                      ('end_time', 'ramp_steady_state_error_designed')):
-        if key in facts:
-            ramp = window(facts[key], timing.average)
-            if np.count_nonzero(ramp) > 10:
-                measured[name] = float(-np.mean(error[ramp]))
-    return measured
+    settling = value(reference, 'settling_time')
+    return [
+        Row('step', f'overshoot of the filtered force, {_LOW_FORCE:g} -> {f_d:g} N', '%',
+            value(measured, 'overshoot_percent'), value(reference, 'overshoot_percent'), 2.0,
+            reference_kind=_TWIN,
+            others=(('continuous linear model, no limits (Table 1)', model.overshoot_percent),),
+            note=why),
+        Row('step', '2 % settling time of the filtered force', 's',
+            value(measured, 'settling_time'), settling,
+            relative_tolerance(settling, 0.05, 0.03), reference_kind=_TWIN,
+            others=(('continuous linear model, no limits', model.settling_time),)),
+    ]
+
+
+def _rows_sine(recording):
+    from ..analysis.disturbance import (
+        sine_force_error_amplitude,
+        sine_force_error_amplitude_paper,
+    )
+    from ..analysis.model import gains_from_params, plant_from_params
+
+    facts = recording.facts.get('sine', {})
+    if 'end' not in facts:
+        return []
+    params = recording.params
+    f_d = float(params['force_setpoint'])
+    v_y = float(params['task.tangential_velocity'])
+    wavelength, amplitude = facts['wavelength'], facts['amplitude']
+    zero = facts['zero']
+
+    def amplitude_of(y, force):
+        last = (y > zero - wavelength) & (y <= zero)
+        return float(np.ptp(f_d - force[last]) / 2.0) if np.count_nonzero(last) > 10 else None
+
+    measured = amplitude_of(recording.truth[:, 4], recording.truth[:, 1])
+    offline = recording.offline
+    reference = (amplitude_of(offline.y, offline.true_force) if offline is not None else None)
+    plant, gains = plant_from_params(params), gains_from_params(params)
+    omega = 2.0 * math.pi * v_y / wavelength
+    return [Row(
+        'sine', f'force error amplitude, last of {facts["periods"]} periods '
+        f'(w {omega:.3g} rad/s)', 'N', measured, reference,
+        relative_tolerance(reference, 0.05, 0.05), reference_kind=_TWIN,
+        others=(('exact linear |K/(1+L(jw))| A', sine_force_error_amplitude(
+                    plant, gains, omega, amplitude)),
+                ("the paper's Eq. (6) A/(|Gc||G|)", sine_force_error_amplitude_paper(
+                    plant, gains, omega, amplitude))))]
+
+
+def _ramp_row(recording, facts, phase, kp, label):
+    params = recording.params
+    f_d = float(params['force_setpoint'])
+    rate = float(params['surface.slope']) * float(params['task.tangential_velocity'])
+    average = recording.timing.average
+    measured, reference = _mean_force(recording, facts['end'] - average, facts['end'])
+    return Row(phase, f'steady ramp error e = f_d - f, {label}', 'N',
+               None if measured is None else f_d - measured,
+               None if reference is None else f_d - reference,
+               relative_tolerance(reference and f_d - reference, 0.05, 0.02),
+               reference_kind=_TWIN,
+               others=(('-M/Kp (the limit it tends to)', -rate / kp if kp > 0 else math.inf),),
+               note=f'mean over the last {average:g} s of the phase')
+
+
+def _rows_ramp(recording):
+    facts = recording.facts.get('ramp', {})
+    if 'end' not in facts:
+        return []
+    rows = [_ramp_row(recording, facts, 'ramp', float(recording.params['pid.kp']),
+                      'configured gains')]
+    if 'sine' in recording.facts:
+        start, end = facts['switch_request'] - 0.05, facts['switch'] + 0.3
+        ros, offline = _window(recording, start, end)
+
+        def largest_step(force, mask):
+            index = np.nonzero(mask)[0]
+            if index.size < 3:
+                return None
+            return float(np.max(np.abs(np.diff(force[index[0] - 1:index[-1] + 1]))))
+
+        measured = largest_step(recording.truth[:, 1], ros)
+        reference = (largest_step(recording.offline.true_force, offline)
+                     if offline is not None else None)
+        rows.append(Row(
+            'ramp', 'largest change of the true force in one sample at the sine -> ramp '
+            'switch', 'N', measured, reference, 0.05, reference_kind=_TWIN,
+            note='sim_plant (and the replay) shift a new surface profile to the height '
+                 'under the tool (surface_offset), so a profile change makes no force step'))
+    return rows
+
+
+def _rows_design(recording):
+    from ..design.documents import design_summary
+
+    facts = recording.facts.get('design', {})
+    if 'design' not in facts:
+        return []
+    design = facts['design']
+    offline = design_summary(recording.params)
+    rows = [Row('design', 'v_max of the designed gains (force_design over DDS vs offline)',
+                'm/s', design.get('v_max'), offline['v_max'],
+                relative_tolerance(offline['v_max'], 1e-9),
+                reference_kind='forcectl design with the same parameters (same core)',
+                others=(('kp over DDS', design['gains']['kp']),
+                        ('kp offline', offline['gains']['kp'])),
+                note=f"the service answered in {facts['latency']:.2f} s")]
+    if 'end' in facts:
+        kp = float(design['gains']['kp'])
+        rows.append(_ramp_row(recording, facts, 'design', kp, f'designed gains (kp {kp:.4g})'))
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Faults the nodes raised, from /diagnostics
+# --------------------------------------------------------------------------------------------
+
+def diagnostic_records(msg, receive, sim_time):
+    """
+    Return the statuses of a ``DiagnosticArray`` as plain dicts (what :func:`node_faults` reads).
+
+    Parameters
+    ----------
+    msg : diagnostic_msgs.msg.DiagnosticArray
+    receive : float
+        Receive time [s] (steady clock).
+    sim_time : float
+        The plant's simulated time when it was heard [s].
+
+    Returns
+    -------
+    list of dict
+        ``node`` (hardware id or name), ``name``, ``level`` (0 OK, 1 WARN, 2 ERROR,
+        3 STALE), ``message``, ``values`` (key -> text), ``receive``, ``sim_time``.
+    """
+    records = []
+    for status in msg.status:
+        level = status.level
+        records.append({
+            'node': status.hardware_id or status.name, 'name': status.name,
+            'level': level[0] if isinstance(level, (bytes, bytearray)) else int(level),
+            'message': status.message,
+            'values': {value.key: value.value for value in status.values},
+            'receive': receive, 'sim_time': sim_time})
+    return records
+
+
+def node_faults(diagnostics):
+    """
+    Return every fault and warning the nodes reported on ``/diagnostics``.
+
+    Parameters
+    ----------
+    diagnostics : list of dict
+        The statuses heard, oldest first (:func:`diagnostic_records`).
+
+    Returns
+    -------
+    (list of dict, list of dict)
+        Faults (``node``, ``fault``, ``reason``, ``count``, ``sim_time`` first seen,
+        ``last_time``) and warnings (``node``, ``message``, ``sim_time``).  A fault is
+        a status at level ERROR (counted once until it clears) or a rise of a node's
+        ``sensor_timeouts`` counter (a sensor timeout that tripped and cleared between
+        two statuses is counted too).  Consecutive reports of the same fault on the
+        same node are one entry with their count.
+    """
+    faults, warnings = [], []
+    active = {}
+    timeouts = {}
+    for status in diagnostics:
+        node, values, level = status['node'], status['values'], status['level']
+        rise = 0
+        if 'sensor_timeouts' in values:
+            try:
+                count = int(values['sensor_timeouts'])
+            except ValueError:
+                count = timeouts.get(node, 0)
+            rise = max(0, count - timeouts.get(node, 0))
+            timeouts[node] = count
+        found = []
+        if level >= 2:
+            key = (values.get('fault', '') or 'error', values.get('reason', '') or
+                   status['message'])
+            new = active.get(node) != key
+            active[node] = key
+            count = max(int(new), rise) if key[0] == 'sensor_timeout' else int(new)
+            if count:
+                found.append((key[0], key[1], count))
+            if key[0] != 'sensor_timeout' and rise:
+                found.append(('sensor_timeout', 'tripped and cleared between two statuses',
+                              rise))
+        else:
+            active.pop(node, None)
+            if rise:
+                found.append(('sensor_timeout', 'tripped and cleared between two statuses',
+                              rise))
+            if level == 1 and (not warnings or warnings[-1]['node'] != node
+                               or warnings[-1]['message'] != status['message']):
+                warnings.append({'node': node, 'message': status['message'],
+                                 'sim_time': status['sim_time']})
+        for fault, reason, count in found:
+            last = faults[-1] if faults else None
+            if last is not None and last['node'] == node and last['fault'] == fault:
+                last['count'] += count
+                last['last_time'] = status['sim_time']
+                if last['reason'].startswith('tripped and cleared') and \
+                        not reason.startswith('tripped and cleared'):
+                    last['reason'] = reason
+            else:
+                faults.append({'node': node, 'fault': fault, 'reason': reason,
+                               'count': count, 'sim_time': status['sim_time'],
+                               'last_time': status['sim_time']})
+    return faults, warnings
+
+
+def _fault_text(fault):
+    times = (f"at {fault['sim_time']:.3f} s" if fault['count'] == 1 else
+             f"{fault['count']} times from {fault['sim_time']:.3f} to {fault['last_time']:.3f} s")
+    return f"{fault['fault']} on {fault['node']} {times}: {fault['reason']}"
+
+
+def _fault_rows(recording):
+    faults, _ = node_faults(recording.diagnostics)
+    heard = len(recording.diagnostics)
+    listing = '; '.join(_fault_text(fault) for fault in faults)
+    return [Row('all', 'faults raised by the nodes (/diagnostics)', '',
+                float(sum(f['count'] for f in faults)) if heard else None, 0.0, 0.0,
+                rule='at_most', reference_kind='none expected in this scenario',
+                note=(listing or f'none in {heard} statuses heard'))]
+
+
+APPROACH = Phase('approach', 'enable, approach from a gap, hold a low force', _run_approach,
+                 _rows_approach)
+STEP = Phase('step', 'set-point step to force_setpoint', _run_step, _rows_step)
+SINE = Phase('sine', 'sinusoidal surface', _run_sine, _rows_sine)
+RAMP = Phase('ramp', 'ramp surface, switched in at a zero of the sine', _run_ramp, _rows_ramp)
+DESIGN = Phase('design', 'force_design gains applied, ramp with them', _run_design,
+               _rows_design)
+
+PHASES = [APPROACH, STEP, SINE, RAMP, DESIGN]
+"""The demo's phases in order (``approach`` always runs first).  Append a :class:`Phase`
+to add one."""
+
+
+def select_phases(names):
+    """
+    Return the phases to run for ``--phases NAME ...`` (``None``: all), in :data:`PHASES` order.
+
+    Raises
+    ------
+    ParameterError
+        For an unknown name (one line naming ``--phases``).
+    """
+    from ..base.errors import ParameterError
+
+    if not names:
+        return list(PHASES)
+    known = {phase.name for phase in PHASES}
+    for name in names:
+        if name not in known:
+            raise ParameterError('--phases', f'unknown phase {name!r} (one of '
+                                 f'{", ".join(phase.name for phase in PHASES)})')
+    return [phase for phase in PHASES if phase.name in names or phase is APPROACH]
 
 
 def _plot(path, truth, state_t, state, marks, end_time):
@@ -615,10 +972,11 @@ def _plot(path, truth, state_t, state, marks, end_time):
     series.append(('filtered force (force_controller ~/state)', filtered))
     if setpoint is not None:
         series.append(('set-point f_d', setpoint))
-    error = truth[:, 1] - setpoint if setpoint is not None else None
+    error = setpoint - truth[:, 1] if setpoint is not None else None
     figure = plots.force_trace_figure(
         t, series, phases=phases, title='forcectl demo: force over DDS (three nodes)',
-        error=('true force - f_d', error) if error is not None else None, error_limit=6.0)
+        error=('e = f_d - f (true force)', error) if error is not None else None,
+        error_limit=6.0)
     figure.axes[-1].set_xlabel('simulated time of sim_plant [s]')
     plots.save_figure(figure, path)
 
@@ -635,15 +993,47 @@ def _hold_signals():
     return restore
 
 
-def _ros_run(args, params, params_file, out_dir, timing, background):
+def _plant_overrides(params_file, items):
+    """
+    Check ``--plant-set KEY=VALUE`` (sim_plant keys only); return the ROS ``-p`` rules.
+
+    The values are validated on top of the parameters file, so the plant runs with what
+    the schema accepts; the controller, the design service and every offline reference
+    keep the file's values (a plant that differs from what the controller assumes).
+    """
+    from ..base.errors import ParameterError
+    from ..base.params import PLANT, load_parameters, parse_assignments, specs_for
+
+    values = parse_assignments(items)
+    merged = load_parameters(params_file, items)
+    keys = specs_for(PLANT)
+    for key in values:
+        if key not in keys:
+            raise ParameterError(key, 'not a sim_plant parameter (--plant-set)')
+    return [f'{key}:={_ros_value(merged[key])}' for key in values]
+
+
+def _ros_value(value):
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return '[' + ', '.join(_ros_value(item) for item in value) + ']'
+    return str(value)
+
+
+def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
+    from std_srvs.srv import SetBool
 
     domain = demo_domain_id()
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(domain)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.pop('ROS_LOCALHOST_ONLY', None)
     env.setdefault('ROS_LOG_DIR', os.path.join(out_dir, 'logs', 'ros'))
     env['PYTHONUNBUFFERED'] = '1'
     logs = os.path.join(out_dir, 'logs')
@@ -651,8 +1041,10 @@ def _ros_run(args, params, params_file, out_dir, timing, background):
     lockstep = 'true' if args.lockstep else 'false'
     overrides = {
         'sim_plant': [f'lockstep:={lockstep}', 'surface.profile:=flat',
-                      f'plant.initial_penetration:={-_GAP}'],
-        'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false'],
+                      f'plant.initial_penetration:={-_GAP}', 'diagnostics.rate:=10.0',
+                      *plant_rules],
+        'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false',
+                             'diagnostics.rate:=10.0'],
         'design_service': ['design.apply_to:=force_controller'],
     }
     processes = []
@@ -683,7 +1075,12 @@ def _ros_run(args, params, params_file, out_dir, timing, background):
                    signal_handler_options=SignalHandlerOptions.NO)
         recorder = _Recorder(context, processes)
         recorder.wait_for_services(30.0)
-        _scenario(recorder, params, timing, marks, facts, on_design=background.start)
+        for phase in phases:
+            phase.run(PhaseContext(recorder, params, timing, facts.setdefault(phase.name, {}),
+                                   marks, _say, facts))
+        facts['end_time'] = recorder.sim_time()
+        recorder.call(recorder.enable, SetBool.Request(data=False), 5.0,
+                      '/force_controller/enable (off)')
     except DemoError as error:
         failure = error
     finally:
@@ -706,7 +1103,9 @@ def _ros_run(args, params, params_file, out_dir, timing, background):
                 os.environ[key] = value
     truth, state = _arrays(recorder) if recorder is not None else (np.zeros((0, 7)),
                                                                     np.zeros((0, 5)))
-    return facts, truth, state, marks, failure
+    diagnostics = list(recorder.diagnostics) if recorder is not None else []
+    events = list(recorder.parameter_events) if recorder is not None else []
+    return facts, truth, state, marks, diagnostics, events, failure
 
 
 def run_demo(args):
@@ -716,23 +1115,26 @@ def run_demo(args):
     Parameters
     ----------
     args : argparse.Namespace
-        ``params``, ``out``, ``quick``, ``no_report``, ``lockstep``.
+        ``params``, ``out``, ``quick``, ``no_report``, ``lockstep``, ``phases``,
+        ``plant_set``.
 
     Returns
     -------
     int
-        0 when the scenario ran; 1 when a step failed (the reason is printed).
+        0 when every phase ran and every row passed; 1 when a phase failed (the reason
+        is printed) or a row's verdict is FAIL.
 
     Raises
     ------
     ForceCtlError
         For bad parameters (exit status 2 from the CLI).
     """
-    from ..analysis.model import PidGains
     from ..base.params import default_params_path, load_parameters
 
     params_file = os.path.abspath(args.params or default_params_path())
     params = load_parameters(params_file)
+    phases = select_phases(getattr(args, 'phases', None))
+    plant_rules = _plant_overrides(params_file, getattr(args, 'plant_set', None) or [])
     out_dir = os.path.abspath(args.out)
     os.makedirs(out_dir, exist_ok=True)
     timing = DemoTiming.quick() if args.quick else DemoTiming()
@@ -744,70 +1146,76 @@ def run_demo(args):
 
     previous = signal.signal(signal.SIGTERM, on_term) \
         if threading.current_thread() is threading.main_thread() else None
-    background = _Background(params)
     try:
-        facts, truth, state, marks, failure = _ros_run(args, params, params_file, out_dir,
-                                                       timing, background)
+        facts, truth, state, marks, diagnostics, events, failure = _ros_run(
+            args, params, params_file, out_dir, timing, phases, plant_rules)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    f_d = params['force_setpoint']
-    v_y = params['task.tangential_velocity']
     state_t = _state_time(truth, state)
-    design = facts.get('design', {})
-    designed = PidGains(**design['gains']) if 'gains' in design else None
-    wavelength = facts.get('sine_wavelength', v_y * _SINE_PERIOD)
-    omega = 2.0 * math.pi * v_y / wavelength
-    predicted = _predictions(params, designed, omega,
-                             facts.get('sine_amplitude', params['surface.amplitude']),
-                             background.get())
-    measured = _measure(truth, state_t, state, facts, f_d, _LOW_FORCE, v_y, timing)
-    design_note = (f"kp {designed.kp:.4g}, v_max {design.get('v_max', float('nan')):.3g} m/s"
-                   if designed is not None else 'no design')
-    rows = [
-        ('step overshoot [%] (filtered force)', measured.get('step_overshoot_percent'),
-         predicted['step_overshoot_percent'], predicted['step_overshoot_percent_offline'],
-         'model: continuous linear loop (Table 1); offline: same discrete law'),
-        ('step settling time [s] (2 %)', measured.get('step_settling_time'),
-         predicted['step_settling_time'], predicted['step_settling_time_offline'], ''),
-        (f'sine error amplitude [N] (w {omega:.3g} rad/s)', measured.get('sine_amplitude'),
-         predicted['sine_amplitude'], predicted['sine_amplitude_paper'],
-         'model: exact |K/(1+L)| A; offline column: Eq. (6)'),
-        ('ramp e_ss [N], configured gains', measured.get('ramp_steady_state_error'),
-         predicted['ramp_steady_state_error'], None, 'M/Kp'),
-        ('ramp e_ss [N], designed gains', measured.get('ramp_steady_state_error_designed'),
-         predicted.get('ramp_steady_state_error_designed'), None, design_note),
-    ]
+    if len(truth) > 1:   # heard at receive time: on the plant's time axis like the streams
+        events = [(float(np.interp(receive, truth[:, 6], truth[:, 0])), node, values)
+                  for receive, node, values in events]
+    else:
+        events = []
+    recording = Recording(truth, state, state_t, facts, params, timing, diagnostics, events)
+    recording.offline, recording.offline_t0 = offline_twin(params, recording)
+    rows = []
+    for phase in phases:
+        rows += phase.rows(recording)
+    rows += _fault_rows(recording)
+    faults, warnings = node_faults(diagnostics)
     _say('')
-    _say(_table(rows))
+    _say(format_rows(rows))
+    for fault in faults:
+        _say(f'fault: {_fault_text(fault)}')
+    for warning in warnings:
+        _say(f"warning: {warning['node']} at {warning['sim_time']:.3f} s: "
+             f"{warning['message']}")
+    failed = [row for row in rows if not row.passed]
     force_png = os.path.join(out_dir, 'force.png')
     if len(truth) > 1:
         _plot(force_png, truth, state_t, state, marks, facts.get('end_time', truth[-1, 0]))
-    document = {'measured': measured, 'predicted': predicted, 'design': design,
+    design = facts.get('design', {}).get('design', {})
+    document = {'rows': [row.to_dict() for row in rows],
+                'passed': not failed and failure is None,
+                'failed': [f'{row.phase}: {row.quantity}' for row in failed],
+                'faults': faults, 'warnings': warnings, 'design': design,
                 'failure': str(failure) if failure is not None else None,
-                'samples': {'truth': int(len(truth)), 'state': int(len(state))},
+                'samples': {'truth': int(len(truth)), 'state': int(len(state)),
+                            'diagnostics': len(diagnostics)},
                 'lockstep': bool(args.lockstep), 'phases': marks,
-                'sine_periods': facts.get('sine_periods'),
+                'plant_set': list(getattr(args, 'plant_set', None) or []),
+                'facts': {name: value for name, value in facts.items()
+                          if isinstance(value, dict)},
                 'elapsed': time.monotonic() - started}
     from ..base.jsonio import to_json
 
     with open(os.path.join(out_dir, 'demo.json'), 'w', encoding='utf-8') as stream:
         stream.write(to_json(document, indent=2) + '\n')
-    _say(f'\ndemo: force plot {force_png}')
+    np.savez_compressed(os.path.join(out_dir, 'recording.npz'), truth=truth, state=state,
+                        state_time=state_t)
+    _say(f'\ndemo: force plot {force_png}; rows, faults and facts in '
+         f'{os.path.join(out_dir, "demo.json")}')
     if failure is not None:
         sys.stderr.write(f'forcectl: error: demo: {failure}\n')
         return 1
     if not (args.quick or args.no_report):
-        from .report import build_report, html_table
+        from .report import build_report
 
-        body = (html_table(('quantity', 'ROS (measured)', 'model', 'offline / Eq. (6)', 'note'),
-                           rows)
+        body = (rows_html(rows)
                 + '<figure style="max-width: 1000px"><img src="force.png" alt="force.png">'
                 "<figcaption>Force over DDS: sim_plant truth and the controller's filtered "
                 'force, phases shaded.</figcaption></figure>')
         index = build_report(params, out_dir, params_file=params_file,
-                             extra_sections=[('ROS 2 demo: measured vs predicted', body)],
+                             extra_sections=[('ROS 2 demo: measured vs reference', body)],
                              design=design or None)
         _say(f'demo: report {index}')
-    _say(f'demo: done in {time.monotonic() - started:.1f} s')
+    if failed:
+        sys.stderr.write(f'forcectl: error: demo: {len(failed)} of {len(rows)} rows failed: '
+                         + '; '.join(f'{row.phase}: {row.quantity} (ROS {_fmt(row.measured)} '
+                                     f'vs {_fmt(row.reference)} {row.unit}, '
+                                     f'{row.tolerance_text()})' for row in failed) + '\n')
+        return 1
+    _say(f'demo: all {len(rows)} rows pass; done in {time.monotonic() - started:.1f} s')
     return 0

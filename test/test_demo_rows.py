@@ -1,0 +1,164 @@
+"""
+The demo's summary parts: rows and verdicts, phase selection, faults from ``/diagnostics``.
+
+The last test runs a real force_controller node: a sensor timeout that trips and clears
+between two ``/diagnostics`` statuses (the issue's case, once seen only in the node's log)
+is reported by :func:`node_faults` from the statuses alone.
+"""
+
+import math
+import re
+import time
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from node_harness import RosHarness, parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from forcectl_ros.base.errors import ParameterError
+from forcectl_ros.tools.cli import main
+from forcectl_ros.tools.demo import PHASES, diagnostic_records, node_faults, select_phases
+from forcectl_ros.tools.demo_phase import Row, format_rows, relative_tolerance, rows_html
+
+
+@pytest.mark.parametrize(('measured', 'reference', 'tolerance', 'rule', 'verdict'), [
+    (1.0, 1.05, 0.1, 'within', 'pass'),
+    (1.0, 1.15, 0.1, 'within', 'FAIL'),
+    (1.2, 1.05, 0.1, 'within', 'FAIL'),
+    (0.0, 0.0, 0.0, 'at_most', 'pass'),
+    (1.0, 0.0, 0.0, 'at_most', 'FAIL'),
+    (-5.0, 0.0, 0.0, 'at_most', 'pass'),
+    (None, 1.0, 0.1, 'within', 'FAIL (not measured)'),
+    (1.0, None, 0.1, 'within', 'FAIL (no reference)'),
+    (math.nan, 1.0, 0.1, 'within', 'FAIL'),
+    (math.inf, 1.0, 0.1, 'within', 'FAIL'),
+    (math.inf, math.inf, 0.1, 'within', 'pass'),     # both never settled: they agree
+])
+def test_row_verdicts(measured, reference, tolerance, rule, verdict):
+    row = Row('p', 'q', 'N', measured, reference, tolerance, rule=rule)
+    assert row.verdict == verdict
+    assert row.passed is (verdict == 'pass')
+    document = row.to_dict()
+    assert document['verdict'] == verdict and document['tolerance'] == tolerance
+
+
+def test_row_refuses_a_bad_rule_or_tolerance():
+    with pytest.raises(ValueError, match='rule must be'):
+        Row('p', 'q', 'N', 1.0, 1.0, 0.1, rule='about')
+    with pytest.raises(ValueError, match='tolerance must be a number >= 0'):
+        Row('p', 'q', 'N', 1.0, 1.0, -0.1)
+
+
+def test_relative_tolerance():
+    assert relative_tolerance(4.7, 0.05, 0.05) == pytest.approx(0.235)
+    assert relative_tolerance(0.1, 0.05, 0.05) == 0.05
+    assert relative_tolerance(None, 0.05, 0.02) == 0.02
+
+
+def test_table_and_html_show_every_row_with_its_notes():
+    rows = [Row('sine', 'amplitude', 'N', 4.737, 4.744, 0.237,
+                others=(("the paper's Eq. (6)", 5.013),), note='last period'),
+            Row('all', 'faults', '', 1.0, 0.0, 0.0, rule='at_most')]
+    text = format_rows(rows)
+    assert 'amplitude [N]' in text and 'FAIL' in text and 'pass' in text
+    assert "[1] Reference: offline simulation of the same phase. Also: the paper's Eq. (6) " \
+           '5.013. Last period.' in text
+    page = rows_html(rows)
+    assert page.count('<tr>') == 3 and 'Eq. (6)' in page
+
+
+def test_phase_selection():
+    names = [phase.name for phase in PHASES]
+    assert names[:5] == ['approach', 'step', 'sine', 'ramp', 'design']
+    assert [p.name for p in select_phases(['ramp', 'step'])] == ['approach', 'step', 'ramp']
+    assert select_phases(None) == list(PHASES)
+    with pytest.raises(ParameterError, match=r"--phases: unknown phase 'stiff' \(one of"):
+        select_phases(['stiff'])
+
+
+@pytest.mark.parametrize(('argv', 'pattern'), [
+    (['demo', '--phases', 'nope'], r"--phases: unknown phase 'nope'"),
+    (['demo', '--plant-set', 'pid.kp=1'], r'pid\.kp: not a sim_plant parameter'),
+    (['demo', '--plant-set', 'plant.stiffness=-3'], r'plant\.stiffness: must be > 0'),
+    (['demo', '--plant-set', 'plant.stiffnes=3'], r'plant\.stiffnes: unknown parameter'),
+])
+def test_bad_demo_options_are_one_line_before_any_node_starts(capsys, tmp_path, argv, pattern):
+    status = main(argv + ['--out', str(tmp_path)])
+    captured = capsys.readouterr()
+    assert status == 2
+    assert captured.out == ''
+    assert len(captured.err.splitlines()) == 1
+    assert captured.err.startswith('forcectl: error: ')
+    assert re.search(pattern, captured.err), captured.err
+
+
+def _status(level, sim_time, timeouts, fault='', reason=''):
+    return {'node': '/force_controller', 'name': 'force_controller: force control',
+            'level': level, 'message': reason or 'contact', 'sim_time': sim_time,
+            'values': {'fault': fault, 'reason': reason, 'sensor_timeouts': str(timeouts)}}
+
+
+def test_faults_from_statuses_count_what_cleared_between_two_of_them():
+    statuses = [
+        _status(0, 1.0, 0),
+        _status(0, 2.0, 1),                      # tripped and cleared in between
+        _status(2, 3.0, 2, 'sensor_timeout', 'no force sample for 0.050 s'),
+        _status(2, 4.0, 2, 'sensor_timeout', 'no force sample for 0.050 s'),   # same one
+        _status(0, 5.0, 2),
+        _status(2, 6.0, 2, 'over_force', 'filtered force 120 N above 100 N'),
+        {'node': '/sim_plant', 'name': 'sim_plant: simulation', 'level': 1,
+         'message': 'real time: no command, holding still', 'sim_time': 6.5, 'values': {}},
+    ]
+    faults, warnings = node_faults(statuses)
+    assert [(f['fault'], f['count'], f['sim_time'], f['last_time']) for f in faults] == [
+        ('sensor_timeout', 2, 2.0, 3.0), ('over_force', 1, 6.0, 6.0)]
+    assert faults[0]['reason'] == 'no force sample for 0.050 s'
+    assert warnings == [{'node': '/sim_plant', 'sim_time': 6.5,
+                         'message': 'real time: no command, holding still'}]
+
+
+@pytest.mark.ros
+def test_a_sensor_timeout_that_cleared_is_reported_from_diagnostics():
+    from forcectl_ros.nodes.force_controller import ForceControllerNode
+
+    ros = RosHarness()
+    try:
+        node = ros.add(ForceControllerNode(context=ros.context, parameter_overrides=[
+            parameter('autostart', True), parameter('diagnostics.rate', 2.0)]))
+        client = ros.client_node
+        publisher = client.create_publisher(
+            WrenchStamped, 'wrench', QoSProfile(depth=10,
+                                                reliability=ReliabilityPolicy.BEST_EFFORT))
+        records = []
+        client.create_subscription(DiagnosticArray, '/diagnostics',
+                                   lambda msg: records.extend(diagnostic_records(msg, 0.0, 0.0)),
+                                   10)
+        ros.spin_until(lambda: node._wrench_sub.get_publisher_count() > 0, 10.0, 'matching')
+        k = 0
+
+        def send():
+            nonlocal k
+            msg = WrenchStamped()
+            msg.header.stamp.sec, msg.header.stamp.nanosec = 1 + k // 1000, (k % 1000) * 10**6
+            msg.wrench.force.x = 5.0
+            publisher.publish(msg)
+            k += 1
+            ros.spin_for(0.001)
+
+        for _ in range(100):
+            send()
+        assert node.supervisor.state == 'contact'
+        ros.spin_for(0.12)          # the sensor goes silent for 120 ms: a timeout
+        assert node.supervisor.state == 'fault'
+        seen = len(records)
+        deadline = time.monotonic() + 10.0
+        while len(records) < seen + 2:   # samples again: the fault clears by itself
+            assert time.monotonic() < deadline, 'no /diagnostics status'
+            send()
+        assert node.supervisor.state == 'contact'
+        assert node.supervisor.status().timeouts == 1
+        faults, _ = node_faults(records)
+        assert [(f['fault'], f['count']) for f in faults] == [('sensor_timeout', 1)]
+    finally:
+        ros.close()
