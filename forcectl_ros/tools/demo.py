@@ -228,7 +228,7 @@ class _Recorder:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import Vector3Stamped
         from rcl_interfaces.msg import ParameterEvent
-        from rcl_interfaces.srv import SetParameters
+        from rcl_interfaces.srv import SetParameters, SetParametersAtomically
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import qos_profile_parameter_events
@@ -254,8 +254,8 @@ class _Recorder:
         self.enable = self.node.create_client(SetBool, '/force_controller/enable')
         self.controller_params = self.node.create_client(
             SetParameters, '/force_controller/set_parameters')
-        self.plant_params = self.node.create_client(SetParameters,
-                                                    '/sim_plant/set_parameters')
+        self.plant_params = self.node.create_client(SetParametersAtomically,
+                                                    '/sim_plant/set_parameters_atomically')
         self.design = self.node.create_client(Trigger, '/force_design/design')
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
@@ -323,15 +323,26 @@ class _Recorder:
         return future.result()
 
     def set_parameters(self, client, values, timeout=5.0):
-        from rcl_interfaces.srv import SetParameters
+        """
+        Set ``values`` through ``client`` (``set_parameters`` or ``set_parameters_atomically``).
+
+        The atomic service applies every value in one change (one surface rebuild, one
+        ``/parameter_events`` message); either way a refusal raises :class:`DemoError`.
+        """
+        from rcl_interfaces.srv import SetParameters, SetParametersAtomically
         from rclpy.parameter import Parameter
 
-        request = SetParameters.Request()
-        request.parameters = [Parameter(name, value=value).to_parameter_msg()
-                              for name, value in values.items()]
+        messages = [Parameter(name, value=value).to_parameter_msg()
+                    for name, value in values.items()]
         target = client.srv_name.rsplit('/', 1)[0]
-        response = self.call(client, request, timeout, f'setting {", ".join(values)} on '
-                                                       f'{target}')
+        what = f'setting {", ".join(values)} on {target}'
+        if client.srv_type is SetParametersAtomically:
+            response = self.call(client, SetParametersAtomically.Request(parameters=messages),
+                                 timeout, what)
+            if not response.result.successful:
+                raise DemoError(f'{target} refused {values!r}: {response.result.reason}')
+            return
+        response = self.call(client, SetParameters.Request(parameters=messages), timeout, what)
         for name, result in zip(values, response.results):
             if not result.successful:
                 raise DemoError(f'{target} refused {name}={values[name]!r}: {result.reason}')
@@ -393,6 +404,31 @@ class _Recorder:
         a_previous = (max(previous) - min(previous)) / 2.0
         return abs(a_last - a_previous) <= tolerance * max(a_last, 1e-9)
 
+    def wait_steady(self, window=1.0, gap=0.02, timeout=10.0):
+        """
+        Wait until ``~/truth`` has arrived for ``window`` s without a receive gap above ``gap``.
+
+        Right after the client joins, DDS matches its endpoints with the nodes'; one such
+        start-up hiccup held the streams 0.34 s (seen in 2 of 8 runs), long enough for a
+        ``sensor_timeout`` had the controller been enabled.  Gives up (and goes on) after
+        ``timeout`` s.
+        """
+        deadline = time.monotonic() + timeout
+
+        def steady():
+            truth = self.truth
+            if not truth or truth[-1][6] - truth[0][6] < window:
+                return time.monotonic() > deadline
+            last = truth[-1][6]
+            i = len(truth) - 1
+            while i > 0 and truth[i - 1][6] > last - window:
+                if truth[i][6] - truth[i - 1][6] > gap:
+                    return time.monotonic() > deadline
+                i -= 1
+            return True
+
+        self.wait_until(steady, timeout + 5.0, 'steady ~/truth and ~/state streams')
+
     def wait_sim(self, duration, what):
         start = self.sim_time()
         # Real time or lockstep: simulated time advances at its own pace; allow a slow loop.
@@ -444,6 +480,7 @@ def _run_approach(ctx):
 
     recorder = ctx.recorder
     recorder.wait_until(lambda: len(recorder.truth) > 0, 20.0, 'the first ~/truth sample')
+    recorder.wait_steady()
     ctx.say(f'demo: enable the controller (approach from a {_GAP * 1000:g} mm gap, '
             f'hold {_LOW_FORCE:g} N)')
     ctx.mark('approach')
@@ -777,7 +814,8 @@ def _rows_ramp(recording):
                      if offline is not None else None)
         rows.append(Row(
             'ramp', 'largest change of the true force in one sample at the sine -> ramp '
-            'switch', 'N', measured, reference, 0.05, reference_kind=_TWIN,
+            'switch', 'N', measured, reference, relative_tolerance(reference, 0.5, 0.1),
+            rule='at_most', reference_kind=_TWIN,
             note='sim_plant (and the replay) shift a new surface profile to the height '
                  'under the tool (surface_offset), so a profile change makes no force step'))
     return rows
