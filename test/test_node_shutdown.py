@@ -23,7 +23,7 @@ _NOISE = ('Traceback', 'FATAL', 'Exception', '[ERROR]', 'Error:', 'invalid')
 
 
 @pytest.mark.parametrize('executable, needles', [
-    ('force_controller', ('~/tare', 'cmd_vel', 'safety.max_force', 'docs/nodes.md')),
+    ('force_controller', ('~/tare', 'cmd_vel', 'safety.max_force', 'docs/parameters.md')),
     ('sim_plant', ('wrench', 'lockstep', 'plant.stiffness', 'docs/nodes.md')),
     ('design_service', ('~/design', 'design.apply_to', 'docs/nodes.md')),
 ])

@@ -38,8 +38,8 @@ EXECUTOR_ENV = 'FORCECTL_EXECUTOR'
 SPIN_TIMEOUT = 0.1
 """Longest wait of one ``spin_once`` [s]: a signal is acted on within this time."""
 
-_DOCS = ('docs/nodes.md (topics, services, parameter tables, conventions) and docs/safety.md '
-         '(states, faults, what resets them)')
+_DOCS = ('docs/parameters.md (every parameter, what a run-time change does), docs/nodes.md '
+         '(topics, services, conventions) and docs/safety.md (states, faults, what resets them)')
 
 
 def _wants_help(argv):
