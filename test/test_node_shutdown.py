@@ -9,6 +9,7 @@ interrupted in different orders, several times, so the race has many chances.
 """
 
 import os
+import re
 import signal
 import subprocess
 
@@ -40,10 +41,11 @@ def test_node_executables_print_a_usage_on_help_and_exit_0(executable, needles, 
 
 
 def _quiet(output):
-    # A controller whose plant was stopped first reports the silence it then sees: that
-    # line is the watchdog doing its job, not a shutdown error.
+    # A controller reports the silences it sees (its plant stopped first, a DDS start-up
+    # hold on a loaded machine): a fault transition line is the watchdog doing its job, not
+    # a shutdown error.
     return [line for line in output.splitlines() if any(word in line for word in _NOISE)
-            and 'fault sensor_timeout: contact -> fault: no fresh force sample' not in line]
+            and not re.search(r'\]: fault sensor_timeout: \w+ -> fault: no fresh force', line)]
 
 
 @pytest.mark.parametrize('attempt', range(2))
