@@ -141,6 +141,11 @@ BAD_INPUT = [
     (['simulate', '--scenario', 'zigzag'], r'--scenario: invalid choice'),
     (['simulate', '--duration', 'abc'], r'--duration: must be a number'),
     (['simulate', '--duration', '-1'], r'--duration: must be > 0'),
+    (['simulate', '--plot', 'x.jpgg'], r"--plot: must end in an image format, one of .*\.png.* "
+                                       r"\(got 'x\.jpgg'\)"),
+    (['simulate', '--plot', 'no-extension'], r'--plot: must end in an image format'),
+    (['simulate', '--plot', '/nonexistent-dir/x.png'], r'--plot: folder /nonexistent-dir does '
+                                                       r'not exist'),
     (['tune', '--settling-time', '0'], r'--settling-time: must be > 0'),
     (['tune', '--overshoot', 'nan'], r'--overshoot: must be a finite number'),
     ([], r'required: COMMAND'),

@@ -7,7 +7,9 @@ started from the install space (its own site-packages first on ``PYTHONPATH``, t
 index of the install on ``AMENT_PREFIX_PATH``) with the installed ``paper.yaml``.
 """
 
+import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -106,3 +108,74 @@ def test_installed_force_controller_starts_and_stops_on_sigint(workspace):
     finally:
         ros.close()
         procs.close()
+
+
+def _sourced(workspace, command):
+    """Run ``command`` in bash after ``source install/setup.bash``, with no venv on PATH."""
+    env = {key: value for key, value in os.environ.items()
+           if not key.startswith(('AMENT_', 'COLCON_', 'VIRTUAL_ENV'))}
+    env['PATH'] = os.pathsep.join(
+        entry for entry in os.environ.get('PATH', '').split(os.pathsep)
+        if entry and not os.path.exists(os.path.join(entry, 'forcectl')))
+    env.pop('PYTHONPATH', None)
+    return subprocess.run(['bash', '-c', f'source install/setup.bash && {command}'],
+                          cwd=workspace, env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_forcectl_is_on_path_in_a_sourced_workspace(workspace):
+    prefix = workspace / 'install' / 'forcectl_ros'
+    found = _sourced(workspace, 'command -v forcectl')
+    assert found.returncode == 0, found.stdout + found.stderr
+    assert found.stdout.strip() == str(prefix / 'bin' / 'forcectl')
+    assert os.path.realpath(found.stdout.strip()) == str(prefix / 'lib' / 'forcectl_ros' /
+                                                         'forcectl')
+    run = _sourced(workspace, 'forcectl analyze --json && python3 -c "import forcectl_ros; '
+                              'print(forcectl_ros.__file__)"')
+    assert run.returncode == 0, run.stderr
+    document = json.loads(run.stdout[:run.stdout.rindex('}') + 1])
+    assert document['gain_margin'] == pytest.approx(3.581, abs=1e-3)   # installed paper.yaml
+    assert run.stdout.strip().splitlines()[-1].startswith(str(prefix / 'lib'))
+    # The node executables stay where ros2 run looks, not on PATH.
+    assert _sourced(workspace, 'command -v force_controller').returncode == 1
+
+
+def _params_files_in(text):
+    return re.findall(r'--params-file\s+\\?\s*(install/\S+)', text)
+
+
+@pytest.mark.parametrize('page', ['README.md', 'docs/nodes.md'])
+def test_the_driver_swap_command_names_a_file_the_workspace_has(workspace, page):
+    paths = _params_files_in(open(os.path.join(REPO, page), encoding='utf-8').read())
+    assert paths, f'no install/... --params-file in {page}'
+    for path in paths:
+        assert (workspace / path).is_file(), path
+
+
+DEPRECATED = 'ROS_' + 'LOCALHOST_ONLY'
+SETS_IT = re.compile(DEPRECATED + r"""\s*(=|:=)|\[['"]""" + DEPRECATED + r"""['"]\]\s*=|"""
+                     r"""(setenv|setdefault)\(\s*['"]""" + DEPRECATED + r'|export\s+' +
+                     DEPRECATED)
+
+
+def test_nothing_in_the_tree_uses_the_deprecated_discovery_variable():
+    # Jazzy's setting is ROS_AUTOMATIC_DISCOVERY_RANGE; the old one warns on every start.
+    offenders = []
+    for name in _package_files():
+        try:
+            text = open(os.path.join(REPO, name), encoding='utf-8').read()
+        except UnicodeDecodeError:
+            continue
+        for number, line in enumerate(text.splitlines(), start=1):
+            documented = name.endswith(('.md', '.rst', '.txt', '.yaml', '.xml'))
+            if DEPRECATED in line and (documented or SETS_IT.search(line)):
+                offenders.append(f'{name}:{number}: {line.strip()}')
+    assert offenders == []
+
+
+def test_the_nodes_get_the_jazzy_discovery_setting_never_the_deprecated_one():
+    from forcectl_ros.tools.processes import private_environment
+
+    env = private_environment(17, base={DEPRECATED: '1', 'PATH': '/bin'})
+    assert env['ROS_DOMAIN_ID'] == '17'
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert DEPRECATED not in env

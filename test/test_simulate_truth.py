@@ -198,3 +198,14 @@ def test_force_error_sign_is_f_d_minus_f_everywhere(capsys, slope):
     status, out, _ = _run(capsys, 'design', '--json', '--set', f'surface.slope={slope}')
     check = json.loads(out)['check']
     assert check['steady_state_error'] * sign > 0.9 * check['max_force_error']
+
+
+def test_simulate_says_where_the_csv_and_the_plot_went(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    status, out, err = _run(capsys, 'simulate', '--duration', '0.5', '--csv', 'run.csv',
+                            '--plot', 'run.svg')
+    assert status == 0, err
+    lines = out.splitlines()
+    assert f'CSV written to {tmp_path / "run.csv"} (501 rows: t,setpoint,' in out
+    assert lines[-1] == f'plot written to {tmp_path / "run.svg"}'
+    assert (tmp_path / 'run.svg').read_text().lstrip().startswith('<?xml')

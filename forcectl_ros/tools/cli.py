@@ -1,5 +1,9 @@
 """
-The ``forcectl`` command line: analyze, design, tune, simulate, report, demo, faults, bench.
+The ``forcectl`` command line: analyze, design, tune, simulate, report, demo, and the plugins.
+
+The plugins (:data:`_PLUGINS`: ``sim``, ``faults``, ``bench``, ``identify``, ``record``)
+are modules with ``add_arguments(parser)`` and ``run(args) -> exit status``, imported only
+when their command is asked for; a new sub-command is one more entry there.
 
 Every sub-command that computes reads the one parameter schema
 (:mod:`forcectl_ros.base.params`): ``--params FILE`` (default ``config/paper.yaml``)
@@ -45,6 +49,8 @@ EXIT_FAILURE = 1
 EXIT_USAGE = 2
 
 _PLUGINS = {
+    'sim': ('forcectl_ros.tools.sim_up',
+            'the three nodes running in simulation until Ctrl-C, for you to talk to'),
     'faults': ('forcectl_ros.tools.faults',
                'fault-injection scenarios against the supervised controller'),
     'bench': ('forcectl_ros.tools.bench',

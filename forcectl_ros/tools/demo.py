@@ -36,13 +36,11 @@ lines.  :mod:`forcectl_ros.tools.demo_phase` says how to add a phase.
 
 import math
 import os
-import shutil
 import signal
-import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -56,6 +54,8 @@ from .demo_phase import (
     relative_tolerance,
     rows_html,
 )
+from .processes import NodeProcess, demo_domain_id, private_environment, ros_value, stop_all
+from .processes import executable as _executable
 
 __all__ = ['DemoError', 'DemoTiming', 'NodeProcess', 'stop_all', 'run_demo', 'demo_domain_id',
            'PHASES', 'select_phases', 'node_faults', 'diagnostic_records', 'offline_twin']
@@ -103,122 +103,6 @@ class DemoTiming:
         """Shorter phases (tests): about 10 s of simulated time."""
         return cls(settle=0.5, step=1.5, sine_periods=2.0, ramp=1.8, ramp_designed=1.2,
                    average=0.5)
-
-
-def demo_domain_id(pid=None):
-    """
-    Return the private ROS domain of a demo run: ``FORCECTL_DEMO_DOMAIN`` or from the pid.
-
-    The ids 1..100 are inside the range every RMW accepts and avoid the default 0; the
-    caller's own ``ROS_DOMAIN_ID`` (a test session, a running system) is skipped.
-    """
-    override = os.environ.get('FORCECTL_DEMO_DOMAIN')
-    if override:
-        return int(override)
-    domain = 1 + (os.getpid() if pid is None else pid) % 100
-    if os.environ.get('ROS_DOMAIN_ID') == str(domain):
-        domain = 1 + domain % 100
-    return domain
-
-
-def _executable(name):
-    here = os.path.join(os.path.dirname(sys.executable), name)
-    if os.path.isfile(here) and os.access(here, os.X_OK):
-        return here
-    found = shutil.which(name)
-    if not found:
-        raise DemoError(f'{name}: executable not found next to {sys.executable} nor on PATH '
-                        '(run `make venv` or `pip install -e .`)')
-    return found
-
-
-@dataclass
-class NodeProcess:
-    """
-    One node executable run in its own process group, output in a log file.
-
-    Attributes
-    ----------
-    name : str
-    command : list of str
-    log_path : str
-    process : subprocess.Popen or None
-    """
-
-    name: str
-    command: list
-    log_path: str
-    process: object = None
-    _log: object = field(default=None, repr=False)
-
-    def start(self, env):
-        """Start the process (new session: its own process group)."""
-        self._log = open(self.log_path, 'w', encoding='utf-8')  # noqa: SIM115 - kept open
-        self.process = subprocess.Popen(self.command, stdout=self._log,
-                                        stderr=subprocess.STDOUT, env=env,
-                                        start_new_session=True)
-
-    def alive(self):
-        """Return True while the process runs."""
-        return self.process is not None and self.process.poll() is None
-
-    def tail(self, lines=6):
-        """Return the last ``lines`` lines of its log."""
-        try:
-            with open(self.log_path, encoding='utf-8', errors='replace') as stream:
-                text = stream.read().splitlines()
-        except OSError:
-            return []
-        return [line for line in text if line.strip()][-lines:]
-
-    def failure(self):
-        """Describe the exit of a dead process, with its last log lines."""
-        code = self.process.returncode if self.process is not None else None
-        tail = '\n    '.join(self.tail()) or '(no output)'
-        return f'{self.name} exited with status {code}; last lines of {self.log_path}:\n' \
-               f'    {tail}'
-
-    def signal(self, sig):
-        """Send ``sig`` to the process group if the process still runs."""
-        if self.alive():
-            try:
-                os.killpg(self.process.pid, sig)
-            except ProcessLookupError:
-                pass
-
-    def close_log(self):
-        """Close the log file."""
-        if self._log is not None:
-            self._log.close()
-            self._log = None
-
-
-def stop_all(processes, timeout=3.0):
-    """
-    Stop the processes' groups together: SIGINT, then SIGTERM, then SIGKILL.
-
-    Parameters
-    ----------
-    processes : sequence of NodeProcess
-    timeout : float
-        Wait after SIGINT [s]; 2 s more after SIGTERM and after SIGKILL.
-    """
-    for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
-        running = [p for p in processes if p.alive()]
-        if not running:
-            break
-        for process in running:
-            process.signal(sig)
-        deadline = time.monotonic() + wait
-        for process in running:
-            try:
-                process.process.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-    for process in processes:
-        if process.process is not None and process.process.poll() is None:
-            process.process.wait()
-        process.close_log()
 
 
 class _Recorder:
@@ -1048,17 +932,7 @@ def _plant_overrides(params_file, items):
     for key in values:
         if key not in keys:
             raise ParameterError(key, 'not a sim_plant parameter (--plant-set)')
-    return [f'{key}:={_ros_value(merged[key])}' for key in values]
-
-
-def _ros_value(value):
-    if isinstance(value, bool):
-        return 'true' if value else 'false'
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, (list, tuple)):
-        return '[' + ', '.join(_ros_value(item) for item in value) + ']'
-    return str(value)
+    return [f'{key}:={ros_value(merged[key])}' for key in values]
 
 
 def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
@@ -1068,12 +942,7 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
     from std_srvs.srv import SetBool
 
     domain = demo_domain_id()
-    env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = str(domain)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    env.setdefault('ROS_LOG_DIR', os.path.join(out_dir, 'logs', 'ros'))
-    env['PYTHONUNBUFFERED'] = '1'
+    env = private_environment(domain, log_dir=os.path.join(out_dir, 'logs', 'ros'))
     logs = os.path.join(out_dir, 'logs')
     os.makedirs(logs, exist_ok=True)
     lockstep = 'true' if args.lockstep else 'false'
