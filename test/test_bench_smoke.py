@@ -66,6 +66,18 @@ def test_other_sections(document):
     assert machine['cores'] >= 1 and machine['cpu'] and len(machine['load_average']) == 3
 
 
+def test_identification_keys(document):
+    section = document['identification']
+    case = section['cases'][0]
+    assert case['name'] == 'paper' and case['status'] == 'done'
+    for key in ('stiffness_error_percent', 'delay_error_ms', 'robot_time_constant_error_percent',
+                'gain_margin_error_percent', 'max_deviation_percent'):
+        assert isinstance(case[key], float) and math.isfinite(case[key]), key
+    assert case['csv']['same_as_in_memory'] is True
+    assert case['relay']['valid'] is True
+    assert section['timing']['samples'] == 4999 and section['timing']['identify_s_median'] > 0
+
+
 def test_two_hosts_keys(document):
     section = document['two_hosts']
     if 'skipped' in section:

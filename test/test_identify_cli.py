@@ -83,6 +83,19 @@ def test_bag_reads_like_the_csv(record, tmp_path, storage, command_type):
                                       else 'receive order')
 
 
+def test_twist_pairing_survives_late_commands_and_losses(record, tmp_path):
+    """A command received after the next sample still answers its own; a lost one holds."""
+    rows = slice(0, 1500)
+    t, u, f = record.t[rows], record.command[rows], record.force[rows]
+    rng = np.random.default_rng(4)
+    late = np.where(rng.random(len(t)) < 0.05, 1.4e-3, 2e-4)    # 5 % after the next sample
+    received = np.maximum.accumulate(t + late + 1e-9 * np.arange(len(t)))    # in order
+    bag = str(tmp_path / 'bag')
+    write_series(bag, t, u, f, command_delay=received - t)
+    series = read_series(bag)
+    np.testing.assert_array_equal(series.command, u)
+
+
 def test_cli_bag_and_write_params_round_trip(capsys, record, tmp_path):
     bag = str(tmp_path / 'bag')
     write_series(bag, record.t, record.command, record.force)

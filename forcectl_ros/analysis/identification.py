@@ -118,6 +118,11 @@ class IdentificationSettings:
         sensor is absorbed; 0 = a constant offset only.
     max_gap : float
         A time step longer than this splits the record [s], > 0.
+    max_residual_ratio : float
+        Largest RMS of the residual as a multiple of the sensor noise estimated from the
+        force's second differences (a model that fits leaves the noise, 1.0); above it the
+        fit is not used: the commands were not applied as recorded, or the loop is not
+        this model.  0 = no check (a sensor whose own filter colours its noise).
     tau_range : tuple of float
         Search interval of ``tau`` [s].
     """
@@ -127,6 +132,7 @@ class IdentificationSettings:
     max_delay: float = 0.05
     drift_time: float = 0.0
     max_gap: float = 0.05
+    max_residual_ratio: float = 1.5
     tau_range: tuple = (0.001, 1.0)
 
     def __post_init__(self):
@@ -138,6 +144,7 @@ class IdentificationSettings:
         _number('identify.max_delay', self.max_delay, positive=True)
         _number('identify.drift_time', self.drift_time, nonnegative=True)
         _number('identify.max_gap', self.max_gap, positive=True)
+        _number('identify.max_residual_ratio', self.max_residual_ratio, nonnegative=True)
         low, high = (_number('tau_range', value, positive=True) for value in self.tau_range)
         if not low < high:
             raise ParameterError('tau_range', f'must be increasing (got {self.tau_range!r})')
@@ -148,13 +155,15 @@ class IdentificationSettings:
         Build from a parameter mapping.
 
         Reads ``safety.contact_threshold``, ``identify.robot_model``,
-        ``identify.max_delay``, ``identify.drift_time`` and ``identify.max_gap``.
+        ``identify.max_delay``, ``identify.drift_time``, ``identify.max_gap`` and
+        ``identify.max_residual_ratio``.
         """
         values = dict(contact_threshold=float(params['safety.contact_threshold']),
                       robot=str(params['identify.robot_model']),
                       max_delay=float(params['identify.max_delay']),
                       drift_time=float(params['identify.drift_time']),
-                      max_gap=float(params['identify.max_gap']))
+                      max_gap=float(params['identify.max_gap']),
+                      max_residual_ratio=float(params['identify.max_residual_ratio']))
         values.update(overrides)
         return cls(**values)
 
@@ -176,6 +185,11 @@ class Identification:
     rms_percent : float
         ``rms`` as a percentage of the measured force range (max - min) of the fitted
         samples [%].
+    noise_std : float
+        Sensor noise estimated from the second differences of the fitted force samples
+        (robust: median absolute deviation; the smooth signal hardly enters) [N].
+    residual_ratio : float
+        ``rms / noise_std``: about 1 when the model explains all but the noise.
     samples : int
         Samples in the fit (in contact, after each segment's warm-up).
     segments : int
@@ -204,6 +218,8 @@ class Identification:
     offset_std: float
     rms: float
     rms_percent: float
+    noise_std: float
+    residual_ratio: float
     samples: int
     segments: int
     excited: bool
@@ -638,6 +654,8 @@ def identify(t, command, force, settings=None, **options):
         scale = np.sqrt(np.diag(sub))
         corr = sub / np.outer(scale, scale)
     rms = float(math.sqrt(residual @ residual / len(residual)))
+    noise = _noise_std(problem)
+    ratio = rms / noise if noise > 0.0 else math.inf
     span = float(np.ptp(problem.y))
     rms_percent = 100.0 * rms / span if span > 0.0 else math.inf
     sd_k, sd_t, sd_tau = float(std[2]), float(std[0]), float(std[1])
@@ -660,18 +678,46 @@ def identify(t, command, force, settings=None, **options):
                        f'{settings.max_delay:g} s')
     if tau <= 1.001 * low or tau >= 0.999 * high:
         reasons.append(f'robot time constant at the search bound {tau:.3g} s')
-    excited = not reasons
-    reason = '' if excited else 'not excited: ' + '; '.join(reasons)
+    limit = settings.max_residual_ratio
+    mismatch = limit > 0.0 and not ratio <= limit
+    excited = not reasons and not mismatch
+    if mismatch:
+        reason = (f'model mismatch: the residual RMS {rms:.3g} N is {ratio:.2g} times the '
+                  f'sensor noise {noise:.3g} N (above identify.max_residual_ratio {limit:g}): '
+                  'the commands were not applied as recorded (latency jitter, a late robot), '
+                  'the contact is not linear, or the loop has other dynamics')
+        if reasons:
+            reason += '; also ' + '; '.join(reasons)
+    else:
+        reason = '' if excited else 'not excited: ' + '; '.join(reasons)
     fitted = np.full(len(t), np.nan)
     fitted[problem.rows] = fitted_rows
     measured = np.where(problem.use, f, np.nan)
     return Identification(
         stiffness=stiffness, delay=delay, robot_time_constant=tau, offset=offset,
         stiffness_std=sd_k, delay_std=sd_t, robot_time_constant_std=sd_tau,
-        offset_std=offset_std, rms=rms, rms_percent=rms_percent, samples=n,
+        offset_std=offset_std, rms=rms, rms_percent=rms_percent, noise_std=noise,
+        residual_ratio=ratio, samples=n,
         segments=n_seg, excited=excited, reason=reason, robot=settings.robot,
         correlation=tuple(tuple(float(c) for c in row) for row in corr),
         t=t, measured=measured, fitted=fitted)
+
+
+def _noise_std(problem):
+    """Sensor noise from the second differences of consecutive fitted samples (robust)."""
+    pieces = []
+    for index, _ in problem._segment_rows:
+        rows = problem.rows[index]
+        consecutive = np.diff(rows) == 1
+        f = problem.f[rows]
+        d2 = np.diff(f, 2)
+        keep = consecutive[:-1] & consecutive[1:]
+        pieces.append(d2[keep])
+    d2 = np.concatenate(pieces) if pieces else np.zeros(0)
+    if d2.size < 10:
+        return math.nan
+    mad = float(np.median(np.abs(d2 - np.median(d2))))
+    return mad / 0.6744897501960817 / math.sqrt(6.0)
 
 
 def _empty(settings, t, f, reason, samples=0):
@@ -679,7 +725,8 @@ def _empty(settings, t, f, reason, samples=0):
     return Identification(
         stiffness=nan, delay=nan, robot_time_constant=nan, offset=nan, stiffness_std=nan,
         delay_std=nan, robot_time_constant_std=nan, offset_std=nan, rms=nan,
-        rms_percent=nan, samples=int(samples), segments=0, excited=False, reason=reason,
+        rms_percent=nan, noise_std=nan, residual_ratio=nan, samples=int(samples), segments=0,
+        excited=False, reason=reason,
         robot=settings.robot, t=t, measured=f, fitted=np.full(len(t), np.nan))
 
 

@@ -112,7 +112,7 @@ _AC = {ANALYSIS, DESIGN, CONTROLLER}
 _AS = {ANALYSIS, DESIGN, PLANT}
 _ACS = {ANALYSIS, DESIGN, CONTROLLER, PLANT}
 _CS = {CONTROLLER, PLANT}
-_I = {ANALYSIS}
+_I = {ANALYSIS, CONTROLLER}
 
 _SPECS = [
     # --- plant (robot + environment) -------------------------------------------------------
@@ -212,6 +212,9 @@ _SPECS = [
     _p('identify.seed', int, 1, 'Seed of the PRBS.', ge=0, scopes=_I),
     _p('identify.hold_tangential', bool, True,
        'Stop the tangential motion while the excitation runs.', scopes=_I),
+    _p('identify.apply', bool, False,
+       "Set the identified plant.* as the controller's parameters after ~/identify.",
+       scopes=_I),
     _p('identify.robot_model', str, 'zoh',
        'Robot model of the fit: zoh = a physical robot (the held command, exact), euler = '
        'the forward-Euler robot of sim_plant and forcectl simulate.', choices=('zoh', 'euler'),
@@ -224,6 +227,13 @@ _SPECS = [
        'of a moving task), 0 = a constant offset [s].', ge=0.0, scopes=_I),
     _p('identify.max_gap', float, 0.05,
        'A gap between samples longer than this splits the record [s].', gt=0.0, scopes=_I),
+    _p('identify.max_residual_ratio', float, 1.5,
+       "Largest residual RMS of the fit as a multiple of the sensor noise (from the force's "
+       'second differences); above it the model does not explain the data, 0 = no check [-].',
+       ge=0.0, scopes=_I),
+    _p('design.plant_from', str, '',
+       'Node whose plant.* parameters the design service reads before each design (e.g. '
+       'force_controller after ~/identify), empty = its own.', scopes={DESIGN}),
     # --- ROS interface: axes, frames, commands ------------------------------------------------
     _p('axis.normal', str, 'x', 'Axis of the normal force and velocity.',
        choices=('x', 'y', 'z'), scopes=_CS),

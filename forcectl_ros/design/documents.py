@@ -29,7 +29,8 @@ from .speed_design import design
 from .tuning import tune
 
 __all__ = ['TABLE1', 'analysis_summary', 'design_summary', 'tuning_summary',
-           'simulation_summary', 'identification_summary', 'IDENTIFIED_KEYS']
+           'simulation_summary', 'identification_summary', 'refusal_document',
+           'IDENTIFIED_KEYS']
 
 TABLE1 = {
     'P': {'kp': 0.002229, 'kd': 0.0, 'ki': 0.0, 'settling_time': 0.88, 'overshoot': 14.8},
@@ -277,7 +278,8 @@ def identification_summary(result, *, excitation=None, source=None):
         values, flat keys; ``None`` when the data did not excite the loop),
         ``uncertainty`` (the same keys and ``offset``: standard uncertainties),
         ``offset`` (``F0`` [N]), ``fit.rms_percent``, ``fit.samples``, ``fit.excited``,
-        ``fit.reason``, ``fit.robot_model``, ``fit.rms`` [N], ``fit.segments``,
+        ``fit.reason``, ``fit.robot_model``, ``fit.rms`` [N], ``fit.noise_std`` [N] and
+        ``fit.residual_ratio`` (the residual against the sensor noise), ``fit.segments``,
         ``fit.correlation`` (of K, T, tau), ``margins`` (of the configured gains on the
         identified plant: continuous with the exact delay, ``discrete`` as the law runs,
         ``gain_margin_std``, and ``configured``: the same on the configured plant),
@@ -308,6 +310,8 @@ def identification_summary(result, *, excitation=None, source=None):
         'fit.reason': fit.reason,
         'fit.robot_model': fit.robot,
         'fit.rms': fit.rms,
+        'fit.noise_std': fit.noise_std,
+        'fit.residual_ratio': fit.residual_ratio,
         'fit.segments': int(fit.segments),
         'fit.correlation': [list(row) for row in fit.correlation] if excited else None,
         'margins': None,
@@ -336,3 +340,21 @@ def identification_summary(result, *, excitation=None, source=None):
     if source is not None:
         document['source'] = source
     return document
+
+
+def refusal_document(reason):
+    """
+    Build the identification document of a request that could not run (``~/identify``).
+
+    The keys of :func:`identification_summary` with no values, ``fit.excited`` false and
+    ``fit.reason`` ``'refused: <reason>'``, so one parser reads every reply.
+    """
+    return {
+        **{key: None for key in IDENTIFIED_KEYS},
+        'uncertainty': {key: None for key in (*IDENTIFIED_KEYS, 'offset')},
+        'offset': None, 'fit.rms_percent': None, 'fit.samples': 0, 'fit.excited': False,
+        'fit.reason': f'refused: {reason}', 'fit.robot_model': None, 'fit.rms': None,
+        'fit.noise_std': None, 'fit.residual_ratio': None,
+        'fit.segments': 0, 'fit.correlation': None, 'margins': None, 'critical': None,
+        'relay': None, 'refused': reason,
+    }

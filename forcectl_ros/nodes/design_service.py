@@ -15,11 +15,17 @@ The reply's document then holds ``"applied": {"node", "successful", "reason",
 "parameters"}`` and ``success`` is false if the push was refused or timed out.
 The service callback is a coroutine: it awaits the push on a reentrant
 callback group, so the executor keeps spinning meanwhile (no deadlock).
+
+With ``design.plant_from`` set to a node name (e.g. ``force_controller``, after its
+``~/identify`` with ``identify.apply``) the service first reads that node's
+``plant.stiffness``, ``plant.delay`` and ``plant.robot_time_constant`` through its
+standard ``get_parameters`` service and designs on them; the reply's document holds
+``"plant_from": {"node", "parameters"}``, and ``success`` is false if they could not be read.
 """
 
 import time
 
-from rcl_interfaces.srv import SetParametersAtomically
+from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -30,7 +36,7 @@ from std_srvs.srv import Trigger
 from ..base.errors import ForceCtlError, InfeasibleDesignError
 from ..base.jsonio import to_json
 from ..base.params import DESIGN, resolve
-from ..design.documents import design_summary
+from ..design.documents import IDENTIFIED_KEYS, design_summary
 from .ros_params import NodeParameters
 from .runner import run
 
@@ -58,6 +64,7 @@ class DesignServiceNode(Node):
         self._schema = NodeParameters(self, DESIGN)
         self._push_group = ReentrantCallbackGroup()
         self._push_clients = {}
+        self._get_clients = {}
         self.last_latency = float('nan')
         self._service = self.create_service(
             Trigger, '~/design', self._on_design,
@@ -74,7 +81,26 @@ class DesignServiceNode(Node):
 
     async def _on_design(self, request, response):
         start = time.perf_counter()
-        params = resolve(dict(self._schema.params))  # every key, defaults outside the scope
+        values = dict(self._schema.params)  # every key, defaults outside the scope
+        source = self._schema.params['design.plant_from']
+        plant_from = None
+        if source:
+            ok, fetched = await self._fetch(source, IDENTIFIED_KEYS)
+            if not ok:
+                response.success = False
+                response.message = f'error: design.plant_from: {fetched}'
+                self.get_logger().error(f'design: {response.message}')
+                self.last_latency = time.perf_counter() - start
+                return response
+            values.update(fetched)
+            plant_from = {'node': source, 'parameters': fetched}
+        try:
+            params = resolve(values)
+        except ForceCtlError as error:
+            response.success = False
+            response.message = f'error: design.plant_from {source}: {error}'
+            self.last_latency = time.perf_counter() - start
+            return response
         try:
             document = design_summary(params)
         except InfeasibleDesignError as error:
@@ -90,6 +116,8 @@ class DesignServiceNode(Node):
             self.last_latency = time.perf_counter() - start
             return response
         response.success = True
+        if plant_from is not None:
+            document['plant_from'] = plant_from
         target = params['design.apply_to']
         if target:
             gains = document['gains']
@@ -139,6 +167,28 @@ class DesignServiceNode(Node):
             return await waiter
         finally:
             self.destroy_timer(timer)
+
+    async def _fetch(self, target, names):
+        """Read ``names`` (double parameters) of ``target``; return ``(ok, values or reason)``."""
+        client = self._get_clients.get(target)
+        if client is None:
+            client = self.create_client(GetParameters, f'{target}/get_parameters',
+                                        callback_group=self._push_group)
+            self._get_clients[target] = client
+        if not await self._until(client.service_is_ready, PUSH_TIMEOUT):
+            return False, (f'node {target!r} has no parameter service '
+                           f'({client.srv_name} not available after {PUSH_TIMEOUT:g} s)')
+        future = client.call_async(GetParameters.Request(names=list(names)))
+        if not await self._until(future.done, PUSH_TIMEOUT):
+            client.remove_pending_request(future)
+            return False, f'{client.srv_name} did not answer within {PUSH_TIMEOUT:g} s'
+        answers = future.result().values
+        values = {}
+        for name, value in zip(names, answers):
+            if value.type != Parameter.Type.DOUBLE.value:
+                return False, f'{target} has no double parameter {name}'
+            values[name] = float(value.double_value)
+        return True, values
 
     async def _push(self, target, values):
         client = self._client(target)

@@ -37,7 +37,10 @@ Services
 ``~/enable`` (std_srvs/SetBool), ``~/tare`` (std_srvs/Trigger: average the next
 ``sensor.tare_samples`` samples as the bias; refused in a fault, in contact and
 above ``safety.contact_threshold``), ``~/reset`` (std_srvs/Trigger: clear a
-latched fault; refused, with the reason, while its cause persists).
+latched fault; refused, with the reason, while its cause persists), ``~/identify``
+(std_srvs/Trigger: excite the loop in contact, fit K, T and tau, answer with the
+``forcectl identify --json`` document; with ``identify.apply`` set the identified
+``plant.*``; :mod:`forcectl_ros.nodes.identify_service`).
 
 Timing
 ------
@@ -71,6 +74,7 @@ from ..base.errors import ParameterError
 from ..base.params import CONTROLLER, specs_for
 from ..runtime.control_law import ControlLawSettings, ForceControlLaw
 from ..runtime.supervisor import SafetySettings, Supervisor
+from .identify_service import IdentifyService
 from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, axis_reader, set_stamp
 from .ros_params import NodeParameters
 from .runner import run
@@ -265,6 +269,7 @@ class ForceControllerNode(Node):
         self.create_service(SetBool, '~/enable', self._on_enable)
         self.create_service(Trigger, '~/tare', self._on_tare)
         self.create_service(Trigger, '~/reset', self._on_reset)
+        self._identify = IdentifyService(self)   # ~/identify, on a thread of its own
         # Event mode: the watchdog is due safety.wrench_timeout after the newest sample that
         # fed the supervisor's watchdog (Supervisor.watchdog_time: accepted, with a stamp that
         # continues the timeline; a dropped or badly stamped sample feeds nothing). The tick
@@ -303,6 +308,11 @@ class ForceControllerNode(Node):
         return self._schema.params
 
     @property
+    def stamp_epoch(self):
+        """Header stamp of the first sample [s] (stamps reach the core relative to it)."""
+        return None if self._stamp_epoch_ns is None else self._stamp_epoch_ns * 1e-9
+
+    @property
     def state(self):
         """Supervisor state: ``disabled``, ``approach``, ``contact`` or ``fault``."""
         return self.supervisor.state
@@ -320,7 +330,9 @@ class ForceControllerNode(Node):
     def _check(self, params, changed):
         reference = getattr(self, '_gate_reference', None)   # None at start
         check_envelope(params, changed, reference)
-        check_gain_margin(params, changed, reference)
+        identify = getattr(self, '_identify', None)
+        if identify is None or not identify.applying:  # an identified plant is a measurement
+            check_gain_margin(params, changed, reference)
         # Build the new settings now so that their own checks can refuse the change.
         ControlLawSettings.from_params(params)
         self._safety_settings(params)
@@ -453,6 +465,8 @@ class ForceControllerNode(Node):
             self._state_pub.publish(state)
         if command.state != self._last_state or command.fault != self._last_fault:
             self._log_transitions()
+        if self._identify.busy:
+            self._identify.on_sample()
 
     def _log_transitions(self):
         supervisor = self.supervisor
@@ -469,6 +483,13 @@ class ForceControllerNode(Node):
                 logger.error(f'fault {change.fault}: {text}')
             else:
                 logger.info(text)
+
+    def destroy_node(self):
+        """Stop the ``~/identify`` thread, then destroy the node."""
+        identify = getattr(self, '_identify', None)
+        if identify is not None:
+            identify.close()
+        return super().destroy_node()
 
     # -------------------------------------------------------------- services
     def _on_enable(self, request, response):

@@ -903,7 +903,8 @@ class Supervisor:
         Start an identification experiment (:class:`forcectl_ros.runtime.excitation.Excitation`).
 
         Only while enabled, in contact, without a fault, with the raw force above
-        ``contact_threshold`` and no other experiment running.  From the next sample on
+        ``contact_threshold``, the filtered force within half the excitation's force bound
+        of the set-point, and no other experiment running.  From the next sample on
         the excitation shapes the command; it ends by itself after its duration and
         aborts (the PID resumes through the rate limit) beyond its force bound, on a
         fault, on leaving contact, on disable, on a stamp discontinuity or a
@@ -929,9 +930,14 @@ class Supervisor:
             return False, 'the force is below the contact threshold'
         if self._excitation is not None and self._excitation.active:
             return False, 'an identification is already running'
+        law = self._law
+        settled = 0.5 * excitation.settings.max_force_deviation
+        if not abs(law.filtered_force - law.setpoint) <= settled:
+            return False, (f'the filtered force {law.filtered_force:.2f} N is not settled at '
+                           f'the set-point {law.setpoint:g} N (within {settled:g} N, half of '
+                           'identify.max_force_deviation)')
         if time is None:
             time = self._last_stamp - self._skipped if self._last_stamp is not None else 0.0
-        law = self._law
         steady = law.gains[0] * law.error + law.integral   # the PID without its noisy D
         excitation.start(time, law.setpoint, steady, law.settings.filter_time_constant)
         self._excitation = excitation

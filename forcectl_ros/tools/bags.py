@@ -17,8 +17,9 @@ Reading (:func:`read_series`) turns a bag into the rows of ``forcectl identify``
   (``Vector3Stamped``, already the normal command, stamped with its wrench sample:
   paired exactly).  A ``Twist`` carries no stamp: the command answering sample ``k``
   is the last one the bag received before sample ``k + 1`` (receive order, so it
-  works in real time and in lockstep alike; a command later than one sample period
-  counts for the next sample, as it does on the robot).
+  works in real time and in lockstep alike), with the index offset between the two
+  streams median-filtered so that a command the bag received just after the next sample
+  still answers its own (:func:`_pair_by_receive_order`).
 """
 
 import importlib
@@ -212,7 +213,6 @@ def read_series(path, *, wrench_topic='wrench', cmd_topic='cmd_vel', axis='x',
     w_log = np.asarray(w_log, dtype=np.int64)
     stamps = np.asarray(w_stamp, dtype=np.int64)
     times_ns = np.where(stamps > 0, stamps, w_log)      # receive time for an unset stamp
-    order = np.argsort(w_log, kind='stable')          # receive order
     forces = np.asarray(w_force, dtype=float)
     values = np.asarray(c_value, dtype=float)
     if command_type.endswith('Vector3Stamped'):
@@ -220,14 +220,8 @@ def read_series(path, *, wrench_topic='wrench', cmd_topic='cmd_vel', axis='x',
         commands = np.array([by_stamp.get(key, math.nan) for key in times_ns.tolist()])
         pairing = 'stamp'
     else:
-        c_log = np.asarray(c_log, dtype=np.int64)
-        c_order = np.argsort(c_log, kind='stable')
-        c_sorted, v_sorted = c_log[c_order], values[c_order]
-        next_log = np.append(w_log[order][1:], np.iinfo(np.int64).max)
-        index = np.searchsorted(c_sorted, next_log, side='left') - 1
-        paired = np.where(index >= 0, v_sorted[np.maximum(index, 0)], math.nan)
-        commands = np.empty(len(order))
-        commands[order] = paired
+        commands, disagree = _pair_by_receive_order(w_log, np.asarray(c_log, dtype=np.int64),
+                                                    values)
         pairing = 'receive order'
     origin_ns = int(np.min(times_ns))
     times = (times_ns - origin_ns) * 1e-9
@@ -237,8 +231,52 @@ def read_series(path, *, wrench_topic='wrench', cmd_topic='cmd_vel', axis='x',
             'command_messages': int(len(c_log)), 'pairing': pairing,
             'paired': int(np.count_nonzero(np.isfinite(commands))),
             'time_origin': origin}
+    if pairing == 'receive order':
+        info['pairing_outliers'] = disagree
+        if disagree > 0.05:
+            info['pairing_warning'] = (
+                f'{100 * disagree:.0f} % of the commands were received out of step with the '
+                'samples (a lockstep run faster than real time, or a loaded recorder): the '
+                "pairing may be off by a sample; record the controller's ~/state and pass "
+                '--cmd-topic /force_controller/state for an exact pairing')
     return BagSeries(t=times, command=commands, force=forces, wrench_topic=wrench,
                      command_topic=command, command_type=command_type, info=info)
+
+
+def _pair_by_receive_order(w_log, c_log, values, window=101):
+    """
+    Return the command answering each wrench sample, from the receive times alone.
+
+    Command ``j`` nominally answers the last sample received before it, ``i(j)``.  In a
+    burst the recorder can receive a sample before the command answering the one
+    before it; such an inversion shows as an outlier of the index offset ``i(j) - j``,
+    which is therefore median-filtered over ``window`` commands (one command per sample,
+    the controller's event mode, gives a constant offset between losses).  Sample ``k``
+    gets the last command paired with it, or holds the one before (``nan`` before the
+    first command).  Also returns the share of commands whose own offset disagrees with
+    the filtered one (a few per cent in a real-time run; many: the receive times do not
+    order the two streams).
+    """
+    w_order = np.argsort(w_log, kind='stable')
+    c_order = np.argsort(c_log, kind='stable')
+    w_sorted, c_sorted, v_sorted = w_log[w_order], c_log[c_order], values[c_order]
+    nominal = np.searchsorted(w_sorted, c_sorted, side='right') - 1
+    offset = nominal - np.arange(len(c_sorted))
+    half = window // 2
+    padded = np.pad(offset, half, mode='edge')
+    smooth = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1), axis=1)
+    partner = np.arange(len(c_sorted)) + np.round(smooth).astype(np.int64)
+    commands_sorted = np.full(len(w_sorted), np.nan)
+    valid = (partner >= 0) & (partner < len(w_sorted))
+    commands_sorted[partner[valid]] = v_sorted[valid]      # the last one wins
+    filled = np.isfinite(commands_sorted)
+    index = np.where(filled, np.arange(len(w_sorted)), -1)
+    np.maximum.accumulate(index, out=index)                # hold the previous command
+    held = np.where(index >= 0, commands_sorted[np.maximum(index, 0)], np.nan)
+    commands = np.empty(len(w_sorted))
+    commands[w_order] = held
+    outliers = float(np.mean(offset != np.round(smooth))) if len(offset) else 0.0
+    return commands, outliers
 
 
 def _one_line(error):
@@ -265,6 +303,8 @@ def write_series(path, t, command, force, *, storage='mcap', command_type='Twist
     command_type : {'Twist', 'TwistStamped', 'Vector3Stamped'}
     axis : str
     force_sign : float
+    command_delay : float or array_like
+        Receive time of each command after its sample [s] (one per row allowed).
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -288,13 +328,14 @@ def write_series(path, t, command, force, *, storage='mcap', command_type='Twist
     msgtype = f'geometry_msgs/msg/{command_type}'
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     base_ns = 1_700_000_000 * 1_000_000_000
-    delay_ns = int(round(command_delay * 1e9))
+    delays = np.broadcast_to(np.round(np.asarray(command_delay, float) * 1e9).astype(np.int64),
+                             np.shape(t))
     with Writer(path, version=9, storage_plugin=plugin) as writer:
         w_conn = writer.add_connection(wrench_topic, WRENCH_TYPE, typestore=store)
         c_conn = writer.add_connection(cmd_topic, msgtype, typestore=store)
         zero = vector(x=0.0, y=0.0, z=0.0)
-        for ti, ui, fi in zip(np.asarray(t, float), np.asarray(command, float),
-                              np.asarray(force, float)):
+        for ti, ui, fi, delay_ns in zip(np.asarray(t, float), np.asarray(command, float),
+                                        np.asarray(force, float), delays.tolist()):
             stamp = base_ns + int(round(ti * 1e9))
             wrench = types[WRENCH_TYPE](header=header(stamp), wrench=types[
                 'geometry_msgs/msg/Wrench'](force=vec(force_sign * fi), torque=zero))
@@ -314,8 +355,9 @@ class BagRecorder:
     Record topics of a running ROS graph into a rosbag2 bag (MCAP by default).
 
     A guest on the caller's node: it creates one ``raw=True`` subscription per topic and
-    writes each serialized message with its receive time (the node's clock) through
-    rosbags' writer.  The subscription's reliability follows the publishers' (reliable
+    writes each serialized message with the time it reached the process (rmw's
+    ``received_timestamp``, as ``ros2 bag record`` does; the node's clock if missing)
+    through rosbags' writer.  The subscription's reliability follows the publishers' (reliable
     when every publisher is, best effort otherwise), so it matches sensor drivers and the
     nodes alike.
 
@@ -373,18 +415,26 @@ class BagRecorder:
         with self._lock:
             connection = self._writer.add_connection(resolved, msgtype, typestore=self._store)
             self.counts[resolved] = 0
+        self._subscriptions.append(self.node.create_subscription(
+            msg_class, resolved, self._writer_for(connection, resolved), qos, raw=True))
+
+    def _writer_for(self, connection, name):
         clock = self._clock
 
-        def on_message(data, connection=connection, name=resolved):
-            stamp = clock.now().nanoseconds
+        def on_message(data, info):
+            # the time the message reached this process (rmw's received_timestamp, as
+            # ros2 bag records it): the order of arrival, not the order the executor ran the
+            # callbacks in (which mixes topics of a burst)
+            stamp = info.get('received_timestamp') if isinstance(info, dict) else None
+            if not stamp:
+                stamp = clock.now().nanoseconds
             with self._lock:
                 if self._closed:
                     return
-                self._writer.write(connection, stamp, data)
+                self._writer.write(connection, int(stamp), data)
                 self.counts[name] += 1
 
-        self._subscriptions.append(self.node.create_subscription(
-            msg_class, resolved, on_message, qos, raw=True))
+        return on_message
 
     def close(self):
         """Stop recording and finish the bag (``metadata.yaml``); safe to call twice."""

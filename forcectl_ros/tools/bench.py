@@ -40,6 +40,11 @@ Sections of the JSON document:
 ``core``
     Margins of one loop, a 200 x 200 design sweep, 60 s simulations (nonlinear and linear),
     design service request latency.
+``identification``
+    Accuracy of ``K``, ``T``, ``tau``, the predicted gain margin and the relay's ``w_u``,
+    ``K_u`` on seven plants, a CSV round trip, ``~/identify`` over DDS with its MCAP bag
+    identified offline, and the fit time of a 5 s, 1 kHz record
+    (:mod:`forcectl_ros.tools.identify_bench`).
 
 This is shell code: it starts processes and imports rclpy.
 """
@@ -755,6 +760,10 @@ def run_bench(quick=False, window=None, progress=None):
     doc['core']['design_service'] = design_service_latency(2 if short else (3 if quick else 10),
                                                            env=env)
     say('core speed')
+    from .identify_bench import identification_bench
+
+    doc['identification'] = identification_bench(quick or short, dds=not short)
+    say('identification')
     doc['machine']['load_average_after'] = list(os.getloadavg())
     doc['duration_s'] = time.monotonic() - started
     return doc
@@ -856,6 +865,10 @@ def format_report(doc):
               f'({core["design_service"]["successful"]}/{core["design_service"]["requests"]} '
               'successful)',
               f'bench time {doc["duration_s"]:.1f} s']
+    if 'identification' in doc:
+        from .identify_bench import format_identification
+
+        lines[-1:-1] = format_identification(doc['identification'])
     return '\n'.join(lines)
 
 

@@ -343,6 +343,9 @@ def run(args):
         sys.stdout.write(_table(_rows(document), f'forcectl identify ({label})') + '\n')
         if document.get('written'):
             sys.stdout.write(f'parameters written to {document["written"]}\n')
+    warning = source.get('pairing_warning')
+    if warning and not args.json:
+        sys.stderr.write(f'forcectl: warning: --bag: {warning}\n')
     if failure:
         _error(failure)
     return status
