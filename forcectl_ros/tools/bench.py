@@ -762,7 +762,7 @@ def run_bench(quick=False, window=None, progress=None):
     say('core speed')
     from .identify_bench import identification_bench
 
-    doc['identification'] = identification_bench(quick or short, dds=not short)
+    doc['identification'] = identification_bench(quick or short, dds=not short, env=env)
     say('identification')
     doc['machine']['load_average_after'] = list(os.getloadavg())
     doc['duration_s'] = time.monotonic() - started

@@ -28,6 +28,7 @@ import io
 import json
 import math
 import os
+import sys
 import tempfile
 import time
 
@@ -236,14 +237,17 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
 
     from ..base.params import default_params_path
     from .bags import BagRecorder, read_series
-    from .bench import _env, _start, _stop
+    from .demo import NodeProcess, stop_all
     from .identify import identify_record
 
-    env = env or _env()
+    if env is None:
+        env = dict(os.environ)
+        env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        env.setdefault('ROS_DOMAIN_ID', str(151 + os.getpid() % 80))
     truth, configured, sim = _parameters(stiffness, delay, tau)
     namespace = f'/bench_{os.getpid()}_ident'
     paper = default_params_path()
-    venv = os.path.dirname(os.sys.executable)
+    venv = os.path.dirname(sys.executable)
     plant_args = ['-p', f'plant.stiffness:={stiffness}', '-p', f'plant.delay:={delay}',
                   '-p', f'plant.robot_time_constant:={tau}', '-p', 'sensor.noise_std:=0.2',
                   '-p', 'surface.profile:=flat', '-p',
@@ -266,8 +270,11 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
     try:
         for executable, args in (('sim_plant', plant_args), ('force_controller',
                                                              controller_args)):
-            procs.append(_start([os.path.join(venv, executable), '--ros-args', '--params-file',
-                                 paper, '-r', f'__ns:={namespace}', *args], env))
+            proc = NodeProcess(executable, [os.path.join(venv, executable), '--ros-args',
+                                            '--params-file', paper, '-r', f'__ns:={namespace}',
+                                            *args], os.path.join(folder, f'{executable}.log'))
+            proc.start(env)
+            procs.append(proc)
         client = node.create_client(Trigger, f'{namespace}/force_controller/identify')
         enable = node.create_client(SetBool, f'{namespace}/force_controller/enable')
         deadline = time.monotonic() + 30.0
@@ -302,8 +309,7 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown(context=context)
-        for proc in procs:
-            _stop(proc)
+        stop_all(procs)
     document = json.loads(reply.message)
     # lockstep runs faster than real time: the bag's receive times cannot order cmd_vel
     # against wrench, the controller's stamped ~/state pairs them exactly
@@ -340,7 +346,7 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
     return out
 
 
-def identification_bench(quick=False, dds=True, progress=None):
+def identification_bench(quick=False, dds=True, progress=None, env=None):
     """Run every case; return the ``identification`` section (a dict)."""
     say = progress or (lambda text: None)
     plants = PLANTS[:1] if quick else PLANTS
@@ -362,7 +368,7 @@ def identification_bench(quick=False, dds=True, progress=None):
     if dds:
         for key, lockstep in (('dds', True), ('dds_real_time', False)):
             try:
-                section[key] = dds_case(lockstep=lockstep)
+                section[key] = dds_case(lockstep=lockstep, env=env)
             except RuntimeError as error:
                 section[key] = {'error': str(error)}
     section['passed'] = bool(all(c['passed'] and c.get('relay', {'passed': True})['passed']
