@@ -45,8 +45,12 @@ def _cell(ros, **controller):
         'sim_plant', **{'lockstep': True, 'surface.profile': 'flat',
                         'plant.stiffness': TRUE_STIFFNESS, 'sensor.noise_std': 0.2,
                         'plant.initial_penetration': F_D / TRUE_STIFFNESS})))
+    # One executor thread spins the plant, the controller and the design service here: a
+    # design (about a second) holds the loop, which the default 50 ms watchdog would call a
+    # dead sensor. The node's own watchdog is not under test in this module.
     node = ros.add(ForceControllerNode(context=ros.context, parameter_overrides=_values(
-        'force_controller', **{'identify.robot_model': 'euler', **controller})))
+        'force_controller', **{'identify.robot_model': 'euler', 'safety.wrench_timeout': 5.0,
+                               **controller})))
     return plant, node
 
 
