@@ -16,6 +16,11 @@ The reply's document then holds ``"applied": {"node", "successful", "reason",
 The service callback is a coroutine: it awaits the push on a reentrant
 callback group, so the executor keeps spinning meanwhile (no deadlock).
 
+At start, before ``~/design`` is offered, the node runs one design with its
+parameters and creates the clients of ``design.apply_to`` / ``design.plant_from``
+(:meth:`DesignServiceNode._warm_up`): the first answer is then as fast as the
+later ones (``forcectl bench`` reports the first request beside the others).
+
 With ``design.plant_from`` set to a node name (e.g. ``force_controller``, after its
 ``~/identify`` with ``identify.apply``) the service first reads that node's
 ``plant.stiffness``, ``plant.delay`` and ``plant.robot_time_constant`` through its
@@ -66,13 +71,42 @@ class DesignServiceNode(Node):
         self._push_clients = {}
         self._get_clients = {}
         self.last_latency = float('nan')
+        self.designs_run = 0
+        self.warm_up_latency = self._warm_up()
         self._service = self.create_service(
             Trigger, '~/design', self._on_design,
             callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(
             f'{self.get_name()} ready: ~/design ({self._schema["design.structure"]}, '
             f'min gain margin {self._schema["design.min_gain_margin"]:g}, apply_to '
-            f'{self._schema["design.apply_to"] or "off"})')
+            f'{self._schema["design.apply_to"] or "off"}; warmed up in '
+            f'{self.warm_up_latency:.2f} s)')
+
+    def _warm_up(self):
+        """
+        Run one design and open the clients a request will use, before ``~/design`` exists.
+
+        The first design of a process costs about twice a later one (paper's PD: 0.50 s
+        against 0.27 s, the first use of the numerical code and of the per-loop caches of
+        the disturbance and simulation modules), and the first push or read of another
+        node's parameters waits for DDS to discover its service.  Both are paid here, so
+        the first answer is as fast as the rest.  Returns the time it took [s].
+        """
+        start = time.perf_counter()
+        params = self._schema.params
+        if params['design.apply_to']:
+            self._client(params['design.apply_to'])
+        if params['design.plant_from']:
+            self._get_client(params['design.plant_from'])
+        try:
+            self._design(resolve(dict(params)))
+        except ForceCtlError as error:   # infeasible or bad values: the requests say so
+            self.get_logger().warning(f'warm-up design: {error}')
+        return time.perf_counter() - start
+
+    def _design(self, params):
+        self.designs_run += 1
+        return design_summary(params)
 
     @property
     def params(self):
@@ -102,7 +136,7 @@ class DesignServiceNode(Node):
             self.last_latency = time.perf_counter() - start
             return response
         try:
-            document = design_summary(params)
+            document = self._design(params)
         except InfeasibleDesignError as error:
             response.success = False
             response.message = f'infeasible: {error}'
@@ -168,13 +202,17 @@ class DesignServiceNode(Node):
         finally:
             self.destroy_timer(timer)
 
-    async def _fetch(self, target, names):
-        """Read ``names`` (double parameters) of ``target``; return ``(ok, values or reason)``."""
+    def _get_client(self, target):
         client = self._get_clients.get(target)
         if client is None:
             client = self.create_client(GetParameters, f'{target}/get_parameters',
                                         callback_group=self._push_group)
             self._get_clients[target] = client
+        return client
+
+    async def _fetch(self, target, names):
+        """Read ``names`` (double parameters) of ``target``; return ``(ok, values or reason)``."""
+        client = self._get_client(target)
         if not await self._until(client.service_is_ready, PUSH_TIMEOUT):
             return False, (f'node {target!r} has no parameter service '
                            f'({client.srv_name} not available after {PUSH_TIMEOUT:g} s)')

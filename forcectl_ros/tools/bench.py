@@ -652,7 +652,13 @@ def core_speed(quick=False):
 
 
 def design_service_latency(requests=10, env=None):
-    """Time ``~/design`` requests to a running ``design_service`` process (p50/p99 [ms])."""
+    """
+    Time ``~/design`` requests to a ``design_service`` process just started (p50/p99 [ms]).
+
+    The first request, sent as soon as the service appears, is reported on its own
+    (``first_ms``) beside the later ones (``later_p50_ms``): the node warms up before it
+    offers the service, so the two should agree.
+    """
     import rclpy
     from rclpy.context import Context
     from std_srvs.srv import Trigger
@@ -688,7 +694,9 @@ def design_service_latency(requests=10, env=None):
         node.destroy_node()
         rclpy.try_shutdown(context=context)
         _stop(proc)
+    later = times[1:] or times
     return {'p50_ms': percentile(times, 50) * 1e3, 'p99_ms': percentile(times, 99) * 1e3,
+            'first_ms': times[0] * 1e3, 'later_p50_ms': percentile(later, 50) * 1e3,
             'requests': requests, 'successful': ok}
 
 
@@ -860,7 +868,9 @@ def format_report(doc):
               f'{_fmt(core["simulate_60s_nonlinear_s"])} s (supervised '
               f'{_fmt(core["simulate_60s_supervised_s"])} s), linear '
               f'{_fmt(core["simulate_60s_linear_ms"], 2)} ms',
-              f'design service: p50 {_fmt(core["design_service"]["p50_ms"], 1)} ms, p99 '
+              f'design service: first request {_fmt(core["design_service"]["first_ms"], 1)} '
+              f'ms, later p50 {_fmt(core["design_service"]["later_p50_ms"], 1)} ms; p50 '
+              f'{_fmt(core["design_service"]["p50_ms"], 1)} ms, p99 '
               f'{_fmt(core["design_service"]["p99_ms"], 1)} ms '
               f'({core["design_service"]["successful"]}/{core["design_service"]["requests"]} '
               'successful)',
