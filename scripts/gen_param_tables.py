@@ -50,6 +50,8 @@ def _value(value):
         return '`true`' if value else '`false`'
     if isinstance(value, str):
         return f'`{value!r}`' if value == '' else f'`{value}`'
+    if isinstance(value, tuple):
+        return '`[' + ', '.join(f'{item:g}' for item in value) + ']`'
     return f'`{value:g}`' if isinstance(value, float) else f'`{value}`'
 
 
@@ -81,7 +83,7 @@ def table(scope, prefixes=()):
             rule = '+1 or -1'
         elif rule.startswith('a '):
             rule = 'any ' + rule[2:]
-        lines.append(f'| `{name}` | {spec.type.__name__} | {_value(spec.default)} | '
+        lines.append(f'| `{name}` | {spec.type_name} | {_value(spec.default)} | '
                      f'{_cell(rule)} | {change} | {_cell(spec.description)} |')
     return '\n'.join(lines)
 

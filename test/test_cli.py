@@ -243,7 +243,11 @@ def test_simulate_ramp_json_csv_and_plot(tmp_path, capsys):
     with open(csv_path, newline='') as stream:
         rows = list(csv.DictReader(stream))
     assert list(rows[0])[:4] == ['t', 'setpoint', 'true_force', 'measured_force']
-    assert list(rows[0])[-2:] == ['state', 'fault']
+    assert list(rows[0])[-5:] == ['state', 'fault', 'true_stiffness', 'stiffness_estimate',
+                                  'gain_scale']
+    assert rows[-1]['true_stiffness'] == '3000' and rows[-1]['gain_scale'] == '1'
+    assert rows[-1]['stiffness_estimate'] == 'nan'          # adapt.mode: off
+    assert doc['stiffness_estimate'] is None and doc['gain_scale'] == 1.0
     assert len(rows) == doc['samples']
     last = rows[-1]
     assert float(last['t']) == pytest.approx(4.0)

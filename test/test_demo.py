@@ -1,6 +1,7 @@
 """``forcectl demo``: three node processes over DDS, measured against predicted, clean exit."""
 
 import json
+import math
 import os
 import re
 import signal
@@ -59,7 +60,8 @@ def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
     assert result.returncode == 0, result.stdout + result.stderr
     assert 'Traceback' not in result.stderr
     for phase in ('enable the controller', 'step the set-point', 'sinusoidal surface',
-                  'ramp surface', 'designed gains'):
+                  'ramp surface', 'designed gains', 'stiffness adaptation',
+                  'adapt.mode schedule: crossed the part without a fault'):
         assert phase in result.stdout, phase
     assert re.search(r'^phase +quantity +ROS \(DDS\) +reference +tolerance +verdict',
                      result.stdout, re.MULTILINE)
@@ -67,7 +69,8 @@ def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
     document = json.loads((out / 'demo.json').read_text())
     assert document['passed'] is True and document['failed'] == []
     rows = _rows(document)
-    assert {phase for phase, _ in rows} == {'approach', 'step', 'sine', 'ramp', 'design', 'all'}
+    assert {phase for phase, _ in rows} == {'approach', 'step', 'sine', 'ramp', 'design',
+                                            'adaptation', 'all'}
     assert all(row['verdict'] == 'pass' for row in document['rows'])
     # Like for like: the offline replay of the same run, not the linear model. The PD's
     # derivative kick is clipped by the command limit on both sides: 0 % overshoot, and
@@ -98,10 +101,24 @@ def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
     assert document['design']['applied']['successful'] is True
     assert rows[('all', 'faults raised by the nodes (/diagnostics)')]['measured'] == 0
     assert document['faults'] == []
+    # The adaptation phase's trips (adapt.mode off and monitor) are expected, and apart.
+    assert all(fault['node'] == '/force_controller' for fault in document['expected_faults'])
     assert document['samples']['truth'] > 5000 and document['samples']['diagnostics'] > 10
     assert (out / 'force.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert (out / 'recording.npz').exists()
     assert (out / 'logs' / 'sim_plant.log').exists()
+    # Table 1's PD over a 15 000 N/m section: off trips, monitor warns first, schedule does not
+    # trip; its rows pass (above), the trips are left out of the 'all' row, the figure is there.
+    adaptation = [row for row in document['rows'] if row['phase'] == 'adaptation']
+    assert len(adaptation) == 6, adaptation
+    runs = document['facts']['adaptation']['runs']
+    assert runs['schedule']['fault'] is None
+    failure = {mode: min([float(runs[mode][key]) for key in ('fault_time', 'lost_time')
+                          if math.isfinite(float(runs[mode][key]))], default=math.nan)
+               for mode in ('off', 'monitor')}    # the trip or the lost contact
+    assert failure['off'] > float(runs['off']['part_start'])
+    assert float(runs['monitor']['warning_time']) < failure['monitor']
+    assert (out / 'adaptation.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
 
 
 def test_a_plant_that_differs_from_the_model_fails_its_rows_and_exits_1(tmp_path):

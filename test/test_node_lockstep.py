@@ -15,7 +15,7 @@ from node_harness import PAPER_YAML, RosHarness, parameter
 from std_msgs.msg import Float64MultiArray
 
 from forcectl_ros.base.params import load_params_file, resolve
-from forcectl_ros.nodes.force_controller import ForceControllerNode
+from forcectl_ros.nodes.force_controller import ADAPTATION_FIELDS, ForceControllerNode
 from forcectl_ros.nodes.msgs import STATE_QOS
 from forcectl_ros.nodes.sim_plant import TRUTH_FIELDS, SimPlantNode
 from forcectl_ros.runtime.simulation import simulate
@@ -47,7 +47,11 @@ class Recorder:
                                  STATE_QOS)
         node.create_subscription(Vector3Stamped, '/force_controller/state', self._on_state,
                                  STATE_QOS)
+        self.adaptation = {}
+        node.create_subscription(Float64MultiArray, '/force_controller/adaptation',
+                                 self._on_adaptation, STATE_QOS)
         self.epoch = None
+        self.adapt_epoch = None
 
     def _on_truth(self, msg):
         k = int(round(msg.data[0] * 1000.0))
@@ -60,12 +64,25 @@ class Recorder:
         k = (ns - self.epoch) // 1_000_000
         self.state[k] = (msg.vector.x, msg.vector.y, msg.vector.z)
 
+    def _on_adaptation(self, msg):
+        stamp = msg.data[0]
+        if self.adapt_epoch is None:
+            self.adapt_epoch = stamp
+        self.adaptation[int(round((stamp - self.adapt_epoch) * 1000.0))] = tuple(msg.data)
+
+
+ADAPTIVE = {  # the paper's PD meets a 15 000 N/m region 5 mm after contact, noise 0.2 N
+    'adapt.mode': 'schedule', 'adapt.dither_amplitude': 0.02, 'sensor.noise_std': 0.2,
+    'sensor.seed': 3, 'surface.stiffness_positions': [0.005],
+    'surface.stiffness_values': [15000.0]}
+
 
 @pytest.mark.parametrize('changes', [
     {},                                                            # PD of Table 1
     {'pid.kp': 0.0053947, 'pid.kd': 0.0005154, 'pid.ki': 0.01411,  # PID, with sensor noise
      'sensor.noise_std': 0.3, 'sensor.seed': 7},
-], ids=['PD', 'PID-noise'])
+    ADAPTIVE,                                                      # adapt.mode: schedule
+], ids=['PD', 'PID-noise', 'PD-schedule'])
 def test_lockstep_force_trace_equals_simulate(changes):
     values = _values(**changes)
     ros = RosHarness()
@@ -75,7 +92,9 @@ def test_lockstep_force_trace_equals_simulate(changes):
         ros.add(ForceControllerNode(context=ros.context, parameter_overrides=overrides))
         plant = ros.add(SimPlantNode(context=ros.context, parameter_overrides=overrides))
         n = int(round(DURATION * 1000.0)) + 1
-        ros.spin_until(lambda: len(recorder.truth) >= n and len(recorder.state) >= n,
+        adaptive = values.get('adapt.mode', 'off') != 'off'
+        ros.spin_until(lambda: len(recorder.truth) >= n and len(recorder.state) >= n
+                       and (not adaptive or len(recorder.adaptation) >= n),
                        timeout=60.0, what=f'{n} lockstep samples')
         assert plant.steps >= n - 1
     finally:
@@ -100,6 +119,18 @@ def test_lockstep_force_trace_equals_simulate(changes):
         worst = max(worst, relative)
         assert relative <= RTOL, f'{name}: max relative difference {relative:.3g}'
     print(f'lockstep max relative difference {worst:.3g} over {n} samples')
+    if adaptive:
+        adaptation = np.array([recorder.adaptation[k] for k in range(n)])
+        fields = {name: adaptation[:, i] for i, name in enumerate(ADAPTATION_FIELDS)}
+        np.testing.assert_allclose(fields['stiffness_estimate'], offline.stiffness_estimate,
+                                   rtol=RTOL, atol=0)
+        np.testing.assert_allclose(fields['gain_scale'], offline.gain_scale, rtol=RTOL, atol=0)
+        np.testing.assert_allclose(columns['stiffness'], offline.true_stiffness, rtol=0, atol=0)
+        # a real run: the region is found and the gains follow it, without a fault
+        assert offline.true_stiffness[-1] == 15000.0
+        assert offline.stiffness_estimate[-1] == pytest.approx(15000.0, rel=0.05)
+        assert offline.gain_scale[-1] < 0.25 and not any(offline.fault)
+        return
     # A real run, not a trivial one: a gentle approach, then contact and the force at f_d.
     assert offline.state[0] == 'approach' and offline.state[-1] == 'contact'
     assert np.max(np.abs(offline.command[offline.true_force < 2.0])) <= 0.01

@@ -25,7 +25,8 @@ from forcectl_ros.nodes.sim_plant import SimPlantNode
 pytestmark = pytest.mark.ros
 
 _TYPES = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
-          bool: ParameterType.PARAMETER_BOOL, str: ParameterType.PARAMETER_STRING}
+          bool: ParameterType.PARAMETER_BOOL, str: ParameterType.PARAMETER_STRING,
+          tuple: ParameterType.PARAMETER_DOUBLE_ARRAY}
 
 
 @pytest.fixture
@@ -62,7 +63,8 @@ def test_every_schema_key_is_declared_and_described(ros, factory, scope, read_on
             assert rng.from_value == spec.minimum
         else:
             assert not descriptor.floating_point_range and not descriptor.integer_range
-        assert node.get_parameter(spec.name).value == spec.default
+        value = node.get_parameter(spec.name).value
+        assert (tuple(value) if spec.type is tuple else value) == spec.default
 
 
 @pytest.mark.parametrize('key, value, needle', [

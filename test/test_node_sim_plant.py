@@ -79,7 +79,8 @@ def test_lockstep_samples_equal_the_plant_stepped_offline(ros, axis, tangential,
         truth = dict(zip(TRUTH_FIELDS, truths[k].data))
         assert truth == {'time': k * 1_000_000 * 1e-9, 'true_force': offline.true_force,
                          'measured_force': offline.measured_force, 'x': offline.x,
-                         'y': offline.y, 'surface_x': offline.surface_x}
+                         'y': offline.y, 'surface_x': offline.surface_x,
+                         'stiffness': offline.active_stiffness}
         offline.step(*velocity(k))
     assert truths[0].layout.dim[0].label == ','.join(TRUTH_FIELDS)
     assert truths[0].data[1] == pytest.approx(15.0)  # 0.005 m pressed in at 3000 N/m

@@ -28,6 +28,7 @@ __all__ = [
     'resolve',
     'default_params_path',
     'load_parameters',
+    'check_stiffness_profile',
 ]
 
 _BOOL_WORDS = {'true': True, 'false': False, 'yes': True, 'no': False,
@@ -52,7 +53,8 @@ class ParamSpec:
     name : str
         Dotted name.
     type : type
-        ``float``, ``int``, ``bool`` or ``str``.
+        ``float``, ``int``, ``bool``, ``str`` or ``tuple`` (a list of floats: a ROS
+        double array, a YAML flow list ``[a, b]`` on the command line).
     default : object
         Default value (already of ``type``).
     description : str
@@ -81,18 +83,28 @@ class ParamSpec:
     choices: tuple = ()
     scopes: frozenset = field(default=ALL)
 
-    def rule_text(self):
-        """Return the rule as text, e.g. ``'> 0'`` or ``'one of P, PD'``."""
-        if self.choices:
-            return 'one of ' + ', '.join(self.choices)
+    def bound_text(self):
+        """Return the numeric bounds as text, e.g. ``'> 0 and <= 0.01'`` (``''`` if none)."""
         parts = []
         if self.minimum is not None:
             parts.append(('> ' if self.exclusive_minimum else '>= ') + f'{self.minimum:g}')
         if self.maximum is not None:
             parts.append(('< ' if self.exclusive_maximum else '<= ') + f'{self.maximum:g}')
-        if parts:
-            return ' and '.join(parts)
-        return f'a {self.type.__name__}'
+        return ' and '.join(parts)
+
+    def rule_text(self):
+        """Return the rule as text, e.g. ``'> 0'`` or ``'one of P, PD'``."""
+        if self.choices:
+            return 'one of ' + ', '.join(self.choices)
+        bounds = self.bound_text()
+        if self.type is tuple:
+            return 'a list of finite numbers' + (' each ' + bounds if bounds else '')
+        return bounds or f'a {self.type.__name__}'
+
+    @property
+    def type_name(self):
+        """Return the type as the documents show it (``'float[]'`` for a list of floats)."""
+        return 'float[]' if self.type is tuple else self.type.__name__
 
 
 def _p(name, typ, default, description, *, gt=None, ge=None, lt=None, le=None,
@@ -113,6 +125,8 @@ _AS = {ANALYSIS, DESIGN, PLANT}
 _ACS = {ANALYSIS, DESIGN, CONTROLLER, PLANT}
 _CS = {CONTROLLER, PLANT}
 _I = {ANALYSIS, CONTROLLER}
+_SA = {ANALYSIS, PLANT}
+_CA = {ANALYSIS, CONTROLLER}
 
 _SPECS = [
     # --- plant (robot + environment) -------------------------------------------------------
@@ -170,6 +184,12 @@ _SPECS = [
        scopes=_AS),
     _p('surface.start', float, 0.0,
        'Tangential position y where the unevenness begins [m].', ge=0.0, scopes=_AS),
+    _p('surface.stiffness_positions', tuple, (),
+       'Tangential positions y where the contact stiffness changes, increasing; empty = '
+       'plant.stiffness everywhere [m].', scopes=_SA),
+    _p('surface.stiffness_values', tuple, (),
+       'Contact stiffness from each of surface.stiffness_positions on (same length); before '
+       'the first it is plant.stiffness [N/m].', gt=0.0, scopes=_SA),
     # --- control rate -------------------------------------------------------------------------
     _p('control.rate', float, 1000.0,
        'Controller sample rate: discrete margins, simulation step, timer mode [Hz].', gt=0.0,
@@ -234,6 +254,50 @@ _SPECS = [
     _p('design.plant_from', str, '',
        'Node whose plant.* parameters the design service reads before each design (e.g. '
        'force_controller after ~/identify), empty = its own.', scopes={DESIGN}),
+    # --- adapt: online stiffness estimate, live margins, gain schedule (docs/adaptation.md) -
+    _p('adapt.mode', str, 'off',
+       'Online stiffness adaptation: off, monitor (estimate and live margins) or schedule '
+       '(gains scaled by adapt.reference_stiffness / estimate).',
+       choices=('off', 'monitor', 'schedule'), scopes=_CA),
+    _p('adapt.reference_stiffness', float, 0.0,
+       'Stiffness the running gains are kept for: scale = this / estimate; 0 = '
+       'plant.stiffness [N/m].', ge=0.0, scopes=_CA),
+    _p('adapt.min_stiffness', float, 100.0,
+       'Lower bound of the stiffness estimate [N/m].', gt=0.0, scopes=_CA),
+    _p('adapt.max_stiffness', float, 1.0e6,
+       'Upper bound of the stiffness estimate [N/m].', gt=0.0, scopes=_CA),
+    _p('adapt.min_scale', float, 0.05,
+       'Smallest gain scale of the schedule (0.05: up to 20x the reference stiffness) [-].',
+       gt=0.0, scopes=_CA),
+    _p('adapt.max_scale', float, 1.0,
+       'Largest gain scale of the schedule (1: never above the configured gains) [-].',
+       gt=0.0, scopes=_CA),
+    _p('adapt.scale_rate_down', float, 20.0,
+       'Fastest decrease of the gain scale, |d ln(scale)/dt| [1/s].', gt=0.0, scopes=_CA),
+    _p('adapt.scale_rate_up', float, 5.0,
+       'Fastest increase of the gain scale, d ln(scale)/dt [1/s].', gt=0.0, scopes=_CA),
+    _p('adapt.forgetting_time', float, 0.15,
+       'Time constant of the exponential forgetting of the estimator [s].', gt=0.0, le=10.0,
+       scopes=_CA),
+    _p('adapt.max_uncertainty', float, 0.03,
+       'Relative standard error at or below which a lower estimate is trusted and published '
+       '(a higher one at 3 times it) [-].',
+       gt=0.0, lt=1.0, scopes=_CA),
+    _p('adapt.dither_amplitude', float, 0.0,
+       'Largest velocity amplitude of the dither that keeps the estimate fresh; 0 = off '
+       '[m/s].', ge=0.0, scopes=_CA),
+    _p('adapt.dither_frequency', float, 0.0,
+       'Dither frequency; 0 = half the phase-crossover frequency of the loop [Hz].', ge=0.0,
+       scopes=_CA),
+    _p('adapt.dither_ripple', float, 0.007,
+       'Force ripple the dither amplitude is regulated to, as a fraction of force_setpoint '
+       '[-].', gt=0.0, le=0.01, scopes=_CA),
+    _p('adapt.observer_threshold', float, 1.5,
+       'Force amplitude at the phase-crossover frequency that counts as incipient '
+       'oscillation [N].', gt=0.0, scopes=_CA),
+    _p('adapt.backoff_factor', float, 0.5,
+       'Factor on the gain scale each time the stability observer fires (schedule) [-].',
+       gt=0.0, lt=1.0, scopes=_CA),
     # --- ROS interface: axes, frames, commands ------------------------------------------------
     _p('axis.normal', str, 'x', 'Axis of the normal force and velocity.',
        choices=('x', 'y', 'z'), scopes=_CS),
@@ -373,6 +437,8 @@ def coerce_value(key, value):
     """
     spec = _spec(key)
     typ = spec.type
+    if typ is tuple:
+        return _coerce_list(key, value)
     if typ is bool:
         if isinstance(value, bool):
             return value
@@ -382,6 +448,14 @@ def coerce_value(key, value):
     if typ is str:
         if isinstance(value, str):
             return value
+        if isinstance(value, bool) and spec.choices:
+            # YAML 1.1 (ROS parameter files, -p, ros2 param set) reads off/on/yes/no as
+            # booleans: `adapt.mode: off` is False.
+            for candidate in (('off', 'on'), ('false', 'true'), ('no', 'yes')):
+                if candidate[int(value)] in spec.choices:
+                    return candidate[int(value)]
+            raise ParameterError(key, f'must be {spec.rule_text()} (got {value!r}: YAML reads '
+                                 'on/off/yes/no/true/false as a boolean; quote the word)')
         raise ParameterTypeError(key, f'must be text (got {value!r})')
     if isinstance(value, bool):
         raise ParameterTypeError(key, f'must be a number (got {value!r})')
@@ -399,6 +473,34 @@ def coerce_value(key, value):
         raise ParameterTypeError(key, f'must be a number (got {value!r})') from None
 
 
+def _coerce_list(key, value):
+    # A list of floats: a sequence (YAML, ROS double/integer array) or its text '[a, b]'.
+    if isinstance(value, str):
+        import yaml  # local: keeps module import light
+
+        text = value.strip()
+        try:
+            value = yaml.safe_load(text) if text else []
+        except yaml.YAMLError:
+            raise ParameterTypeError(key, f'must be a list of numbers like [0.1, 0.2] '
+                                     f'(got {text!r})') from None
+        if value is None:
+            value = []
+    if isinstance(value, (str, bytes, bool, dict)) or not hasattr(value, '__iter__'):
+        raise ParameterTypeError(key, f'must be a list of numbers like [0.1, 0.2] '
+                                 f'(got {value!r})')
+    items = []
+    for item in value:
+        if isinstance(item, (bool, str, bytes)):
+            raise ParameterTypeError(key, f'must be a list of numbers (got item {item!r})')
+        try:
+            items.append(float(item))
+        except (TypeError, ValueError):
+            raise ParameterTypeError(key, f'must be a list of numbers (got item {item!r})'
+                                     ) from None
+    return tuple(items)
+
+
 def validate_value(key, value):
     """
     Check one typed value against its rule (NaN-safe).
@@ -409,23 +511,73 @@ def validate_value(key, value):
         With a message ``'<key>: must be <rule> (got <value>)'``.
     """
     spec = _spec(key)
+    if spec.type is tuple:
+        for item in value:
+            _check_number(spec, key, item, f' (item {item!r} of {list(value)!r})')
+        return
     if spec.choices:
         if value not in spec.choices:
             raise ParameterError(key, f'must be {spec.rule_text()} (got {value!r})')
         return
     if spec.type in (float, int):
-        if not math.isfinite(value):
-            raise ParameterError(key, f'must be a finite number (got {value!r})')
-        low, high = spec.minimum, spec.maximum
-        ok = True
-        if low is not None:
-            ok = value > low if spec.exclusive_minimum else value >= low
-        if ok and high is not None:
-            ok = value < high if spec.exclusive_maximum else value <= high
-        if not ok:
-            raise ParameterError(key, f'must be {spec.rule_text()} (got {value!r})')
+        _check_number(spec, key, value, f' (got {value!r})')
     if key == 'force_sign' and value not in (1.0, -1.0):
         raise ParameterError(key, f'must be +1 or -1 (got {value!r})')
+
+
+def _check_number(spec, key, value, got):
+    if not math.isfinite(value):
+        raise ParameterError(key, f'must be a finite number{got}')
+    low, high = spec.minimum, spec.maximum
+    ok = True
+    if low is not None:
+        ok = value > low if spec.exclusive_minimum else value >= low
+    if ok and high is not None:
+        ok = value < high if spec.exclusive_maximum else value <= high
+    if not ok:
+        raise ParameterError(key, f'must be {spec.bound_text()}{got}')
+
+
+def check_stiffness_profile(positions, values):
+    """
+    Check a stiffness profile: ``surface.stiffness_positions`` and ``surface.stiffness_values``.
+
+    Parameters
+    ----------
+    positions : sequence of float
+        Tangential positions [m], finite and strictly increasing.
+    values : sequence of float
+        Stiffness from each position on [N/m], finite and > 0, as many as ``positions``.
+
+    Returns
+    -------
+    (tuple, tuple)
+        The two as tuples of floats.
+
+    Raises
+    ------
+    ParameterError
+        Naming the key whose rule fails (one line).
+    """
+    positions = _coerce_list('surface.stiffness_positions', positions)
+    values = _coerce_list('surface.stiffness_values', values)
+    for y in positions:
+        if not math.isfinite(y):
+            raise ParameterError('surface.stiffness_positions',
+                                 f'must be finite numbers (got {list(positions)!r})')
+    for previous, y in zip(positions, positions[1:]):
+        if not y > previous:
+            raise ParameterError('surface.stiffness_positions',
+                                 f'must be strictly increasing (got {list(positions)!r})')
+    for k in values:
+        if not (math.isfinite(k) and k > 0.0):
+            raise ParameterError('surface.stiffness_values',
+                                 f'must be finite numbers > 0 (got {list(values)!r})')
+    if len(values) != len(positions):
+        raise ParameterError('surface.stiffness_values',
+                             f'must have as many values as surface.stiffness_positions '
+                             f'({len(positions)}) (got {len(values)})')
+    return positions, values
 
 
 def validate_cross(values):
@@ -475,6 +627,19 @@ def validate_cross(values):
             raise ParameterError('identify.chirp_end_frequency',
                                  'must be > identify.chirp_start_frequency '
                                  f"(got {values['identify.chirp_end_frequency']!r})")
+    if have('surface.stiffness_positions', 'surface.stiffness_values'):
+        check_stiffness_profile(values['surface.stiffness_positions'],
+                                values['surface.stiffness_values'])
+    if have('adapt.min_stiffness', 'adapt.max_stiffness'):
+        if not values['adapt.min_stiffness'] < values['adapt.max_stiffness']:
+            raise ParameterError('adapt.min_stiffness', 'must be < adapt.max_stiffness '
+                                 f"(got {values['adapt.min_stiffness']!r} >= "
+                                 f"{values['adapt.max_stiffness']!r})")
+    if have('adapt.min_scale', 'adapt.max_scale'):
+        if not values['adapt.min_scale'] <= values['adapt.max_scale']:
+            raise ParameterError('adapt.min_scale', 'must be <= adapt.max_scale '
+                                 f"(got {values['adapt.min_scale']!r} > "
+                                 f"{values['adapt.max_scale']!r})")
     if have('safety.force_limit', 'force_setpoint'):
         limit = values['safety.force_limit']
         if limit != 0.0 and not limit > values['force_setpoint']:

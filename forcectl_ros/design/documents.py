@@ -195,8 +195,10 @@ def simulation_summary(params, result):
     ``stable``, ``oscillating``, ``diverged``, ``lost_contact`` (and its time),
     ``oscillation`` (amplitude [N], frequency [Hz], ...), ``state`` (the final
     supervisor state), ``faults`` (``{"time", "fault", "reason"}`` per fault raised),
-    ``transitions`` and ``problems`` (one line each; empty when the run did its task).
-    Errors are ``e = f_d - f`` of the true force.
+    ``transitions`` and ``problems`` (one line each; empty when the run did its task);
+    the stiffness adaptation's final ``stiffness_estimate`` [N/m] (``None`` with
+    ``adapt.mode: off``) and ``gain_scale``, and ``adaptation`` (its final status and
+    events, ``None`` when off).  Errors are ``e = f_d - f`` of the true force.
 
     Returns
     -------
@@ -232,6 +234,7 @@ def simulation_summary(params, result):
         'problems': list(found),
         'ok': not found,
     })
+    document.update(_adaptation_document(result))
     return document
 
 
@@ -357,4 +360,30 @@ def refusal_document(reason):
         'fit.noise_std': None, 'fit.residual_ratio': None,
         'fit.segments': 0, 'fit.correlation': None, 'margins': None, 'critical': None,
         'relay': None, 'refused': reason,
+    }
+
+
+def _adaptation_document(result):
+    status = getattr(result, 'adaptation', None)
+    if status is None:
+        scale = getattr(result, 'gain_scale', None)
+        return {'stiffness_estimate': None,
+                'gain_scale': float(scale[-1]) if scale is not None and len(scale) else 1.0,
+                'adaptation': None}
+    events = getattr(result, 'adaptation_events', ())
+    return {
+        'stiffness_estimate': status.stiffness_estimate,
+        'gain_scale': status.gain_scale,
+        'adaptation': {
+            'mode': status.mode,
+            'trusted': status.trusted,
+            'uncertainty': status.uncertainty,
+            'gain_margin_live': status.gain_margin_live,
+            'phase_margin_live': status.phase_margin_live,
+            'observer_firings': status.observer_firings,
+            'updates': status.updates,
+            'warning': status.warning,
+            'events': [{'time': event.time, 'kind': event.kind, 'message': event.message}
+                       for event in events],
+        },
     }

@@ -27,10 +27,20 @@ reliable, depth 10)
 ``~/state`` (out, geometry_msgs/Vector3Stamped, one per command)
     ``x`` filtered force [N], ``y`` error ``f_d - f_filtered`` [N], ``z`` normal
     velocity command [m/s]; stamp of the sample.
+``~/adaptation`` (out, std_msgs/Float64MultiArray, one per command while ``adapt.mode``
+is not ``off`` and someone subscribes)
+    ``data`` as :data:`ADAPTATION_FIELDS`: the sample's header stamp [s], the stiffness
+    estimate [N/m], the gain scale, the live gain and phase margins [-], [deg], the
+    estimate's relative uncertainty, 1 if trusted, the stability observer's amplitude
+    [N], the dither amplitude [m/s] (docs/adaptation.md).  Labelled layout.
 ``/diagnostics`` (out, diagnostic_msgs/DiagnosticArray at ``diagnostics.rate``)
     State, fault reason, input rate, filtered force, error RMS, processing
     latency, dropped-sample counters, stamp discontinuities and re-anchors,
-    approach travel, tare bias and outcome.
+    approach travel, tare bias and outcome; with ``adapt.mode`` monitor or schedule
+    the stiffness estimate and live margins, level WARN while the live gain margin
+    is below ``design.min_gain_margin`` or the stability observer sees incipient
+    oscillation (a warning of the adaptation is also logged, and the diagnostics
+    published, at the sample that raised it).
 
 Services
 --------
@@ -66,12 +76,14 @@ from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import SetBool, Trigger
 
 from ..analysis.margins import stability_margins
 from ..analysis.model import gains_from_params, plant_from_params
 from ..base.errors import ParameterError
 from ..base.params import CONTROLLER, specs_for
+from ..runtime.adaptation import AdaptSettings, attach, loop_tables
 from ..runtime.control_law import ControlLawSettings, ForceControlLaw
 from ..runtime.supervisor import SafetySettings, Supervisor
 from .identify_service import IdentifyService
@@ -80,7 +92,7 @@ from .ros_params import NodeParameters
 from .runner import run
 
 __all__ = ['ForceControllerNode', 'main', 'NODE_NAME', 'READ_ONLY', 'LIVE_KEYS', 'ENVELOPE',
-           'check_gain_margin', 'check_envelope', 'STATE_CODES']
+           'check_gain_margin', 'check_envelope', 'STATE_CODES', 'ADAPTATION_FIELDS']
 
 NODE_NAME = 'force_controller'
 
@@ -113,6 +125,14 @@ the rate limit.  ``diagnostics.rate`` rebuilds only the diagnostics timer."""
 
 STATE_CODES = {'disabled': 0, 'approach': 1, 'contact': 2, 'fault': 3}
 """Numeric state in ``/diagnostics`` (``state_code``)."""
+
+ADAPTATION_FIELDS = ('stamp', 'stiffness_estimate', 'gain_scale', 'gain_margin_live',
+                     'phase_margin_live', 'uncertainty', 'trusted', 'observer_amplitude',
+                     'dither_amplitude')
+"""Layout of ``~/adaptation`` ``data``: header stamp of the sample [s] (sec + nanosec 1e-9),
+stiffness estimate [N/m], gain scale [-], live gain margin [-], live phase margin [deg],
+relative uncertainty of the estimate [-], 1.0 if trusted else 0.0, stability observer's
+force amplitude at the phase-crossover frequency [N], dither velocity amplitude [m/s]."""
 
 _MIN_WATCHDOG_PERIOD_NS = 100_000
 """Shortest re-arm of the event-mode watchdog [ns]: a tick due sooner waits 0.1 ms."""
@@ -260,6 +280,12 @@ class ForceControllerNode(Node):
         self._mismatched_frame = None   # frame of the last sample if it was the wrong one
         self._cmd_pub = self.create_publisher(self._writer.msg_type, 'cmd_vel', COMMAND_QOS)
         self._state_pub = self.create_publisher(Vector3Stamped, '~/state', STATE_QOS)
+        self._adapt_pub = self.create_publisher(Float64MultiArray, '~/adaptation', STATE_QOS)
+        self._adapt_msg = Float64MultiArray()
+        self._adapt_msg.layout.dim = [MultiArrayDimension(
+            label=','.join(ADAPTATION_FIELDS), size=len(ADAPTATION_FIELDS),
+            stride=len(ADAPTATION_FIELDS))]
+        self._adapt_msg.data = [0.0] * len(ADAPTATION_FIELDS)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # qos_overrides./<ns>/wrench.subscription.{depth,history,reliability} may replace
         # SENSOR_QOS at start (-p or --params-file), the standard ROS 2 way.
@@ -300,6 +326,7 @@ class ForceControllerNode(Node):
     def _build_core(self, params):
         self.law = ForceControlLaw(ControlLawSettings.from_params(params))
         self.supervisor = Supervisor(self.law, SafetySettings.from_params(params))
+        attach(self.supervisor, AdaptSettings.from_params(params))
         self._latest = None
 
     @property
@@ -336,6 +363,9 @@ class ForceControllerNode(Node):
         # Build the new settings now so that their own checks can refuse the change.
         ControlLawSettings.from_params(params)
         self._safety_settings(params)
+        adapt = AdaptSettings.from_params(params)
+        if adapt.mode != 'off':
+            loop_tables(adapt)   # precomputed here (cached), not in the sample callback
 
     def _apply(self, params, changed):
         # Bumpless: filter, integral, command, state, fault, tare bias and counters stay.
@@ -345,6 +375,7 @@ class ForceControllerNode(Node):
         safety_settings = self._safety_settings(params)
         if safety_settings != self.supervisor.settings:
             self.supervisor.configure(safety_settings)
+        attach(self.supervisor, AdaptSettings.from_params(params))
         self._frame_id = params['sensor.frame_id']
         self._state_msg.header.frame_id = params['sensor.frame_id']
         if self._writer.stamped:
@@ -463,10 +494,45 @@ class ForceControllerNode(Node):
             vector.y = error
             vector.z = command.normal
             self._state_pub.publish(state)
+        adapt = self.supervisor.adaptation
+        if adapt is not None:
+            if self._adapt_pub.get_subscription_count():
+                self._publish_adaptation(adapt, stamp, now_ns)
+            if adapt.has_events:
+                self._log_adaptation(adapt)
         if command.state != self._last_state or command.fault != self._last_fault:
             self._log_transitions()
         if self._identify.busy:
             self._identify.on_sample()
+
+    def _publish_adaptation(self, adapt, stamp, now_ns):
+        data = self._adapt_msg.data
+        if stamp is None:
+            data[0] = (now_ns or 0) * 1e-9
+        else:
+            data[0] = stamp.sec + stamp.nanosec * 1e-9
+        estimate = adapt.estimator
+        data[1] = estimate.value
+        data[2] = adapt.gain_scale
+        data[3] = adapt.gain_margin_live()
+        data[4] = adapt.phase_margin_live()
+        data[5] = estimate.uncertainty
+        data[6] = 1.0 if estimate.trusted else 0.0
+        data[7] = adapt.observer_amplitude
+        data[8] = adapt.dither_amplitude
+        self._adapt_pub.publish(self._adapt_msg)
+
+    def _log_adaptation(self, adapt):
+        logger = self.get_logger()
+        warn = False
+        for event in adapt.drain_events():
+            if event.kind == 'margin_ok':
+                logger.info(f'adaptation: {event.message}')
+            else:
+                warn = True
+                logger.warning(f'adaptation: {event.message}')
+        if warn:
+            self._on_diagnostics()   # the WARN now, not at the next diagnostics tick
 
     def _log_transitions(self):
         supervisor = self.supervisor
@@ -543,9 +609,13 @@ class ForceControllerNode(Node):
         status = DiagnosticStatus()
         status.name = f'{self.get_name()}: force control'
         status.hardware_id = self._frame_id or self.get_fully_qualified_name()
+        adaptation = st.adaptation
         if st.state == 'fault':
             status.level = DiagnosticStatus.ERROR
             status.message = f'fault: {st.fault}: {st.reason}'
+        elif adaptation is not None and adaptation.warning:
+            status.level = DiagnosticStatus.WARN
+            status.message = f'{st.state}: {adaptation.warning}'
         else:
             status.level = DiagnosticStatus.OK
             status.message = st.state
@@ -580,7 +650,22 @@ class ForceControllerNode(Node):
             ('tare_pending', str(st.tare_pending)),
             ('tare_result', st.tare_result),
             ('transitions', str(st.transitions)),
+            ('adapt_mode', adaptation.mode if adaptation is not None else 'off'),
         ]
+        if adaptation is not None:
+            values += [
+                ('stiffness_estimate', f'{adaptation.stiffness_estimate:.6g}'),
+                ('stiffness_trusted', str(adaptation.trusted).lower()),
+                ('stiffness_uncertainty', f'{adaptation.uncertainty:.6g}'),
+                ('gain_scale', f'{adaptation.gain_scale:.6g}'),
+                ('gain_margin_live', f'{adaptation.gain_margin_live:.6g}'),
+                ('phase_margin_live', f'{adaptation.phase_margin_live:.6g}'),
+                ('observer_amplitude', f'{adaptation.observer_amplitude:.6g}'),
+                ('observer_firings', str(adaptation.observer_firings)),
+                ('dither_amplitude', f'{adaptation.dither_amplitude:.6g}'),
+                ('dither_ripple', f'{adaptation.dither_ripple:.6g}'),
+                ('adaptation_warning', adaptation.warning),
+            ]
         status.values = [KeyValue(key=key, value=value) for key, value in values]
         self._reset_window()
         return status

@@ -44,6 +44,7 @@ _ROS_TYPE = {
     int: ParameterType.PARAMETER_INTEGER,
     bool: ParameterType.PARAMETER_BOOL,
     str: ParameterType.PARAMETER_STRING,
+    tuple: ParameterType.PARAMETER_DOUBLE_ARRAY,
 }
 
 
@@ -145,10 +146,23 @@ class NodeParameters:
         self._params = resolve(start, scope)
         if check is not None:
             check(self._params, tuple(self._params))
+        arrays = []
         for name, spec in self._specs.items():
-            node.declare_parameter(
-                name, self._params[name], descriptor_for(spec, read_only=name in self.read_only),
-                ignore_override=True)
+            descriptor = descriptor_for(spec, read_only=name in self.read_only)
+            if spec.type is tuple:
+                # A list default (maybe empty) has no type of its own in rclpy: declare the
+                # type, then set the value (an empty list would declare a byte array).
+                if name in self.read_only:
+                    raise ValueError(f'{name}: a list parameter cannot be read-only')
+                node.declare_parameter(name, Parameter.Type.DOUBLE_ARRAY, descriptor,
+                                       ignore_override=True)
+                arrays.append(Parameter(name, Parameter.Type.DOUBLE_ARRAY,
+                                        list(self._params[name])))
+            else:
+                node.declare_parameter(name, self._params[name], descriptor,
+                                       ignore_override=True)
+        if arrays:
+            node.set_parameters(arrays)
         node.add_pre_set_parameters_callback(self._pre_set)
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
@@ -210,7 +224,8 @@ class NodeParameters:
         return None
 
     def _pre_set(self, parameters):
-        # Accept an integer for a float key: 'ros2 param set ... force_setpoint 40'.
+        # Accept an integer for a float key: 'ros2 param set ... force_setpoint 40', and an
+        # integer (or empty, typed as bytes) list for a list of floats: '[1, 2]', '[]'.
         result = []
         for parameter in parameters:
             spec = self._specs.get(parameter.name)
@@ -218,6 +233,22 @@ class NodeParameters:
                     and parameter.type_ == Parameter.Type.INTEGER):
                 parameter = Parameter(parameter.name, Parameter.Type.DOUBLE,
                                       float(parameter.value))
+            elif (spec is not None and spec.type is str and spec.choices
+                  and parameter.type_ == Parameter.Type.BOOL):
+                # 'ros2 param set ... adapt.mode off': YAML made a boolean of the word.
+                try:
+                    word = coerce_value(parameter.name, parameter.value)
+                except ForceCtlError:
+                    word = None
+                if word is not None:
+                    parameter = Parameter(parameter.name, Parameter.Type.STRING, word)
+            elif (spec is not None and spec.type is tuple
+                  and parameter.type_ in (Parameter.Type.INTEGER_ARRAY,
+                                          Parameter.Type.BYTE_ARRAY)
+                  and all(isinstance(v, int) and not isinstance(v, bool)
+                          for v in parameter.value)):
+                parameter = Parameter(parameter.name, Parameter.Type.DOUBLE_ARRAY,
+                                      [float(v) for v in parameter.value])
             result.append(parameter)
         return result
 

@@ -51,11 +51,12 @@ __all__ = ['SimPlantNode', 'main', 'NODE_NAME', 'TRUTH_FIELDS', 'READ_ONLY',
 
 NODE_NAME = 'sim_plant'
 
-TRUTH_FIELDS = ('time', 'true_force', 'measured_force', 'x', 'y', 'surface_x')
+TRUTH_FIELDS = ('time', 'true_force', 'measured_force', 'x', 'y', 'surface_x', 'stiffness')
 """Layout of ``~/truth`` ``data``: simulated time [s] since the start, true contact force [N],
 sensor force (delayed, biased, noisy, before ``force_sign``) [N], normal position x [m]
 (positive into the surface), tangential position y [m], surface unevenness x_d(y) [m]
-(positive toward the robot)."""
+(positive toward the robot), contact stiffness under the tool [N/m]
+(``surface.stiffness_*``)."""
 
 READ_ONLY = ('sensor.rate', 'lockstep', 'command.stamped', 'axis.normal', 'axis.tangential',
              'force_sign', 'plant.delay', 'plant.initial_penetration', 'sensor.seed',
@@ -150,9 +151,14 @@ class SimPlantNode(Node):
     def _apply(self, params, changed):
         plant = self.plant
         # The core applies them (a surface change is continuous under the tool: the new
-        # profile is shifted to the height there now), as the offline simulator does.
+        # profile is shifted to the height there now; a stiffness change too: the new
+        # material's rest position is offset), as the offline simulator does.
         offset = plant.configure(params, changed)
-        if any(key.startswith('surface.') for key in changed):
+        if any(key.startswith('surface.stiffness_') for key in changed):
+            self.get_logger().info(f'stiffness profile changed at y={plant.y:.6f} m: '
+                                   f'{plant.active_stiffness:g} N/m under the tool')
+        if any(key.startswith('surface.') and not key.startswith('surface.stiffness_')
+               for key in changed):
             self.get_logger().info(f'surface changed at y={plant.y:.6f} m: offset '
                                    f'{offset:.6g} m keeps x_d={plant.surface_x:.6g} m')
         self._writer.msg.header.frame_id = params['sensor.frame_id']
@@ -218,6 +224,7 @@ class SimPlantNode(Node):
         data[3] = plant.x
         data[4] = plant.y
         data[5] = plant.surface_x
+        data[6] = plant.active_stiffness
         self._truth_pub.publish(self._truth)
         self._last_publish_mono = time.monotonic()
 

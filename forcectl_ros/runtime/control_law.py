@@ -51,6 +51,10 @@ is returned.  Every returned command is finite and within the bounds.
 jump): the derivative restarts on that sample (``rate = 0``, no kick from
 whatever the force did during the jump); the filter, integral and rate limit
 use the ``dt`` passed (the supervisor passes a capped one).
+
+``update(..., offset=v)`` adds a velocity [m/s] to ``P + I + D`` before the rate
+limit and the saturation (the stiffness adaptation's dither,
+:mod:`forcectl_ros.runtime.adaptation`), so the bounds hold for the sum.
 """
 
 import math
@@ -381,7 +385,7 @@ class ForceControlLaw:
 
     # ----------------------------------------------------------------- update
     def update(self, force, dt, *, max_velocity=None, hold_integral=False, restart=False,
-               excitation=None):
+               excitation=None, offset=0.0):
         """
         Process one sample and return the normal velocity command.
 
@@ -406,6 +410,9 @@ class ForceControlLaw:
             ``shape(raw, error)`` turns the unsaturated PID command into the command
             to send [m/s] (a PRBS added to it, or a relay in its place); the rate limit
             and the saturation apply after it, so the command stays within the bounds.
+        offset : float
+            Velocity added to ``P + I + D`` before the rate limit and saturation
+            [m/s] (the adaptation's dither); ignored unless finite.
 
         Returns
         -------
@@ -447,6 +454,8 @@ class ForceControlLaw:
                 bump = 0.0
         i_old = self._i
         raw = p + i_old + d + bump
+        if offset and offset - offset == 0.0:
+            raw += offset
         if excitation is not None:
             raw = excitation.shape(raw, e)
         step = self._amax * dt

@@ -31,13 +31,33 @@ position ``y`` at the change, so the height and the contact force do not jump
 (only their slope changes, as when the tool passes from one part of a real
 surface to the next).  The offset stays until the next change
 (:attr:`PlantSimulator.surface_offset`) and is part of ``surface_x``.
+
+Surfaces whose stiffness changes
+--------------------------------
+``surface.stiffness_positions`` ``[y_1, y_2, ...]`` (increasing) and
+``surface.stiffness_values`` ``[K_1, K_2, ...]``: from ``y >= y_i`` on the
+contact stiffness is ``K_i``; before ``y_1`` it is ``plant.stiffness``.  A
+change is a stiffer (or softer) material under the same surface, not a wall:
+the force is continuous and its slope is not.  When the tool enters a region
+(in either direction) the new material's rest position ``c`` is offset so that
+the force at that instant is unchanged::
+
+    f = K_i * max(0, x + x_d(y) - c)          # c = 0 until the first change
+    c_new = x + x_d(y) - f / K_new            # at the change, if f > 0 (else c stays)
+
+so from there on ``df = K_new dx``.  The same holds when the profile or
+``plant.stiffness`` is changed at run time (:meth:`PlantSimulator.set_stiffness_profile`,
+the :attr:`PlantSimulator.stiffness` setter).  :attr:`PlantSimulator.active_stiffness`
+is the stiffness under the tool (``true_stiffness`` of the simulations).
 """
 
+import bisect
 import math
 import random
 from collections import deque
 
 from ..base.errors import ParameterError
+from ..base.params import check_stiffness_profile
 
 __all__ = ['Surface', 'PlantSimulator', 'PROFILES']
 
@@ -170,6 +190,9 @@ class PlantSimulator:
         Sensor noise standard deviation and constant bias [N].
     seed : int
         Seed of the noise generator.
+    stiffness_positions, stiffness_values : sequence of float
+        Where the contact stiffness changes [m] and its value from there on [N/m]
+        (module docstring); empty: ``stiffness`` everywhere.
 
     Notes
     -----
@@ -180,7 +203,7 @@ class PlantSimulator:
 
     def __init__(self, robot_time_constant=0.05, stiffness=3000.0, delay=0.008, dt=0.001, *,
                  surface=None, initial_penetration=0.0, y0=0.0, tangential_velocity=0.0,
-                 noise_std=0.0, bias=0.0, seed=0):
+                 noise_std=0.0, bias=0.0, seed=0, stiffness_positions=(), stiffness_values=()):
         if not (math.isfinite(robot_time_constant) and robot_time_constant > 0.0):
             raise ParameterError('plant.robot_time_constant',
                                  f'must be > 0 (got {robot_time_constant!r})')
@@ -198,7 +221,14 @@ class PlantSimulator:
             if not math.isfinite(value):
                 raise ParameterError(key, f'must be a finite number (got {value!r})')
         self.robot_time_constant = float(robot_time_constant)
-        self.stiffness = float(stiffness)
+        self._base_stiffness = float(stiffness)
+        self._positions, self._values = check_stiffness_profile(stiffness_positions,
+                                                                stiffness_values)
+        self._rest = 0.0                     # rest offset c of the material under the tool
+        self._k = self._base_stiffness       # stiffness under the tool
+        self._region = 0
+        self._lo = -math.inf                 # the tool's region is lo <= y < hi
+        self._hi = math.inf
         self.delay = float(delay)
         self.dt = float(dt)
         self.surface = surface if surface is not None else Surface('flat')
@@ -214,6 +244,7 @@ class PlantSimulator:
         self._t = 0.0
         self._offset = 0.0
         self._xd = self.surface.height(self._y)
+        self._locate(rebase=False)
         self._f = self._force()
         self._buffer = deque([self._f] * self.delay_samples)
         self._measured = self._sense(self._f)
@@ -246,13 +277,76 @@ class PlantSimulator:
             noise_std=float(params.get('sensor.noise_std', 0.0)),
             bias=float(params.get('sensor.bias', 0.0)),
             seed=int(params.get('sensor.seed', 0)),
+            stiffness_positions=params.get('surface.stiffness_positions', ()),
+            stiffness_values=params.get('surface.stiffness_values', ()),
         )
         kwargs.update(overrides)
         return cls(**kwargs)
 
     def _force(self):
-        pen = self._x + self._xd
-        return self.stiffness * pen if pen > 0.0 else 0.0
+        pen = self._x + self._xd - self._rest
+        return self._k * pen if pen > 0.0 else 0.0
+
+    # ------------------------------------------------------------- stiffness
+    def _locate(self, rebase=True):
+        """Find the tool's stiffness region; on a change keep the force continuous."""
+        positions = self._positions
+        region = bisect.bisect_right(positions, self._y)
+        new = self._base_stiffness if region == 0 else self._values[region - 1]
+        self._region = region
+        self._lo = positions[region - 1] if region > 0 else -math.inf
+        self._hi = positions[region] if region < len(positions) else math.inf
+        if new != self._k:
+            if rebase:
+                force = self._force()
+                if force > 0.0:
+                    self._rest = self._x + self._xd - force / new
+            self._k = new
+
+    @property
+    def stiffness(self):
+        """``plant.stiffness`` [N/m]: the stiffness before the first stiffness position."""
+        return self._base_stiffness
+
+    @stiffness.setter
+    def stiffness(self, value):
+        value = float(value)
+        if not (math.isfinite(value) and value > 0.0):
+            raise ParameterError('plant.stiffness', f'must be > 0 (got {value!r})')
+        self._base_stiffness = value
+        self._locate()
+
+    @property
+    def active_stiffness(self):
+        """Contact stiffness under the tool now [N/m] (the true stiffness)."""
+        return self._k
+
+    @property
+    def stiffness_profile(self):
+        """``(positions, values)``: ``surface.stiffness_positions`` and ``_values``."""
+        return self._positions, self._values
+
+    def set_stiffness_profile(self, positions, values):
+        """
+        Replace the stiffness profile at run time; the force stays continuous.
+
+        Parameters
+        ----------
+        positions, values : sequence of float
+            As ``surface.stiffness_positions`` / ``surface.stiffness_values``.
+
+        Raises
+        ------
+        ParameterError
+            Naming the key whose rule fails; the profile is then unchanged.
+        """
+        self._positions, self._values = check_stiffness_profile(positions, values)
+        self._locate()
+
+    @property
+    def rest_offset(self):
+        """Rest-position offset ``c`` of the material under the tool [m] (0 before a change)."""
+        return self._rest
 
     def _sense(self, delayed):
         if self.noise_std > 0.0:
@@ -293,8 +387,10 @@ class PlantSimulator:
         self._vy = vy + a * (v_tangential - vy)
         self._t += dt
         self._xd = xd = self.surface.height(self._y) + self._offset
-        pen = self._x + xd  # as _force(), inlined: this runs every sample
-        f = self.stiffness * pen if pen > 0.0 else 0.0
+        if not self._lo <= self._y < self._hi:
+            self._locate()   # a stiffness change under the tool: force continuous
+        pen = self._x + xd - self._rest  # as _force(), inlined: this runs every sample
+        f = self._k * pen if pen > 0.0 else 0.0
         self._f = f
         buffer = self._buffer
         if buffer:
@@ -346,7 +442,9 @@ class PlantSimulator:
             The full, validated parameter set after the change.
         changed : iterable of str, optional
             The keys that changed (default: all).  A ``surface.*`` key rebuilds the
-            surface through :meth:`set_surface` (continuous under the tool); the
+            surface through :meth:`set_surface` (continuous under the tool), a
+            ``surface.stiffness_*`` key the stiffness profile through
+            :meth:`set_stiffness_profile` (the force continuous too); the
             stiffness, robot time constant, noise and bias take their new values.  The
             delay, the step and the initial state stay (fixed at start).
 
@@ -356,7 +454,12 @@ class PlantSimulator:
             :attr:`surface_offset` after the change [m].
         """
         keys = set(params) if changed is None else set(changed)
-        if any(key.startswith('surface.') for key in keys):
+        if any(key.startswith('surface.stiffness_') for key in keys):
+            # Force continuous under the tool: the new material's rest position is offset.
+            self.set_stiffness_profile(params.get('surface.stiffness_positions', ()),
+                                       params.get('surface.stiffness_values', ()))
+        if any(key.startswith('surface.') and not key.startswith('surface.stiffness_')
+               for key in keys):
             self.set_surface(Surface.from_params(params))
         self.stiffness = float(params['plant.stiffness'])
         self.robot_time_constant = float(params['plant.robot_time_constant'])
@@ -385,7 +488,7 @@ class PlantSimulator:
 
     @property
     def true_force(self):
-        """Contact force now [N], ``K max(0, x + x_d(y))``."""
+        """Contact force now [N], ``K max(0, x + x_d(y) - c)`` (module docstring)."""
         return self._f
 
     @property

@@ -327,6 +327,16 @@ class SimulationResult:
         Every supervisor state change, oldest first (empty without supervisor).
     period : float
         Period of the surface at the tool [s] (``nan`` if not periodic).
+    true_stiffness : ndarray
+        Contact stiffness under the tool [N/m] (``surface.stiffness_*``).
+    stiffness_estimate : ndarray
+        The adaptation's published estimate [N/m] (``nan`` with ``adapt.mode: off``).
+    gain_scale : ndarray
+        Scale on all gains [-] (1 unless ``adapt.mode: schedule``).
+    adaptation : AdaptationStatus or None
+        Final snapshot of the adaptation (``None`` when off or unsupervised).
+    adaptation_events : tuple of AdaptationEvent
+        Its warnings and actions in order (low live margin, observer, back-off).
     """
 
     t: np.ndarray
@@ -347,6 +357,11 @@ class SimulationResult:
     rate: float
     transitions: tuple = ()
     period: float = math.nan
+    true_stiffness: np.ndarray = None
+    stiffness_estimate: np.ndarray = None
+    gain_scale: np.ndarray = None
+    adaptation: object = None
+    adaptation_events: tuple = ()
 
     @property
     def error(self):
@@ -396,7 +411,9 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
     supervised : bool
         Put the :class:`~forcectl_ros.runtime.supervisor.Supervisor` in the loop
         (enabled at ``t = 0``; approach first).  A dropped sample holds the
-        previous command.
+        previous command.  With ``adapt.mode`` monitor or schedule the
+        supervisor runs the stiffness adaptation (:mod:`~forcectl_ros.runtime.adaptation`)
+        as the node does.
     gains : PidGains or (kp, kd, ki), optional
         Override of ``pid.kp/kd/ki``.
     excitation : forcectl_ros.runtime.excitation.Excitation, optional
@@ -439,10 +456,14 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
                              else float(params.get('plant.initial_penetration', 0.0))))
     n = int(round(scenario.duration * rate)) + 1
     supervisor = None
+    adaptation = None
     if supervised:
+        from .adaptation import AdaptSettings, attach
         from .supervisor import SafetySettings, Supervisor
 
         supervisor = Supervisor(law, SafetySettings.from_params(params))
+        if params.get('adapt.mode', 'off') != 'off':
+            adaptation = attach(supervisor, AdaptSettings.from_params(params))
         supervisor.enable(True)
     meas = [0.0] * n
     true = [0.0] * n
@@ -466,12 +487,19 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
         controller_params = controller_params.replace(**change.values)
         law.configure(ControlLawSettings.from_params(controller_params))
         if supervisor is not None:
+            from .adaptation import AdaptSettings, attach
             from .supervisor import SafetySettings
 
             supervisor.configure(SafetySettings.from_params(controller_params))
+            attach(supervisor, AdaptSettings.from_params(controller_params))  # as the node
 
     next_change = 0
     next_k = apply_at[0] if apply_at else n
+    profile = bool(plant.stiffness_profile[0]) or bool(pending)
+    stiff = [plant.active_stiffness] * n if profile else None
+    adaptive = supervisor is not None and (adaptation is not None or bool(pending))
+    estimate = [math.nan] * n if adaptive else None
+    scale = [1.0] * n if adaptive else None
     if supervisor is None:
         update = law.update
         snapshot = plant.snapshot
@@ -486,6 +514,8 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
             filt[k] = law.filtered_force
             cmd[k] = u
             tan[k] = v_t
+            if profile:
+                stiff[k] = plant.active_stiffness
             step(u, v_t)  # the plant's own dt = 1/control.rate (no per-step check)
         states = ('contact',) * n
         faults = ('',) * n
@@ -522,6 +552,13 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
             filt[k] = law.filtered_force
             cmd[k] = u
             tan[k] = w
+            if profile:
+                stiff[k] = plant.active_stiffness
+            if adaptive:
+                adapt = supervisor.adaptation
+                if adapt is not None:
+                    estimate[k] = adapt.stiffness_estimate
+                    scale[k] = adapt.gain_scale
             step(u, w, dt)
             if k % 50 == 0:  # the supervisor keeps its last 100 transitions
                 transitions += drain()
@@ -538,11 +575,20 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
                   command=np.array(cmd), tangential_command=np.array(tan), x=np.array(xs),
                   y=np.array(ys), surface_x=np.array(xd))
     stops = [record.time for record in transitions if record.to_state == 'fault']
+    arrays['true_stiffness'] = (np.array(stiff) if profile
+                                else np.full(n, plant.active_stiffness))
+    arrays['stiffness_estimate'] = (np.array(estimate) if estimate is not None
+                                    else np.full(n, math.nan))
+    arrays['gain_scale'] = np.array(scale) if scale is not None else np.ones(n)
+    final = supervisor.adaptation if supervisor is not None else None
     summary = summarize(scenario, arrays['t'], arrays['setpoint'], arrays['true_force'],
                         arrays['filtered_force'], stop=stops[0] if stops else None)
     return SimulationResult(**arrays, state=states, fault=faults, summary=summary,
                             scenario=scenario.name, gains=(kp, kd, ki), rate=rate,
-                            transitions=tuple(transitions), period=scenario.period)
+                            transitions=tuple(transitions), period=scenario.period,
+                            adaptation=final.status() if final is not None else None,
+                            adaptation_events=tuple(final.drain_events())
+                            if final is not None else ())
 
 
 def summarize(scenario, t, setpoint, true_force, filtered_force, *, stop=None):

@@ -406,6 +406,8 @@ class SupervisorStatus:
         Commanded travel toward the surface since contact was last confirmed [m].
     tare_result : str
         Outcome of the last tare (``''`` before one).
+    adaptation : AdaptationStatus or None
+        The stiffness adaptation's snapshot (``None`` with ``adapt.mode: off``).
     """
 
     state: str
@@ -432,6 +434,7 @@ class SupervisorStatus:
     reanchors: int = 0
     approach_travel: float = 0.0
     tare_result: str = ''
+    adaptation: object = field(default=None)
 
 
 class OscillationDetector:
@@ -561,6 +564,10 @@ class Supervisor:
     law : ForceControlLaw
         The law it drives (its set-point and gains stay the caller's business).
     settings : SafetySettings
+    adaptation : forcectl_ros.runtime.adaptation.Adaptation, optional
+        Stiffness estimate, live margins and gain schedule, called once per sample
+        (:func:`forcectl_ros.runtime.adaptation.attach` sets it from ``adapt.*``);
+        ``None`` (``adapt.mode: off``) runs exactly as without it.
 
     Notes
     -----
@@ -570,9 +577,10 @@ class Supervisor:
     diagnostics and :meth:`drain_transitions` to log each change once.
     """
 
-    def __init__(self, law, settings):
+    def __init__(self, law, settings, adaptation=None):
         self._law = law
         self._s = settings
+        self._adapt = adaptation
         self._detector = OscillationDetector(settings.oscillation_window,
                                              settings.oscillation_threshold)
         self._enabled = False
@@ -622,6 +630,27 @@ class Supervisor:
     def settings(self):
         """The :class:`SafetySettings`."""
         return self._s
+
+    @property
+    def adaptation(self):
+        """The stiffness :class:`~forcectl_ros.runtime.adaptation.Adaptation` (or ``None``)."""
+        return self._adapt
+
+    def set_adaptation(self, adaptation):
+        """
+        Attach (or with ``None`` detach) the stiffness adaptation.
+
+        A new one starts its robot model at the current command; one that is
+        detached gives the law its configured gains back (bumplessly).
+        """
+        old = self._adapt
+        if old is adaptation:
+            return
+        if old is not None:
+            old.release(self._law)
+        if adaptation is not None:
+            adaptation.start(self._normal)
+        self._adapt = adaptation
 
     @property
     def state(self):
@@ -1081,15 +1110,18 @@ class Supervisor:
                 excitation = None
         else:
             excitation = None
+        adapt = self._adapt
         if state == 'contact':
             if force < s.contact_threshold:   # raw force gone: the approach bound at once
                 u = law.update(force, dt, max_velocity=s.approach_velocity, hold_integral=True,
                                restart=jump)
-            elif excitation is not None:
+            elif excitation is not None:   # an identification experiment: no dither on top
                 u = law.update(force, dt, restart=jump, excitation=excitation,
                                hold_integral=excitation.holds_integral)
-            else:
+            elif adapt is None:
                 u = law.update(force, dt, restart=jump)
+            else:
+                u = law.update(force, dt, restart=jump, offset=adapt.dither)
         elif state == 'approach':
             u = law.update(force, dt, max_velocity=s.approach_velocity, hold_integral=True,
                            restart=jump)
@@ -1125,6 +1157,11 @@ class Supervisor:
         self._tangential = target
         if excitation is not None and excitation.active:
             excitation.record(now, normal, force, filtered)
+        if adapt is not None:
+            if jump:
+                adapt.start(normal)
+            adapt.step(law, force, normal, dt, state == 'contact'
+                       and force >= s.contact_threshold, now)
         return Command(normal, target, state, self._fault)
 
     def _supervise(self, u, force, filtered, now, receive_time, excitation=None):
@@ -1348,4 +1385,5 @@ class Supervisor:
             transitions=self._transition_count, last_transition=self._last_transition,
             discontinuities=self._discontinuities,
             last_discontinuity=self._last_discontinuity, reanchors=self._reanchors,
-            approach_travel=self._travel, tare_result=self._tare_result)
+            approach_travel=self._travel, tare_result=self._tare_result,
+            adaptation=self._adapt.status() if self._adapt is not None else None)

@@ -39,7 +39,8 @@ Sections of the JSON document:
     ``plant.delay`` the loop shows, ``fidelity_rms_percent`` with it added).
 ``core``
     Margins of one loop, a 200 x 200 design sweep, 60 s simulations (nonlinear and linear),
-    design service request latency.
+    design service request latency, the per-sample cost of the stiffness adaptation
+    (``adaptation``: ``Supervisor.on_sample`` off / monitor / schedule with dither).
 ``identification``
     Accuracy of ``K``, ``T``, ``tau``, the predicted gain margin and the relay's ``w_u``,
     ``K_u`` on seven plants, a CSV round trip, ``~/identify`` over DDS with its MCAP bag
@@ -648,7 +649,55 @@ def core_speed(quick=False):
         'simulate_60s_nonlinear_s': nonlinear_s,
         'simulate_60s_supervised_s': supervised_s,
         'simulate_60s_linear_ms': linear_s * 1e3,
+        'adaptation': adaptation_cost(quick),
     }
+
+
+def adaptation_cost(quick=False):
+    """
+    Time what the stiffness adaptation adds to ``Supervisor.on_sample``, per sample.
+
+    One recorded stream of 8 s (the paper's PD crossing a 3 000 -> 15 000 -> 3 000 N/m part
+    with noise 0.2 N, ``adapt.mode: schedule`` with the dither: the estimator, observer,
+    dither and schedule all work) is fed to a fresh supervisor with the adaptation and to
+    one without it; the difference of the two loops' times per sample.  No plant, no ROS.
+
+    Returns
+    -------
+    dict
+        ``off_us``, ``schedule_us``, ``monitor_us`` (per ``on_sample`` call [us], the
+        fastest of the repeats) and ``added_us`` (schedule minus off).
+    """
+    from ..base.params import load_parameters
+    from ..runtime.adaptation import AdaptSettings, attach
+    from ..runtime.control_law import ControlLawSettings, ForceControlLaw
+    from ..runtime.simulation import simulate
+    from ..runtime.supervisor import SafetySettings, Supervisor
+
+    params = load_parameters(None, [
+        'adapt.mode=schedule', 'adapt.dither_amplitude=0.02', 'sensor.noise_std=0.2',
+        'surface.stiffness_positions=[0.02, 0.05]', 'surface.stiffness_values=[15000, 3000]'])
+    stream = [float(f) for f in simulate(params, 'ramp', 8.0, supervised=True).measured_force]
+    stamps = [k * 0.001 for k in range(len(stream))]
+
+    def loop(mode):
+        def run():
+            law = ForceControlLaw(ControlLawSettings.from_params(params))
+            law.reset(filtered_force=params['force_setpoint'])
+            supervisor = Supervisor(law, SafetySettings.from_params(params))
+            attach(supervisor, AdaptSettings.from_params(params.replace(
+                **{'adapt.mode': mode})))
+            supervisor.enable(True)
+            on_sample = supervisor.on_sample
+            start = time.perf_counter()
+            for force, stamp in zip(stream, stamps):
+                on_sample(force, stamp, stamp)
+            return time.perf_counter() - start
+        return min(run() for _ in range(2 if quick else 5)) / len(stream) * 1e6
+
+    off, monitor, schedule = loop('off'), loop('monitor'), loop('schedule')
+    return {'off_us': off, 'monitor_us': monitor, 'schedule_us': schedule,
+            'added_us': schedule - off, 'samples': len(stream)}
 
 
 def design_service_latency(requests=10, env=None):
@@ -868,6 +917,10 @@ def format_report(doc):
               f'{_fmt(core["simulate_60s_nonlinear_s"])} s (supervised '
               f'{_fmt(core["simulate_60s_supervised_s"])} s), linear '
               f'{_fmt(core["simulate_60s_linear_ms"], 2)} ms',
+              f'adaptation: Supervisor.on_sample {_fmt(core["adaptation"]["off_us"], 2)} us '
+              f'off, {_fmt(core["adaptation"]["monitor_us"], 2)} us monitor, '
+              f'{_fmt(core["adaptation"]["schedule_us"], 2)} us schedule with dither '
+              f'(+{_fmt(core["adaptation"]["added_us"], 2)} us per sample)',
               f'design service: first request {_fmt(core["design_service"]["first_ms"], 1)} '
               f'ms, later p50 {_fmt(core["design_service"]["later_p50_ms"], 1)} ms; p50 '
               f'{_fmt(core["design_service"]["p50_ms"], 1)} ms, p99 '

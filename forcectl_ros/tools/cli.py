@@ -259,7 +259,8 @@ def _tuning_rows(doc):
 
 
 CSV_COLUMNS = ['t', 'setpoint', 'true_force', 'measured_force', 'filtered_force', 'command',
-               'x', 'y', 'surface_x', 'tangential_command', 'state', 'fault']
+               'x', 'y', 'surface_x', 'tangential_command', 'state', 'fault',
+               'true_stiffness', 'stiffness_estimate', 'gain_scale']
 """Columns of ``forcectl simulate --csv``, in order: attributes of the
 :class:`~forcectl_ros.runtime.simulation.SimulationResult` (one value per sample; a
 result without one of them leaves its column out).  A feature that records more per
@@ -376,6 +377,17 @@ def _simulation_rows(doc):
         rows.append(('faults', len(doc['faults']) or 'none', ''))
         rows += [(f"  {event['fault']} at {_fmt(event['time'])} s", event['reason'], '')
                  for event in doc['faults']]
+    adaptation = doc.get('adaptation')
+    if adaptation:
+        rows += [(f"stiffness adaptation ({adaptation['mode']})", None, ''),
+                 ('  stiffness estimate', doc['stiffness_estimate'], 'N/m'),
+                 ('  trusted', adaptation['trusted'], ''),
+                 ('  gain scale', doc['gain_scale'], ''),
+                 ('  live gain margin', adaptation['gain_margin_live'], ''),
+                 ('  live phase margin', adaptation['phase_margin_live'], 'deg'),
+                 ('  warnings', len(adaptation['events']) or 'none', '')]
+        rows += [(f"  {event['kind']} at {_fmt(event['time'])} s", event['message'], '')
+                 for event in adaptation['events'][:20]]
     return rows
 
 
@@ -617,6 +629,9 @@ def build_parser(argv=()):
     p.add_argument('--quick', action='store_true',
                    help='shorter phases and no report (for tests)')
     p.add_argument('--no-report', action='store_true', help='skip the HTML report')
+    p.add_argument('--no-adaptation', action='store_true',
+                   help='skip the stiffness adaptation phase (adapt.mode off/monitor/schedule '
+                        'over a hard part)')
     p.add_argument('--lockstep', action='store_true',
                    help='sim_plant steps once per command (deterministic) instead of real time')
     p.add_argument('--phases', nargs='+', metavar='PHASE', default=None,

@@ -15,7 +15,10 @@ the phases of :data:`PHASES` from a small rclpy client node in this process:
 4. ``ramp``: a ramp surface, switched in at a zero of the sine: the steady error and
    the force change at the switch (a surface change is continuous under the tool);
 5. ``design``: ask ``force_design`` for gains (``design.apply_to: force_controller``
-   pushes them) and keep the ramp going: the error with the designed gains.
+   pushes them) and keep the ramp going: the error with the designed gains;
+6. ``adaptation``: Table 1's PD over a part that is 15 000 N/m in the middle, once per
+   ``adapt.mode``: off trips, monitor warns first, schedule rides through
+   (:mod:`forcectl_ros.tools.demo_adaptation`; its trips are expected faults).
 
 The client records ``~/truth``, ``~/state``, ``/diagnostics`` and
 ``/parameter_events``.  After the nodes stopped, the whole run is replayed offline
@@ -25,15 +28,18 @@ compares what it measured over DDS with the same quantity of the replay: one
 :class:`~forcectl_ros.tools.demo_phase.Row` per quantity with its tolerance and
 verdict; the linear model and the paper's Eq. (6) are shown beside, as further
 references.  Every fault the nodes reported on ``/diagnostics`` is listed (a fault
-status, or a sensor timeout counted between two statuses) and makes a row fail.
+status, or a sensor timeout counted between two statuses) and makes a row fail, except
+those a phase declares it raises on purpose (``Phase.expected_faults``).
 
-It prints the rows, writes ``force.png``, ``demo.json`` (rows, faults, facts),
+It prints the rows, writes ``force.png``, ``demo.json`` (rows, faults, the expected faults
+apart, facts),
 ``recording.npz`` (the streams), the nodes' logs and the report into the output
 folder, and exits 1 when a phase or a row fails.  It stops its processes on exit, on
 Ctrl-C and on SIGTERM; a failure names the process that died and shows its last log
 lines.  :mod:`forcectl_ros.tools.demo_phase` says how to add a phase.
 """
 
+import html
 import math
 import os
 import signal
@@ -44,8 +50,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..base.errors import ForceCtlError
 from .demo_phase import (
+    DemoError,
     Phase,
     PhaseContext,
     Recording,
@@ -64,10 +70,6 @@ _NODES = ('sim_plant', 'force_controller', 'design_service')
 _GAP = 0.002                  # initial gap to the surface: the approach [m]
 _LOW_FORCE = 10.0             # force held before the set-point step [N]
 _SINE_PERIOD = 2.5            # sine period in the demo: lambda = v_y * period [s]
-
-
-class DemoError(ForceCtlError):
-    """The demo could not complete; the message says which step or process failed."""
 
 
 @dataclass(frozen=True)
@@ -136,6 +138,7 @@ class _Recorder:
         self.node.create_subscription(ParameterEvent, '/parameter_events',
                                       self._on_parameter_event, qos_profile_parameter_events)
         self.enable = self.node.create_client(SetBool, '/force_controller/enable')
+        self.reset = self.node.create_client(Trigger, '/force_controller/reset')
         self.controller_params = self.node.create_client(
             SetParameters, '/force_controller/set_parameters')
         self.plant_params = self.node.create_client(SetParametersAtomically,
@@ -834,15 +837,30 @@ def _fault_text(fault):
     return f"{fault['fault']} on {fault['node']} {times}: {fault['reason']}"
 
 
-def _fault_rows(recording):
+def _split_faults(recording, phases=()):
+    """Return the nodes' faults as (unexpected, expected: inside a phase's trip windows)."""
     faults, _ = node_faults(recording.diagnostics)
+    windows = [window for phase in phases if phase.expected_faults is not None
+               for window in phase.expected_faults(recording)]
+    expected = [fault for fault in faults
+                if any(start <= fault['sim_time'] <= end for start, end in windows)]
+    return [fault for fault in faults if fault not in expected], expected
+
+
+def _fault_rows(recording, phases=()):
+    faults, expected = _split_faults(recording, phases)
     heard = len(recording.diagnostics)
     listing = '; '.join(_fault_text(fault) for fault in faults)
+    if expected:
+        listing += ('; ' if listing else '') + 'expected (a phase trips on purpose): ' + \
+            '; '.join(_fault_text(fault) for fault in expected)
     return [Row('all', 'faults raised by the nodes (/diagnostics)', '',
                 float(sum(f['count'] for f in faults)) if heard else None, 0.0, 0.0,
                 rule='at_most', reference_kind='none expected in this scenario',
                 note=(listing or f'none in {heard} statuses heard'))]
 
+
+from .demo_adaptation import ADAPTATION  # noqa: E402 (a phase of its own module)
 
 APPROACH = Phase('approach', 'enable, approach from a gap, hold a low force', _run_approach,
                  _rows_approach)
@@ -852,7 +870,7 @@ RAMP = Phase('ramp', 'ramp surface, switched in at a zero of the sine', _run_ram
 DESIGN = Phase('design', 'force_design gains applied, ramp with them', _run_design,
                _rows_design)
 
-PHASES = [APPROACH, STEP, SINE, RAMP, DESIGN]
+PHASES = [APPROACH, STEP, SINE, RAMP, DESIGN, ADAPTATION]
 """The demo's phases in order (``approach`` always runs first).  Append a :class:`Phase`
 to add one."""
 
@@ -950,8 +968,10 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
         'sim_plant': [f'lockstep:={lockstep}', 'surface.profile:=flat',
                       f'plant.initial_penetration:={-_GAP}', 'diagnostics.rate:=10.0',
                       *plant_rules],
+        # max_approach_distance 50 mm: an unstable loop in the adaptation phase may bounce
+        # off the hard part and retract further than the default 10 mm before it trips.
         'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false',
-                             'diagnostics.rate:=10.0'],
+                             'diagnostics.rate:=10.0', 'safety.max_approach_distance:=0.05'],
         'design_service': ['design.apply_to:=force_controller'],
     }
     processes = []
@@ -1070,12 +1090,24 @@ def run_demo(args):
     rows = []
     for phase in phases:
         rows += phase.rows(recording)
-    rows += _fault_rows(recording)
-    faults, warnings = node_faults(diagnostics)
+    rows += _fault_rows(recording, phases)
+    figures = []
+    for phase in phases:
+        made = phase.figure(recording) if phase.figure is not None else None
+        if made is not None:
+            from . import plots
+
+            name, figure, caption = made
+            plots.save_figure(figure, os.path.join(out_dir, name))
+            figures.append((name, caption))
+    _, warnings = node_faults(diagnostics)
+    faults, expected_faults = _split_faults(recording, phases)
     _say('')
     _say(format_rows(rows))
     for fault in faults:
         _say(f'fault: {_fault_text(fault)}')
+    for fault in expected_faults:
+        _say(f'expected fault (a phase trips on purpose): {_fault_text(fault)}')
     for warning in warnings:
         _say(f"warning: {warning['node']} at {warning['sim_time']:.3f} s: "
              f"{warning['message']}")
@@ -1087,7 +1119,8 @@ def run_demo(args):
     document = {'rows': [row.to_dict() for row in rows],
                 'passed': not failed and failure is None,
                 'failed': [f'{row.phase}: {row.quantity}' for row in failed],
-                'faults': faults, 'warnings': warnings, 'design': design,
+                'faults': faults, 'expected_faults': expected_faults, 'warnings': warnings,
+                'design': design,
                 'failure': str(failure) if failure is not None else None,
                 'samples': {'truth': int(len(truth)), 'state': int(len(state)),
                             'diagnostics': len(diagnostics)},
@@ -1113,7 +1146,10 @@ def run_demo(args):
         body = (rows_html(rows)
                 + '<figure style="max-width: 1000px"><img src="force.png" alt="force.png">'
                 "<figcaption>Force over DDS: sim_plant truth and the controller's filtered "
-                'force, phases shaded.</figcaption></figure>')
+                'force, phases shaded.</figcaption></figure>'
+                + ''.join(f'<figure style="max-width: 1300px"><img src="{name}" '
+                          f'alt="{name}"><figcaption>{html.escape(caption)}</figcaption>'
+                          '</figure>' for name, caption in figures))
         index = build_report(params, out_dir, params_file=params_file,
                              extra_sections=[('ROS 2 demo: measured vs reference', body)],
                              design=design or None)

@@ -31,8 +31,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ['Row', 'Phase', 'PhaseContext', 'Recording', 'format_rows', 'rows_html',
-           'relative_tolerance']
+from ..base.errors import ForceCtlError
+
+__all__ = ['DemoError', 'Row', 'Phase', 'PhaseContext', 'Recording', 'format_rows',
+           'rows_html', 'relative_tolerance']
+
+
+class DemoError(ForceCtlError):
+    """The demo could not complete; the message says which step or process failed."""
 
 
 def relative_tolerance(reference, fraction, floor=0.0):
@@ -251,12 +257,21 @@ class Phase:
         demo with a reason).
     rows : callable
         ``rows(recording: Recording) -> list of Row``: compare after the run.
+    figure : callable, optional
+        ``figure(recording) -> (file name, matplotlib Figure, caption)`` or ``None``: a
+        figure of its own, saved beside ``force.png`` and shown in the report.
+    expected_faults : callable, optional
+        ``expected_faults(recording) -> list of (start, end)``: plant-time windows in
+        which the phase makes the nodes fault on purpose (the demo's "no fault" row
+        leaves those out and lists them).
     """
 
     name: str
     title: str
     run: object
     rows: object
+    figure: object = None
+    expected_faults: object = None
 
 
 def _cell(value):

@@ -16,6 +16,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 __all__ = [
+    'adaptation_figure',
+    'adaptation_runs',
     'new_figure',
     'save_figure',
     'ramp_design_figure',
@@ -619,3 +621,103 @@ def identification_figure(fit, *, title=None, window=None):
     ax_res.grid(True, alpha=0.3)
     ax_res.legend(fontsize='small', loc='upper left', bbox_to_anchor=(1.01, 1.0))
     return figure
+
+
+def adaptation_figure(runs, *, title=None, window=None):
+    """
+    Draw runs of the stiffness adaptation side by side: force, stiffness, gain scale.
+
+    Parameters
+    ----------
+    runs : sequence of dict
+        One column each, keys ``label`` (e.g. ``'off'``), ``t`` [s], ``force`` (true
+        contact force [N]), ``setpoint`` [N], ``true_stiffness`` [N/m] (or ``None``),
+        ``estimate`` (``K_hat`` [N/m], ``None`` or all ``nan`` when off), ``scale`` (gain
+        scale [-]) and ``marks`` (``(time, text)``: a fault, a warning), all on ``t``.
+    title : str, optional
+    window : (float, float), optional
+        Time range shown [s].
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    cols = max(1, len(runs))
+    figure, axes = new_figure(3, cols, size=(4.2 * cols + 0.8, 7.2), sharex='col',
+                              height_ratios=(3, 2, 1.4),
+                              margins={'left': 0.9 / (4.2 * cols + 0.8), 'hspace': 0.1,
+                                       'wspace': 0.25, 'top': 1.0 - 0.75 / 7.2})
+    for col, run in enumerate(runs):
+        t = np.asarray(run['t'], dtype=float)
+        ax_force, ax_k, ax_s = axes[0, col], axes[1, col], axes[2, col]
+        ax_force.plot(t, run['force'], color='tab:blue', linewidth=0.9, label='true force')
+        ax_force.axhline(run['setpoint'], color='black', linestyle='--', linewidth=0.8,
+                         label='f_d')
+        band = 0.05 * run['setpoint']
+        ax_force.axhspan(run['setpoint'] - band, run['setpoint'] + band, color='tab:green',
+                         alpha=0.12, label='f_d +- 5 %')
+        ax_force.set_title(run['label'], fontsize='medium')
+        if run.get('true_stiffness') is not None:
+            ax_k.plot(t, np.asarray(run['true_stiffness']) / 1000.0, color='black',
+                      linewidth=1.0, label='true K')
+        estimate = run.get('estimate')
+        if estimate is not None and np.any(np.isfinite(estimate)):
+            ax_k.plot(t, np.asarray(estimate) / 1000.0, color='tab:orange', linewidth=1.2,
+                      label='estimate K_hat')
+        scale = run.get('scale')
+        if scale is not None:
+            ax_s.plot(t, scale, color='tab:purple', linewidth=1.2, label='gain scale')
+        ax_s.set_ylim(0.0, 1.1 * max(1.0, float(np.nanmax(scale)) if scale is not None
+                                     and len(scale) else 1.0))
+        for time, text in run.get('marks', ()):
+            for panel in (ax_force, ax_k, ax_s):
+                panel.axvline(time, color='tab:red', linewidth=0.8, linestyle=':')
+            ax_force.text(time, 0.02, ' ' + text, transform=ax_force.get_xaxis_transform(),
+                          rotation=90, va='bottom', ha='left', fontsize='x-small',
+                          color='tab:red')
+        for panel in (ax_force, ax_k, ax_s):
+            panel.grid(True, alpha=0.3)
+            if window is not None:
+                panel.set_xlim(*window)
+        ax_s.set_xlabel('time [s]')
+        if col == 0:
+            ax_force.set_ylabel('normal force [N]')
+            ax_k.set_ylabel('stiffness [kN/m]')
+            ax_s.set_ylabel('gain scale [-]')
+            ax_force.legend(fontsize='x-small', loc='upper left')
+            ax_k.legend(fontsize='x-small', loc='upper left')
+    forces = [np.asarray(run['force'], dtype=float) for run in runs]
+    if forces:
+        low = min(float(np.nanmin(f)) for f in forces)
+        high = max(float(np.nanmax(f)) for f in forces)
+        pad = 0.05 * max(high - low, 1.0)
+        for col in range(cols):
+            axes[0, col].set_ylim(low - pad, high + pad)
+    figure.suptitle(title or 'Stiffness adaptation', fontsize='medium')
+    return figure
+
+
+def adaptation_runs(results):
+    """
+    Turn ``{mode: SimulationResult}`` into the ``runs`` of :func:`adaptation_figure`.
+
+    The marks are the first supervisor fault and the first ``low_margin`` or observer
+    warning of the adaptation.
+    """
+    runs = []
+    for mode, result in results.items():
+        marks = []
+        for time, fault in zip(result.t, result.fault):
+            if fault:
+                marks.append((float(time), f'fault {fault}'))
+                break
+        warnings = [e for e in result.adaptation_events if e.kind in ('low_margin', 'observer')]
+        if warnings:
+            marks.append((warnings[0].time, 'WARN ' + ('low margin' if warnings[0].kind ==
+                                                       'low_margin' else 'ringing')))
+        runs.append({'label': f'adapt.mode: {mode}', 't': result.t,
+                     'force': result.true_force, 'setpoint': float(result.setpoint[-1]),
+                     'true_stiffness': result.true_stiffness,
+                     'estimate': result.stiffness_estimate, 'scale': result.gain_scale,
+                     'marks': marks})
+    return runs

@@ -40,6 +40,12 @@ FIGURES = (
     ('sim_step.png', 'Simulation (1 ms Euler, the ROS control law): step of the set-point.'),
     ('sim_ramp.png', 'Simulation: ramp surface at the configured tangential speed.'),
     ('sim_sine.png', 'Simulation: sinusoidal surface at the configured tangential speed.'),
+    ('adaptation_part.png', "Stiffness adaptation (docs/adaptation.md): the paper's PD on the "
+                            'ramp at the task speed crosses a 3 000 -> 15 000 -> 3 000 N/m part '
+                            '(noise 0.2 N, dither on). adapt.mode off oscillates and trips, '
+                            'monitor warns before the trip, schedule rides through (its PD ramp '
+                            'error grows with the stiffness, docs/adaptation.md); true force, '
+                            'true and estimated stiffness, gain scale.'),
 )
 """File name and caption of every figure :func:`build_report` writes, in page order.
 
@@ -476,6 +482,18 @@ def _simulation_figure(ctx, name):
     return plots.simulation_figure(
         result, title=f'Simulation, {scenario} scenario (kp {gains.kp:.4g}, '
                       f'kd {gains.kd:.4g}, ki {gains.ki:.4g})')
+
+
+@_builds('adaptation_part.png')
+def _adaptation_figure(ctx, name):
+    from . import plots
+    from .adaptcases import part_runs
+
+    runs = part_runs('PD', 'ramp', seed=1, dither=True)
+    return plots.adaptation_figure(
+        plots.adaptation_runs(runs), window=(2.0, 9.0),
+        title="The paper's PD crossing a 3 000 -> 15 000 -> 3 000 N/m part (ramp, 0.01 m/s, "
+              'noise 0.2 N, dither 0.7 % of f_d)')
 
 
 def report_figure(name, context):

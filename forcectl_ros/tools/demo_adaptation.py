@@ -1,0 +1,339 @@
+"""
+The stiffness adaptation phase of ``forcectl demo``: Table 1's PD over a hard part.
+
+After the demo's ramp phases the controller gets Table 1's PD back and crosses, three
+times, a part whose stiffness goes ``plant.stiffness`` -> 15 000 N/m -> ``plant.stiffness``
+(set on ``sim_plant`` at run time ahead of the tool, continuous in force) at
+``task.tangential_velocity``, once per ``adapt.mode``:
+
+- ``off``: the loop loses its margin on the hard section and the supervisor trips (or the
+  growing oscillation lifts the tool off first: a lost contact counts as the failure too);
+- ``monitor``: the live gain margin falls below ``design.min_gain_margin``: WARN on
+  ``/diagnostics`` before the trip (the gains are not touched, so it fails too);
+- ``schedule`` (with the dither): the gains follow the estimate down and back up, no fault.
+
+After a trip the part is removed under the tool (continuous), the fault reset and the
+controller enabled again.  The rows compare with the same crossings simulated offline
+(:func:`forcectl_ros.runtime.simulation.simulate`, the same parameters) and with the part's
+true stiffness; ``adaptation.png`` shows force, true and estimated stiffness and gain
+scale of the three runs over DDS.
+
+Shell code: it drives the nodes through the demo's recorder (rclpy).
+"""
+
+import math
+
+import numpy as np
+
+from .demo_phase import DemoError, Phase, Row, relative_tolerance
+
+__all__ = ['HARD_STIFFNESS', 'ADAPTATION', 'MODES']
+
+HARD_STIFFNESS = 15000.0
+"""Stiffness of the hard section of the part [N/m]."""
+
+MODES = ('off', 'monitor', 'schedule')
+"""The crossings, in order."""
+
+_LEAD = 0.5          # the part starts this long ahead of the tool [s of travel]
+_HARD = 3.0          # length of the hard section [s of travel]
+_AFTER = 1.2         # run on this long after the part [s of travel]
+_DITHER = 0.02       # adapt.dither_amplitude in the schedule crossing [m/s]
+_DIAGNOSTICS = 50.0  # diagnostics.rate during the phase [Hz]: the estimate's trace
+
+
+def _controller_status(recording_or_recorder, start_receive=None, start_sim=None, end=None):
+    """Return the force_controller statuses (demo.diagnostic_records dicts) in a window."""
+    out = []
+    for status in recording_or_recorder.diagnostics:
+        if not status['name'].endswith('force control'):
+            continue
+        if start_receive is not None and status['receive'] < start_receive:
+            continue
+        if start_sim is not None and status['sim_time'] < start_sim:
+            continue
+        if end is not None and status['sim_time'] > end:
+            continue
+        out.append(status)
+    return out
+
+
+def _run(ctx):
+    import time
+
+    from std_srvs.srv import SetBool, Trigger
+
+    recorder, params = ctx.recorder, ctx.params
+    v_y = params['task.tangential_velocity']
+    k0 = float(params['plant.stiffness'])
+    hard = _HARD * v_y
+    ctx.say("demo: stiffness adaptation: Table 1's PD over a "
+            f'{k0:g} -> {HARD_STIFFNESS:g} -> {k0:g} N/m part, adapt.mode off, monitor, '
+            'schedule')
+    recorder.set_parameters(recorder.controller_params, {
+        'pid.kp': float(params['pid.kp']), 'pid.kd': float(params['pid.kd']),
+        'pid.ki': float(params['pid.ki']), 'adapt.mode': 'off',
+        'force_setpoint': float(params['force_setpoint']), 'diagnostics.rate': _DIAGNOSTICS})
+    if 'ramp' not in ctx.all_facts:   # run on its own: the ramp under the tool, as offline
+        recorder.set_parameters(recorder.plant_params, {
+            'surface.slope': float(params['surface.slope']),
+            'surface.start': float(recorder.latest()[4]), 'surface.profile': 'ramp'})
+    recorder.wait_sim(1.0, 'the configured gains to settle')
+    runs = {}
+    for mode in MODES:
+        y = recorder.latest()[4]
+        start, end = y + _LEAD * v_y, y + _LEAD * v_y + hard
+        recorder.set_parameters(recorder.plant_params, {
+            'surface.stiffness_positions': [float(start), float(end)],
+            'surface.stiffness_values': [HARD_STIFFNESS, k0]})
+        recorder.set_parameters(recorder.controller_params, {
+            'adapt.mode': mode, 'adapt.dither_amplitude': _DITHER if mode == 'schedule' else 0.0})
+        ctx.say(f'demo: adapt.mode {mode}: the hard section from y = {1000 * start:.1f} mm to '
+                f'{1000 * end:.1f} mm')
+        run = {'mode': mode, 'begin': recorder.sim_time(), 'start_y': start, 'end_y': end,
+               'fault': None, 'fault_time': math.nan, 'warning': None,
+               'warning_time': math.nan, 'lost_time': math.nan}
+        receive = time.monotonic()
+        ctx.mark(f'adapt {mode}')
+        recorder.wait_until(lambda s=start: recorder.latest()[4] >= s, 20.0,
+                            f'the tool reaching the part ({mode})')
+        run['part_start'] = recorder.sim_time()
+
+        def fault(since=receive):
+            for status in _controller_status(recorder, start_receive=since):
+                if status['level'] >= 2 and status['values'].get('fault'):
+                    return status
+            return None
+
+        recorder.wait_until(
+            lambda e=end: fault() is not None or recorder.latest()[4] >= e + _AFTER * v_y,
+            60.0, f'the end of the part or a fault ({mode})')
+        for status in _controller_status(recorder, start_receive=receive):
+            if status['level'] == 1 and run['warning'] is None:
+                run['warning'] = status['message']
+                run['warning_time'] = status['sim_time']
+            if (status['sim_time'] >= run['part_start'] and status['values'].get('state')
+                    not in ('contact', 'fault') and not math.isfinite(run['lost_time'])):
+                run['lost_time'] = status['sim_time']   # bounced off the part
+        tripped = fault()
+        if tripped is not None:
+            run['fault'] = f"{tripped['values']['fault']}: {tripped['values'].get('reason', '')}"
+            run['fault_time'] = tripped['sim_time']
+            ctx.say(f"demo: adapt.mode {mode}: fault {run['fault']}")
+            # Remove the part under the tool (continuous), clear the fault, go on.
+            recorder.set_parameters(recorder.plant_params, {
+                'surface.stiffness_positions': [], 'surface.stiffness_values': []})
+            for _ in range(5):       # an over-force reset waits for the force to fall
+                reply = recorder.call(recorder.reset, Trigger.Request(), 5.0,
+                                      '/force_controller/reset')
+                if reply.success:
+                    break
+                recorder.wait_sim(0.5, 'the cause of the fault to go')
+            else:
+                raise DemoError(f'/force_controller/reset refused: {reply.message}')
+            reply = recorder.call(recorder.enable, SetBool.Request(data=True), 5.0,
+                                  '/force_controller/enable')
+            if not reply.success:
+                raise DemoError(f'/force_controller/enable refused: {reply.message}')
+            recorder.wait_until(lambda: recorder.latest()[1] > 0.5 * params['force_setpoint'],
+                                30.0, 'contact again after the reset')
+            recorder.wait_sim(1.0, 'the force to settle after the reset')
+        else:
+            ctx.say(f'demo: adapt.mode {mode}: crossed the part without a fault')
+        run['end'] = recorder.sim_time()
+        runs[mode] = run
+        # off between the runs: the next one starts from a fresh estimate (plant.stiffness)
+        recorder.set_parameters(recorder.controller_params, {'adapt.mode': 'off',
+                                                             'adapt.dither_amplitude': 0.0})
+    recorder.set_parameters(recorder.controller_params, {
+        'diagnostics.rate': float(params['diagnostics.rate'])})
+    recorder.set_parameters(recorder.plant_params, {
+        'surface.stiffness_positions': [], 'surface.stiffness_values': []})
+    ctx.facts['runs'] = runs
+    ctx.facts['hard'] = hard
+
+
+# ------------------------------------------------------------------------- offline reference
+def _offline(params, mode, hard):
+    """Simulate the same crossing offline: steady contact on the ramp, the part ahead."""
+    from ..runtime.simulation import Scenario, simulate
+
+    v_y = params['task.tangential_velocity']
+    scenario = Scenario.from_params(params, 'ramp', 1.0 + _LEAD + hard / v_y + _AFTER)
+    start = scenario.y0 + v_y * (1.0 + _LEAD)
+    case = params.replace(**{
+        'adapt.mode': mode, 'adapt.dither_amplitude': _DITHER if mode == 'schedule' else 0.0,
+        'surface.stiffness_positions': [start, start + hard],
+        'surface.stiffness_values': [HARD_STIFFNESS, float(params['plant.stiffness'])]})
+    result = simulate(case, scenario, supervised=True)
+    part = 1.0 + _LEAD
+    fault = next((float(t) - part for t, name in zip(result.t, result.fault) if name),
+                 math.nan)
+    warn = next((event.time - part for event in result.adaptation_events
+                 if event.kind in ('low_margin', 'observer')), math.nan)
+    lost = next((float(t) - part for t, state in zip(result.t, result.state)
+                 if t >= part and state not in ('contact', 'fault')), math.nan)
+    end = part + hard / v_y
+    k = int(round((end - 0.2) * result.rate))
+    return {'result': result, 'part': part, 'fault_after': fault, 'warning_after': warn,
+            'failure_after': min([t for t in (fault, lost) if math.isfinite(t)],
+                                 default=math.nan),
+            'scale_end': float(result.gain_scale[k]),
+            'estimate_end': float(result.stiffness_estimate[k])}
+
+
+def _status_value(statuses, key, time):
+    """Return the last status value of ``key`` heard at or before plant ``time``."""
+    value = math.nan
+    for status in statuses:
+        if status['sim_time'] > time:
+            break
+        if key in status['values']:
+            try:
+                value = float(status['values'][key])
+            except ValueError:
+                pass
+    return value
+
+
+def _unstable_above(params):
+    """Stiffness at which the configured gains lose their margin (GM x plant.stiffness) [N/m]."""
+    from ..runtime.adaptation import AdaptSettings, loop_tables
+
+    tables = loop_tables(AdaptSettings.from_params(params.replace(**{'adapt.mode': 'monitor'})))
+    return tables.gain_margin * float(params['plant.stiffness'])
+
+
+def _failure(run):
+    """Time from the part to the trip or the lost contact, whichever first [s] (nan: none)."""
+    times = [t for t in (run['fault_time'], run['lost_time']) if math.isfinite(t)]
+    return min(times) - run['part_start'] if times else math.nan
+
+
+def _failure_text(run):
+    if math.isfinite(run['lost_time']) and not run['lost_time'] >= run['fault_time']:
+        return (f"lost contact {run['lost_time'] - run['part_start']:.2f} s after the increase"
+                + (f", then {run['fault']}" if run['fault'] else ' (no trip)'))
+    return run['fault'] or 'no fault'
+
+
+def _rows(recording):
+    facts = recording.facts.get('adaptation', {})
+    runs = facts.get('runs')
+    if not runs:
+        return [Row('adaptation', 'the adaptation phase ran', '', None, 1.0, 0.0)]
+    params = recording.params
+    v_y = params['task.tangential_velocity']
+    hard = facts['hard']
+    offline = {mode: _offline(params, mode, hard) for mode in MODES}
+    statuses = _controller_status(recording)
+    rows = []
+    off = runs['off']
+    failed = _failure(off)
+    rows.append(Row(
+        'adaptation', 'adapt off: the loop fails on the hard section (trip or lost contact)',
+        '', 1.0 if math.isfinite(failed) else 0.0,
+        1.0 if math.isfinite(offline['off']['failure_after']) else 0.0, 0.0,
+        reference_kind='the same crossing simulated offline',
+        others=(('failure after the increase over DDS [s]', failed),
+                ('offline [s]', offline['off']['failure_after'])),
+        note=f'over DDS: {_failure_text(off)}; the PD is unstable above '
+             f'{_unstable_above(params):.0f} N/m'))
+    monitor = runs['monitor']
+    warned = monitor['warning_time'] - monitor['part_start']
+    failed = _failure(monitor)
+    rows.append(Row(
+        'adaptation', 'adapt monitor: WARN from the increase, before the trip or lost contact',
+        's', warned if math.isfinite(warned) else None,
+        failed if math.isfinite(failed) else None, 0.0, rule='at_most',
+        reference_kind='the failure of the same crossing over DDS',
+        others=(('offline WARN [s]', offline['monitor']['warning_after']),
+                ('offline failure [s]', offline['monitor']['failure_after'])),
+        note=f"over DDS: {_failure_text(monitor)}; the WARN: {monitor['warning'] or 'none'}"))
+    schedule = runs['schedule']
+    rows.append(Row('adaptation', 'adapt schedule: faults on the part', '',
+                    1.0 if schedule['fault'] else 0.0, 0.0, 0.0, rule='at_most',
+                    reference_kind='none: the schedule keeps the margin',
+                    note=schedule['fault'] or ''))
+    end = schedule['part_start'] + hard / v_y - 0.2
+    scale = _status_value(statuses, 'gain_scale', end)
+    reference = offline['schedule']['scale_end']
+    rows.append(Row('adaptation', 'adapt schedule: gain scale at the end of the hard section',
+                    '', scale, reference, relative_tolerance(reference, 0.1, 0.02),
+                    reference_kind='the same crossing simulated offline',
+                    others=(('K_ref / K', float(params['plant.stiffness']) / HARD_STIFFNESS),)))
+    estimate = _status_value(statuses, 'stiffness_estimate', end)
+    rows.append(Row('adaptation', 'adapt schedule: stiffness estimate at the end of the hard '
+                    'section', 'N/m', estimate, HARD_STIFFNESS,
+                    relative_tolerance(HARD_STIFFNESS, 0.05),
+                    reference_kind="the part's true stiffness",
+                    others=(('offline', offline['schedule']['estimate_end']),)))
+    after = schedule['part_start'] + hard / v_y + 1.0
+    k0 = float(params['plant.stiffness'])
+    rows.append(Row('adaptation', 'adapt schedule: stiffness estimate 1 s after the part '
+                    '(dither)', 'N/m', _status_value(statuses, 'stiffness_estimate', after),
+                    k0, relative_tolerance(k0, 0.1), reference_kind="the part's true stiffness",
+                    note='the lock-in on the dither refreshes a decrease the calm loop cannot '
+                         'show'))
+    return rows
+
+
+def _expected_faults(recording):
+    runs = recording.facts.get('adaptation', {}).get('runs') or {}
+    return [(run['part_start'], run['end']) for mode, run in runs.items()
+            if mode in ('off', 'monitor')]
+
+
+def _figure(recording):
+    from . import plots
+
+    facts = recording.facts.get('adaptation', {})
+    runs = facts.get('runs')
+    if not runs:
+        return None
+    truth = recording.truth
+    statuses = _controller_status(recording)
+    k0 = float(recording.params['plant.stiffness'])
+    traces = []
+    for mode in MODES:
+        run = runs[mode]
+        window = (truth[:, 0] >= run['begin']) & (truth[:, 0] <= run['end'])
+        t, force, y = truth[window, 0], truth[window, 1], truth[window, 4]
+        k_true = np.where((y >= run['start_y']) & (y < run['end_y']), HARD_STIFFNESS, k0)
+        if run['fault']:
+            k_true = np.where(t >= run['fault_time'], k0, k_true)   # the part was removed
+        inside = [s for s in statuses if run['begin'] <= s['sim_time'] <= run['end']]
+        times = np.array([s['sim_time'] for s in inside])
+        estimate = np.array([float(s['values'].get('stiffness_estimate', 'nan'))
+                             for s in inside])
+        scale = np.array([float(s['values'].get('gain_scale', '1')) for s in inside])
+        if len(times) > 1 and mode != 'off':
+            estimate_t = np.interp(t, times, estimate)
+            scale_t = np.interp(t, times, scale)
+        else:
+            estimate_t, scale_t = np.full_like(t, np.nan), np.ones_like(t)
+        marks = []
+        if math.isfinite(run['warning_time']):
+            marks.append((run['warning_time'] - run['part_start'], 'WARN'))
+        if math.isfinite(run['lost_time']) and not run['lost_time'] >= run['fault_time']:
+            marks.append((run['lost_time'] - run['part_start'], 'contact lost'))
+        if math.isfinite(run['fault_time']):
+            marks.append((run['fault_time'] - run['part_start'], 'fault'))
+        traces.append({'label': f'adapt.mode: {mode} (over DDS)', 't': t - run['part_start'],
+                       'force': force, 'setpoint': float(recording.params['force_setpoint']),
+                       'true_stiffness': k_true, 'estimate': estimate_t, 'scale': scale_t,
+                       'marks': marks})
+    figure = plots.adaptation_figure(
+        traces, title="forcectl demo: Table 1's PD over a 15 000 N/m section, adapt.mode off / "
+                      'monitor / schedule (over DDS)')
+    for axis in figure.axes[-3:]:
+        axis.set_xlabel('time from the start of the hard section [s]')
+    return ('adaptation.png', figure,
+            'Stiffness adaptation over DDS: true force, true and estimated stiffness (the '
+            'estimate from /diagnostics at 50 Hz), gain scale; one column per adapt.mode.')
+
+
+ADAPTATION = Phase('adaptation', "Table 1's PD over a 15 000 N/m part: adapt.mode off, "
+                   'monitor, schedule', _run, _rows, figure=_figure,
+                   expected_faults=_expected_faults)
+"""The demo's stiffness adaptation phase (appended to ``forcectl_ros.tools.demo.PHASES``)."""
