@@ -75,10 +75,10 @@ __all__ = [
     'robot_displacement',
 ]
 
-EXCITATION_LIMITS = {'stiffness': 0.01, 'delay': 0.00025, 'robot_time_constant': 0.033}
-"""Largest standard uncertainties of an excited fit: ``K`` and ``tau`` relative (1 %,
-3.3 %), ``T`` absolute [s] (0.25 ms), a third to a half of the accuracy the
-design needs (K 3 %, T 0.5 ms, tau 10 %)."""
+EXCITATION_LIMITS = {'stiffness': 0.015, 'delay': 0.00025, 'robot_time_constant': 0.05}
+"""Largest standard uncertainties of an excited fit: ``K`` and ``tau`` relative (1.5 %, 5 %),
+``T`` absolute [s] (0.25 ms): two standard uncertainties within the accuracy a design needs
+(K 3 %, T 0.5 ms, tau 10 %)."""
 
 _MIN_SAMPLES = 200
 _EXP_SPAN = 500.0       # largest exponent span of one chunk of the recursion
@@ -130,7 +130,7 @@ class IdentificationSettings:
     contact_threshold: float = 2.0
     robot: str = 'zoh'
     max_delay: float = 0.05
-    drift_time: float = 0.0
+    drift_time: float = 1.0
     max_gap: float = 0.05
     max_residual_ratio: float = 1.5
     tau_range: tuple = (0.001, 1.0)

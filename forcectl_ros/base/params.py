@@ -242,7 +242,7 @@ _SPECS = [
     _p('identify.max_delay', float, 0.05,
        'Largest delay the fit searches; also the warm-up dropped per segment [s].', gt=0.0,
        le=1.0, scopes=_I),
-    _p('identify.drift_time', float, 0.0,
+    _p('identify.drift_time', float, 1.0,
        'Knot spacing of a spline that absorbs slow drift of the surface or sensor (a record '
        'of a moving task), 0 = a constant offset [s].', ge=0.0, scopes=_I),
     _p('identify.max_gap', float, 0.05,

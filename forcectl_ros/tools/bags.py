@@ -15,8 +15,10 @@ Reading (:func:`read_series`) turns a bag into the rows of ``forcectl identify``
 - the command: ``force_sign * linear.<axis.normal>`` of ``Twist`` or ``TwistStamped``
   (the velocity into the surface), or ``vector.z`` of the controller's ``~/state``
   (``Vector3Stamped``, already the normal command, stamped with its wrench sample:
-  paired exactly).  A ``Twist`` carries no stamp: the command answering sample ``k``
-  is the last one the bag received before sample ``k + 1`` (receive order, so it
+  paired exactly; a sample whose wrench message the bag lost keeps its command, with no
+  force, a lost state holds the command before it).  A ``Twist`` carries no stamp: the
+  command answering sample ``k`` is the last one the bag received before sample ``k + 1``
+  (receive order, so it
   works in real time and in lockstep alike), with the index offset between the two
   streams median-filtered so that a command the bag received just after the next sample
   still answers its own (:func:`_pair_by_receive_order`).
@@ -216,8 +218,16 @@ def read_series(path, *, wrench_topic='wrench', cmd_topic='cmd_vel', axis='x',
     forces = np.asarray(w_force, dtype=float)
     values = np.asarray(c_value, dtype=float)
     if command_type.endswith('Vector3Stamped'):
-        by_stamp = dict(zip(np.asarray(c_stamp, dtype=np.int64).tolist(), values))
-        commands = np.array([by_stamp.get(key, math.nan) for key in times_ns.tolist()])
+        # one row per stamp of either topic: a sample whose wrench message the bag lost still
+        # has its command (the state), a lost state holds the command before it
+        c_stamps = np.asarray(c_stamp, dtype=np.int64)
+        all_ns = np.union1d(times_ns, c_stamps[c_stamps > 0])
+        force_at = dict(zip(times_ns.tolist(), forces))
+        command_at = dict(zip(c_stamps.tolist(), values))
+        forces = np.array([force_at.get(key, math.nan) for key in all_ns.tolist()])
+        commands = np.array([command_at.get(key, math.nan) for key in all_ns.tolist()])
+        commands = _hold(commands)
+        times_ns = all_ns
         pairing = 'stamp'
     else:
         commands, disagree = _pair_by_receive_order(w_log, np.asarray(c_log, dtype=np.int64),
@@ -241,6 +251,13 @@ def read_series(path, *, wrench_topic='wrench', cmd_topic='cmd_vel', axis='x',
                 '--cmd-topic /force_controller/state for an exact pairing')
     return BagSeries(t=times, command=commands, force=forces, wrench_topic=wrench,
                      command_topic=command, command_type=command_type, info=info)
+
+
+def _hold(values):
+    """Replace each ``nan`` by the last finite value before it (``nan`` before the first)."""
+    index = np.where(np.isfinite(values), np.arange(len(values)), -1)
+    np.maximum.accumulate(index, out=index)
+    return np.where(index >= 0, values[np.maximum(index, 0)], np.nan)
 
 
 def _pair_by_receive_order(w_log, c_log, values, window=101):
@@ -269,10 +286,7 @@ def _pair_by_receive_order(w_log, c_log, values, window=101):
     commands_sorted = np.full(len(w_sorted), np.nan)
     valid = (partner >= 0) & (partner < len(w_sorted))
     commands_sorted[partner[valid]] = v_sorted[valid]      # the last one wins
-    filled = np.isfinite(commands_sorted)
-    index = np.where(filled, np.arange(len(w_sorted)), -1)
-    np.maximum.accumulate(index, out=index)                # hold the previous command
-    held = np.where(index >= 0, commands_sorted[np.maximum(index, 0)], np.nan)
+    held = _hold(commands_sorted)                         # a lost command: the one before
     commands = np.empty(len(w_sorted))
     commands[w_order] = held
     outliers = float(np.mean(offset != np.round(smooth))) if len(offset) else 0.0

@@ -16,9 +16,18 @@ the phases of :data:`PHASES` from a small rclpy client node in this process:
    the force change at the switch (a surface change is continuous under the tool);
 5. ``design``: ask ``force_design`` for gains (``design.apply_to: force_controller``
    pushes them) and keep the ramp going: the error with the designed gains;
-6. ``adaptation``: Table 1's PD over a part that is 15 000 N/m in the middle, once per
+6. ``identify``: ``~/identify`` measures K, T, tau in contact and applies them,
+   ``~/design`` designs on them, the gains are applied
+   (:mod:`forcectl_ros.tools.demo_identify`);
+7. ``adaptation``: Table 1's PD over a part that is 15 000 N/m in the middle, once per
    ``adapt.mode``: off trips, monitor warns first, schedule rides through
    (:mod:`forcectl_ros.tools.demo_adaptation`; its trips are expected faults).
+
+A real-time run is recorded as a rosbag2 bag in the MCAP storage (``bag/`` in the output
+folder: ``wrench``, ``cmd_vel``, ``/force_controller/state``, ``/diagnostics``,
+``/sim_plant/truth``), which ``ros2 bag``, Foxglove and PlotJuggler open and
+``forcectl identify --bag`` reads (a lockstep loop runs faster than this process could
+record it, so ``--lockstep`` records none).
 
 The client records ``~/truth``, ``~/state``, ``/diagnostics`` and
 ``/parameter_events``.  After the nodes stopped, the whole run is replayed offline
@@ -50,6 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .demo_identify import CONTROLLER_OVERRIDES, DESIGN_OVERRIDES, IDENTIFY
 from .demo_phase import (
     DemoError,
     Phase,
@@ -110,7 +120,7 @@ class DemoTiming:
 class _Recorder:
     """The demo's rclpy client: records ``~/truth`` and ``~/state``, calls services."""
 
-    def __init__(self, context, processes):
+    def __init__(self, context, processes, bag=None, bag_topics=None):
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import Vector3Stamped
         from rcl_interfaces.msg import ParameterEvent
@@ -144,6 +154,11 @@ class _Recorder:
         self.plant_params = self.node.create_client(SetParametersAtomically,
                                                     '/sim_plant/set_parameters_atomically')
         self.design = self.node.create_client(Trigger, '/force_design/design')
+        self.bag = None
+        if bag is not None:   # the run as a rosbag2 (MCAP) bag
+            from .bags import BagRecorder
+
+            self.bag = BagRecorder(self.node, bag, bag_topics)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -323,6 +338,8 @@ class _Recorder:
                         max(10.0, 6.0 * duration), what)
 
     def close(self):
+        if self.bag is not None:
+            self.bag.close()
         self._stop.set()
         self._thread.join(timeout=5.0)
         self.executor.shutdown(timeout_sec=1.0)
@@ -870,7 +887,7 @@ RAMP = Phase('ramp', 'ramp surface, switched in at a zero of the sine', _run_ram
 DESIGN = Phase('design', 'force_design gains applied, ramp with them', _run_design,
                _rows_design)
 
-PHASES = [APPROACH, STEP, SINE, RAMP, DESIGN, ADAPTATION]
+PHASES = [APPROACH, STEP, SINE, RAMP, DESIGN, IDENTIFY, ADAPTATION]
 """The demo's phases in order (``approach`` always runs first).  Append a :class:`Phase`
 to add one."""
 
@@ -971,9 +988,23 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
         # max_approach_distance 50 mm: an unstable loop in the adaptation phase may bounce
         # off the hard part and retract further than the default 10 mm before it trips.
         'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false',
-                             'diagnostics.rate:=10.0', 'safety.max_approach_distance:=0.05'],
-        'design_service': ['design.apply_to:=force_controller'],
+                             'diagnostics.rate:=10.0', 'safety.max_approach_distance:=0.05',
+                             *CONTROLLER_OVERRIDES],
+        'design_service': ['design.apply_to:=force_controller', *DESIGN_OVERRIDES],
     }
+    bag = os.path.join(out_dir, 'bag')
+    if os.path.isdir(bag) and os.path.isfile(os.path.join(bag, 'metadata.yaml')):
+        import shutil
+
+        shutil.rmtree(bag)   # the demo's own bag of a previous run
+    if args.lockstep:
+        bag = None
+    twist = 'TwistStamped' if params['command.stamped'] else 'Twist'
+    bag_topics = {'/wrench': 'geometry_msgs/msg/WrenchStamped',
+                  '/cmd_vel': f'geometry_msgs/msg/{twist}',
+                  '/force_controller/state': 'geometry_msgs/msg/Vector3Stamped',
+                  '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+                  '/sim_plant/truth': 'std_msgs/msg/Float64MultiArray'}
     processes = []
     for name in _NODES:
         command = [_executable(name), '--ros-args', '--params-file', params_file]
@@ -1000,7 +1031,8 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
         context = Context()
         rclpy.init(context=context, domain_id=domain,
                    signal_handler_options=SignalHandlerOptions.NO)
-        recorder = _Recorder(context, processes)
+        recorder = _Recorder(context, processes, bag, bag_topics)
+        facts['bag'] = recorder.bag.path if recorder.bag is not None else None
         recorder.wait_for_services(30.0)
         for phase in phases:
             phase.run(PhaseContext(recorder, params, timing, facts.setdefault(phase.name, {}),

@@ -236,9 +236,9 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
     from std_srvs.srv import SetBool, Trigger
 
     from ..base.params import default_params_path
-    from .bags import BagRecorder, read_series
-    from .demo import NodeProcess, stop_all
+    from .bags import read_series
     from .identify import identify_record
+    from .processes import NodeProcess, stop_all
 
     if env is None:
         env = dict(os.environ)
@@ -267,6 +267,8 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     recorder = None
+    topics = [f'{namespace}/wrench', f'{namespace}/cmd_vel',
+              f'{namespace}/force_controller/state', '/diagnostics']
     try:
         for executable, args in (('sim_plant', plant_args), ('force_controller',
                                                              controller_args)):
@@ -282,39 +284,56 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
             if time.monotonic() > deadline:
                 raise RuntimeError('force_controller did not start')
             executor.spin_once(timeout_sec=0.05)
-        recorder = BagRecorder(node, bag, {
-            f'{namespace}/wrench': 'geometry_msgs/msg/WrenchStamped',
-            f'{namespace}/cmd_vel': 'geometry_msgs/msg/Twist',
-            f'{namespace}/force_controller/state': 'geometry_msgs/msg/Vector3Stamped',
-            '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'})
-        settle = time.monotonic() + 2.0
-        while time.monotonic() < settle:
-            executor.spin_once(timeout_sec=0.01)
-        future = client.call_async(Trigger.Request())
-        end = time.monotonic() + timeout
-        while not future.done() and time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.01)
-        if not future.done():
-            raise RuntimeError('~/identify did not answer')
-        reply = future.result()
+        # the bag is written by `forcectl record` in a process of its own (a lockstep loop
+        # outruns a recorder that shares a process and its interpreter lock)
+        recorder = NodeProcess('record', [os.path.join(venv, 'forcectl'), 'record', '--out',
+                                          bag, '--wait', '20',
+                                          *sum((['--topic', t] for t in topics), [])],
+                               os.path.join(folder, 'record.log'))
+        recorder.start(env)
+        deadline = time.monotonic() + 30.0
+        while not any('recording' in line for line in recorder.tail(20)):
+            if time.monotonic() > deadline or not recorder.alive():
+                raise RuntimeError('forcectl record did not start: '
+                                   + ' | '.join(recorder.tail(3)))
+            executor.spin_once(timeout_sec=0.05)
+        reply = None
+        deadline = time.monotonic() + timeout
+        while reply is None:
+            future = client.call_async(Trigger.Request())
+            while not future.done() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.01)
+            if not future.done():
+                raise RuntimeError('~/identify did not answer')
+            answer = future.result()
+            refused = json.loads(answer.message).get('refused') or ''
+            if ('not in contact' in refused or 'not settled' in refused) and \
+                    time.monotonic() < deadline:
+                pause = time.monotonic() + 0.5     # the loop is still touching down
+                while time.monotonic() < pause:
+                    executor.spin_once(timeout_sec=0.01)
+                continue
+            reply = answer
         tail = time.monotonic() + 0.5
         while time.monotonic() < tail:
             executor.spin_once(timeout_sec=0.01)
-        counts = dict(recorder.counts)
-        recorder.close()
-        recorder = None
     finally:
-        if recorder is not None:
-            recorder.close()
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown(context=context)
-        stop_all(procs)
+        stop_all(([recorder] if recorder is not None else []) + procs)
+    counts = {}
+    for line in recorder.tail(20):
+        parts = line.split()
+        if len(parts) == 3 and parts[2] == 'messages' and parts[1].isdigit():
+            counts[parts[0]] = int(parts[1])
     document = json.loads(reply.message)
-    # lockstep runs faster than real time: the bag's receive times cannot order cmd_vel
-    # against wrench, the controller's stamped ~/state pairs them exactly
+    # the controller's ~/state carries its sample's stamp: the exact pairing; cmd_vel's is
+    # by receive order (its outliers are reported: many in lockstep, which outruns real time)
     series = read_series(bag, axis=configured['axis.normal'], force_sign=configured['force_sign'],
-                         cmd_topic='state' if lockstep else 'cmd_vel')
+                         cmd_topic='state')
+    by_order = read_series(bag, axis=configured['axis.normal'],
+                           force_sign=configured['force_sign'], cmd_topic='cmd_vel')
     excitation = document.get('excitation') or {}
     cases = {'node': {'success': bool(reply.success), 'document': document}}
     if excitation.get('samples') and excitation.get('stamp_end') is not None:
@@ -327,7 +346,7 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
         cases['bag'] = {'document': offline, 'samples': int(np.count_nonzero(window))}
     out = {'bag_path': bag, 'lockstep': bool(lockstep), 'messages': counts,
            'command_topic': series.command_topic, 'pairing': series.info['pairing'],
-           'pairing_outliers': series.info.get('pairing_outliers')}
+           'cmd_vel_pairing_outliers': by_order.info.get('pairing_outliers')}
     for key, case in cases.items():
         doc = case['document']
         row = {'success': doc.get('fit.excited', False)}

@@ -46,6 +46,9 @@ FIGURES = (
                             'monitor warns before the trip, schedule rides through (its PD ramp '
                             'error grows with the stiffness, docs/adaptation.md); true force, '
                             'true and estimated stiffness, gain scale.'),
+    ('identification_fit.png', 'Identification: the force measured during the ~/identify '
+                               'experiment on the simulated loop (sensor noise 0.2 N, 5 s '
+                               'PRBS) against the fitted model, and the residual.'),
 )
 """File name and caption of every figure :func:`build_report` writes, in page order.
 
@@ -494,6 +497,25 @@ def _adaptation_figure(ctx, name):
         plots.adaptation_runs(runs), window=(2.0, 9.0),
         title="The paper's PD crossing a 3 000 -> 15 000 -> 3 000 N/m part (ramp, 0.01 m/s, "
               'noise 0.2 N, dither 0.7 % of f_d)')
+
+
+@_builds('identification_fit.png')
+def _identification_figure(ctx, name):
+    from ..analysis.identification import identify
+    from ..runtime.excitation import run_experiment
+    from . import plots
+
+    # The node's experiment offline on the configured loop, with the specification's sensor
+    params = ctx.params.replace(**{'sensor.noise_std': max(ctx.params['sensor.noise_std'], 0.2),
+                                   'surface.profile': 'flat'})
+    _, record = run_experiment(params)
+    fit = identify(record.t, record.command, record.force, robot='euler')
+    ctx.identification = (fit, record)
+    start = float(record.t[0]) + 1.0
+    return plots.identification_figure(
+        fit, window=(start, start + 1.0),
+        title=f'Identification ({record.method}, {record.samples} samples): measured vs fitted '
+              'force, 1 s shown')
 
 
 def report_figure(name, context):
