@@ -70,7 +70,7 @@ def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
     assert document['passed'] is True and document['failed'] == []
     rows = _rows(document)
     assert {phase for phase, _ in rows} == {'approach', 'step', 'sine', 'ramp', 'design',
-                                            'adaptation', 'all'}
+                                            'identify', 'adaptation', 'all'}
     assert all(row['verdict'] == 'pass' for row in document['rows'])
     # Like for like: the offline replay of the same run, not the linear model. The PD's
     # derivative kick is clipped by the command limit on both sides: 0 % overshoot, and
@@ -119,6 +119,15 @@ def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
     assert failure['off'] > float(runs['off']['part_start'])
     assert float(runs['monitor']['warning_time']) < failure['monitor']
     assert (out / 'adaptation.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    # touch -> ~/identify -> ~/design on the identified plant -> gains applied, and the run as
+    # an MCAP bag that forcectl identify reads
+    identify = document['facts']['identify']
+    assert identify['identify_success'] is True and identify['design_success'] is True
+    found = identify['identify']['plant.stiffness']
+    assert identify['design']['plant_from']['parameters']['plant.stiffness'] == found
+    assert rows[('identify', 'K from the MCAP bag offline')]['measured'] == pytest.approx(
+        found, rel=0.01)
+    assert (out / 'bag' / 'metadata.yaml').exists() and list((out / 'bag').glob('*.mcap'))
 
 
 def test_a_plant_that_differs_from_the_model_fails_its_rows_and_exits_1(tmp_path):
