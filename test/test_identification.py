@@ -376,3 +376,19 @@ def test_excitation_settings_name_the_bad_key():
         ExcitationSettings(chirp_start_frequency=10.0, chirp_end_frequency=5.0)
     with pytest.raises(ParameterError, match='identify.chirp_end_frequency'):
         resolve({'identify.chirp_start_frequency': 40.0})
+
+
+# ------------------------------------------------------------------ the node's fit process
+
+def test_fit_in_a_process_of_its_own_equals_the_fit_here():
+    from forcectl_ros.runtime.fit_process import identify_loop_in_process
+
+    truth, _, configured, _, record = _experiment(4500.0, 0.008, 0.05)
+    here = identify_loop(record.t, record.command, record.force, configured)
+    there = identify_loop_in_process(record.t, record.command, record.force, configured)
+    assert there.fit.stiffness == here.fit.stiffness       # the same code on the same bytes
+    assert there.fit.delay == here.fit.delay
+    assert there.fit.stiffness == pytest.approx(truth.stiffness, rel=0.03)
+    # an error of the fit keeps its type and message across the process boundary
+    with pytest.raises(RecordingError, match='same length'):
+        identify_loop_in_process([0.0, 1.0], [0.0], [1.0, 2.0], configured)

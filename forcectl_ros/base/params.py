@@ -665,6 +665,10 @@ class ParameterSet(dict):
 
     update = pop = popitem = clear = setdefault = _read_only
 
+    def __reduce__(self):
+        # Pickled as its items (a worker process receives the validated set as it is).
+        return (ParameterSet, (dict(self),))
+
     def replace(self, **changes):
         """
         Return a new validated set with some values changed.

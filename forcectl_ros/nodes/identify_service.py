@@ -18,14 +18,14 @@ the gains already running, the reply warns instead).
 Threads: the controller spins on the EventsExecutor, whose service callbacks cannot wait.
 The service therefore lives on a hidden helper node (``_<controller>_identify``, same
 context and namespace, service name ``<controller>/identify``) spun by its own executor
-thread: its callback waits for the experiment and runs the fit there, while the control
-thread keeps processing samples (with the thread switch interval lowered to
-:data:`FIT_SWITCH_INTERVAL` during the fit, so a sample waits at most that long).
+thread: its callback waits for the experiment, then runs the fit in a process of its own
+(:func:`~forcectl_ros.runtime.fit_process.identify_loop_in_process`: in this process the fit
+and a busy control thread would hand the interpreter lock to each other a switch interval
+at a time), while the control thread keeps processing samples.
 Everything that touches the supervisor or the parameters (start, apply) is handed to the
 control thread and done between two samples (:meth:`IdentifyService.on_sample`).
 """
 
-import sys
 import threading
 import time
 
@@ -34,24 +34,18 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
-from ..analysis.identification import identify_loop
 from ..base.errors import ForceCtlError
 from ..base.jsonio import to_json
 from ..design.documents import IDENTIFIED_KEYS, identification_summary, refusal_document
 from ..runtime.excitation import Excitation, ExcitationSettings
+from ..runtime.fit_process import identify_loop_in_process
 
-__all__ = ['IdentifyService', 'START_TIMEOUT', 'APPLY_TIMEOUT', 'FIT_SWITCH_INTERVAL']
+__all__ = ['IdentifyService', 'START_TIMEOUT', 'APPLY_TIMEOUT']
 
 START_TIMEOUT = 1.0
 """Longest wait for the control thread to start the experiment (it starts on a sample) [s];
 the experiment itself ends by its duration in sample time (a lockstep plant may run slower
 or faster than the wall clock) or is aborted when no sample came for ``10 wrench_timeout``."""
-
-FIT_SWITCH_INTERVAL = 0.0005
-"""Python's thread switch interval while the fit runs [s]: the fit (0.2-0.5 s) holds the GIL
-in turns with the control thread, which then waits at most this long for it (measured on the
-2-core machine under load: p99 lateness of a 1 kHz loop 0.8 ms instead of 4 ms with the
-default 5 ms interval)."""
 
 APPLY_TIMEOUT = 2.0
 """Longest wait for the control thread to apply the identified plant [s]."""
@@ -221,12 +215,7 @@ class IdentifyService:
             return self._refuse(response, f'the experiment {record.status} before it '
                                 f'recorded a sample: {record.reason}')
         start = time.perf_counter()
-        switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(switch, FIT_SWITCH_INTERVAL))
-        try:
-            result = identify_loop(record.t, record.command, record.force, params)
-        finally:
-            sys.setswitchinterval(switch)
+        result = identify_loop_in_process(record.t, record.command, record.force, params)
         source = {'kind': 'node', 'node': node.get_fully_qualified_name(),
                   'fit_seconds': time.perf_counter() - start}
         document = identification_summary(result, excitation=record, source=source)
