@@ -26,7 +26,7 @@ def document():
     return json.loads(done.stdout)
 
 
-@pytest.mark.parametrize('target', ['controller', 'relay'])
+@pytest.mark.parametrize('target', ['controller', 'relay', 'controller_adapt'])
 def test_latency_keys(document, target):
     section = document['latency'][target]
     for key in ('p50_ms', 'p99_ms', 'max_ms', 'cpu_percent'):
@@ -41,6 +41,8 @@ def test_ratio_and_pairing(document):
     latency = document['latency']
     assert latency['ratio_p99'] == pytest.approx(
         latency['controller']['p99_ms'] / latency['relay']['p99_ms'])
+    assert latency['ratio_p99_adapt'] == pytest.approx(
+        latency['controller_adapt']['p99_ms'] / latency['relay']['p99_ms'])
     # Replies are paired with their samples exactly: the relay by the sequence tag, the
     # controller as deployed (no ~/state subscriber) in arrival order within each window,
     # exact when the window has as many replies as samples ('arrival_order_partial' if not).
@@ -51,7 +53,7 @@ def test_ratio_and_pairing(document):
 
 
 def test_other_sections(document):
-    assert set(document['max_rate']) >= {'controller_hz', 'relay_hz'}
+    assert set(document['max_rate']) >= {'controller_hz', 'relay_hz', 'controller_adapt_hz'}
     fidelity = document['fidelity']
     assert math.isfinite(fidelity['rms_percent']) and fidelity['rms_percent'] >= 0.0
     assert 0.0 <= fidelity['extra_delay_ms'] <= 6.0

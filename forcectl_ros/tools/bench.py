@@ -15,7 +15,9 @@ Sections of the JSON document:
     cpu_percent`` (round trip; CPU share of one core of the target from
     ``/proc/<pid>/stat``); ``latency.ratio_p99`` is controller / relay;
     ``latency.controller.node_latency_mean_us`` is the node's own receive -> publish time
-    from its ``/diagnostics``.
+    from its ``/diagnostics``.  (c) ``latency.controller_adapt``: the same controller with
+    the stiffness adaptation on (:data:`ADAPT_PARAMS`), interleaved with the other two;
+    ``latency.ratio_p99_adapt`` is its p99 / the relay's.
 ``max_rate``
     Highest input rate of a sweep (250 Hz .. 8 kHz, up to two failures in a row) with no
     loss and p99 round trip < 2 ms, per target (0: none).
@@ -66,6 +68,7 @@ from .bench_nodes import percentile
 __all__ = [
     'machine',
     'TARGETS',
+    'ADAPT_PARAMS',
     'measure_latency',
     'fidelity',
     'compare_with_offline',
@@ -187,20 +190,30 @@ TARGETS = {
     'controller_single': ('controller', 'single', True, 'order'),
     'controller_spin_once': ('controller', 'spin_once', True, 'order'),
     'controller_multi': ('controller', 'multi', True, 'order'),
+    'controller_adapt': ('controller', None, True, 'order'),
 }
 """The measured set-ups: ``(kind, executor, reuse, pairing)``.  ``controller`` is the
 ``force_controller`` console script as deployed (EventsExecutor loop, nobody subscribes
 ``~/state``, replies paired in arrival order); ``relay`` the bare relay on the same
 executor (the floor); the others are the rclpy set-ups compared in the experiments
 (executor None: the console script; ``single``, ``spin_once``, ``multi``: the same node
-class hosted by :mod:`forcectl_ros.tools.bench_nodes` on another executor)."""
+class hosted by :mod:`forcectl_ros.tools.bench_nodes` on another executor);
+``controller_adapt`` is the console script with :data:`ADAPT_PARAMS`."""
+
+ADAPT_PARAMS = ('adapt.mode:=schedule', 'adapt.dither_amplitude:=0.02')
+"""Parameters of the ``controller_adapt`` target: the stiffness estimator, the stability
+observer, the schedule and the dither all run on every sample in contact
+(docs/adaptation.md)."""
+_TARGET_PARAMS = {'controller_adapt': ADAPT_PARAMS}
 
 
-def _target_command(kind, namespace, executor=None, reuse=True):
+def _target_command(kind, namespace, executor=None, reuse=True, extra=()):
     ns = ['-r', f'__ns:={namespace}']
     if kind == 'controller':
         # The targets take turns: a 1 s pause of the samples must not be a sensor fault.
         params = ['-p', 'autostart:=true', '-p', f'safety.wrench_timeout:={_PAUSE_TIMEOUT}']
+        for rule in extra:
+            params += ['-p', rule]
         if executor is None:
             return [os.path.join(_VENV_BIN, 'force_controller'), '--ros-args', *ns, *params]
         return [sys.executable, '-m', 'forcectl_ros.tools.bench_nodes', 'controller', '--executor',
@@ -259,7 +272,8 @@ def measure_latency(names, window, *, sweep=(), sweep_duration=1.0, env=None):
         for name in names:
             kind, executor, reuse, pairing = TARGETS[name]
             namespace = f'/bench_{tag}_{name}'
-            procs[name] = _start(_target_command(kind, namespace, executor, reuse), env)
+            procs[name] = _start(_target_command(kind, namespace, executor, reuse,
+                                                 _TARGET_PARAMS.get(name, ())), env)
             targets.append((name, namespace, procs[name].pid, pairing))
         result = _driver(env, targets, [1000.0], window, sweep, sweep_duration,
                          slice_s=min(1.0, window))
@@ -772,9 +786,9 @@ def run_bench(quick=False, window=None, progress=None):
     doc = {'machine': machine(), 'quick': bool(quick), 'window_s': window}
     sweep_duration = 0.5 if short or quick else 2.0
     sweep = _SWEEP[1:3] if short else _SWEEP
-    main = measure_latency(('controller', 'relay'), window, sweep=sweep,
+    main = measure_latency(('controller', 'relay', 'controller_adapt'), window, sweep=sweep,
                            sweep_duration=sweep_duration, env=env)
-    controller, relay = main['controller'], main['relay']
+    controller, relay, adapt = main['controller'], main['relay'], main['controller_adapt']
     say(f'controller: p99 {controller["latency"]["p99_ms"]:.3f} ms, relay: p99 '
         f'{relay["latency"]["p99_ms"]:.3f} ms')
     doc['latency'] = {
@@ -782,13 +796,18 @@ def run_bench(quick=False, window=None, progress=None):
         'ratio_p99': _ratio(controller['latency']['p99_ms'], relay['latency']['p99_ms']),
         'ratio_p50': _ratio(controller['latency']['p50_ms'], relay['latency']['p50_ms']),
         'ratio_p99_slices': _slice_ratio(controller['slice_p99_ms'], relay['slice_p99_ms']),
+        'controller_adapt': adapt['latency'],
+        'ratio_p99_adapt': _ratio(adapt['latency']['p99_ms'], relay['latency']['p99_ms']),
+        'ratio_p99_adapt_slices': _slice_ratio(adapt['slice_p99_ms'], relay['slice_p99_ms']),
         'setup': {'controller': 'force_controller console script as deployed: EventsExecutor '
                                 'spin_once loop, no ~/state subscriber, replies paired in '
                                 'arrival order',
                   'relay': 'bare relay on the same executor (EventsExecutor spin_once loop)',
+                  'controller_adapt': 'the controller with ' + ', '.join(ADAPT_PARAMS),
                   'interleaved_slice_s': min(1.0, window),
                   'slices': len(controller['slice_p99_ms'])}}
     doc['max_rate'] = {'controller_hz': controller['max_rate_hz'],
+                       'controller_adapt_hz': adapt['max_rate_hz'],
                        'relay_hz': relay['max_rate_hz'], 'criterion': 'no loss, p99 < 2 ms',
                        'controller_sweep': controller['sweep'], 'relay_sweep': relay['sweep']}
     experiments = {}
@@ -884,7 +903,9 @@ def format_report(doc):
              f'load {doc["machine"]["load_average"][0]:.2f} before / '
              f'{doc["machine"]["load_average_after"][0]:.2f} after', '',
              'round trip at 1 kHz   p50 [ms]  p99 [ms]  max [ms]  lost  CPU [% core]']
-    for name in ('controller', 'relay'):
+    for name in ('controller', 'controller_adapt', 'relay'):
+        if name not in lat:
+            continue
         r = lat[name]
         lines.append(f'{name:<20}  {_fmt(r["p50_ms"]):>8}  {_fmt(r["p99_ms"]):>8}  '
                      f'{_fmt(r["max_ms"]):>8}  {r["lost"]:>4}  {_fmt(r["cpu_percent"], 1):>12}')
@@ -893,6 +914,11 @@ def format_report(doc):
                  f'{_fmt(lat["ratio_p99_slices"])}); node receive->publish '
                  f'mean {_fmt(lat["controller"]["node_latency_mean_us"], 1)} us, max '
                  f'{_fmt(lat["controller"]["node_latency_max_us"], 1)} us')
+    if 'controller_adapt' in lat:
+        lines.append(f'ratio p99 controller_adapt/relay: {_fmt(lat["ratio_p99_adapt"])} '
+                     f'(slice pairs {_fmt(lat["ratio_p99_adapt_slices"])}); node '
+                     'receive->publish mean '
+                     f'{_fmt(lat["controller_adapt"]["node_latency_mean_us"], 1)} us')
     lines.append(f'highest sustainable rate (no loss, p99 < 2 ms): controller '
                  f'{doc["max_rate"]["controller_hz"]:g} Hz, relay '
                  f'{doc["max_rate"]["relay_hz"]:g} Hz')
