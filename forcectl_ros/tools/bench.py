@@ -38,7 +38,9 @@ Sections of the JSON document:
     (interleaved in one driver run: ``p50_ms``, ``p99_ms``, ``max_ms``, ``lost``,
     ``cpu_percent``, ``same_host_*``), the highest sustainable rate across the hosts, the
     closed-loop step across them against the offline run (``transport_delay_ms``: the extra
-    ``plant.delay`` the loop shows, ``fidelity_rms_percent`` with it added).
+    ``plant.delay`` the loop shows, ``fidelity_rms_percent`` with it added), and
+    ``added_delay``: sim_plant's delay 4 ms longer, the design for it, and the ``v_max`` and
+    gain margin the loop across the hosts shows against the predicted ones.
 ``core``
     Margins of one loop, a 200 x 200 design sweep, 60 s simulations (nonlinear and linear),
     design service request latency, the per-sample cost of the stiffness adaptation
@@ -62,6 +64,8 @@ import sys
 import tempfile
 import time
 
+import numpy as np
+
 from ..base.jsonio import to_jsonable
 from .bench_nodes import percentile
 
@@ -75,6 +79,8 @@ __all__ = [
     'TWO_HOSTS_SETUP',
     'two_hosts_latency',
     'two_hosts_loop',
+    'ADDED_DELAY',
+    'two_hosts_added_delay',
     'two_hosts',
     'core_speed',
     'design_service_latency',
@@ -425,11 +431,11 @@ TWO_HOSTS_SETUP = {
 """How the two hosts of the ``two_hosts`` section are configured."""
 
 
-def _recorded(cell, host, env, namespace, duration, timeout=60.0):
-    """Run the ``bench_nodes recorder`` on ``host``; return ``{index: (measured, x)}``."""
+def _recorded(cell, host, env, namespace, duration, options=(), timeout=60.0):
+    """Run the ``bench_nodes recorder`` on ``host``; return its JSON document."""
     command = host.command([sys.executable, '-m', 'forcectl_ros.tools.bench_nodes',
                             'recorder', '--namespace', namespace,
-                            '--duration', str(duration)])
+                            '--duration', str(duration), *options])
     done = subprocess.run(command, capture_output=True, text=True, env=env,
                           timeout=timeout + duration)
     line = next((text for text in reversed(done.stdout.splitlines()) if text.startswith('{')),
@@ -439,57 +445,96 @@ def _recorded(cell, host, env, namespace, duration, timeout=60.0):
                            f'{done.stderr.strip()[-400:]}')
     recorded = json.loads(line)
     if recorded['error']:
-        raise RuntimeError(f'recorder: {recorded["error"]}')
-    return {int(k): (data[2], data[3]) for k, data in recorded['truth'].items()}
+        seen = recorded.get('nodes_seen')
+        raise RuntimeError(f'recorder: {recorded["error"]}'
+                           + (f' (nodes seen: {", ".join(seen) or "none"})'
+                              if seen is not None else ''))
+    failed = [reason for _, successful, reason in recorded['actions'] if not successful]
+    if failed:
+        raise RuntimeError(f'recorder: a parameter change was refused: {failed[0]}')
+    recorded['truth'] = {int(k): data for k, data in recorded['truth'].items()}
+    return recorded
 
 
-def two_hosts_loop(cell, duration, *, plant_values=None, env=None):
+def _ros_value(value):
+    """Return a parameter value as ``-p name:=VALUE`` text (floats keep a decimal point)."""
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        mantissa, e, exponent = repr(value).partition('e')
+        if '.' not in mantissa:
+            mantissa += '.0'
+        return mantissa + (f'e{int(exponent):+03d}' if e else '')
+    return str(value)
+
+
+def two_hosts_loop(cell, duration, *, plant_values=None, controller_values=None, actions=(),
+                   state=False, robot_transport='default', env=None):
     """
-    Run the supervised step with sim_plant on the robot host and the controller on the other.
+    Run the loop with sim_plant on the robot host and the controller on the other.
 
     ``force_controller`` (console script, the shipped UDPv4 profile) runs on the controller
     host, ``sim_plant`` (real time, 1 kHz) and the recorder, which enables the controller
-    across the link and records ``~/truth``, on the robot host.
+    across the link and records ``~/truth``, on the robot host.  Both nodes start from the
+    schema's defaults (the supervised step to 50 N from touching a flat surface) changed by
+    ``plant_values`` and ``controller_values``.
 
     Parameters
     ----------
     cell : forcectl_ros.tools.netns.Cell
         The two hosts.
     duration : float
-        Time compared with the offline run [s].
-    plant_values : dict, optional
-        Extra ``sim_plant`` parameters (e.g. ``{'plant.delay': 0.012}``).
+        Recording time after the enable [s].
+    plant_values, controller_values : dict, optional
+        ``sim_plant`` and ``force_controller`` parameters (e.g. ``{'plant.delay': 0.012}``).
+    actions : sequence of tuple
+        ``(seconds after enable, {parameter: value})`` set on the controller during the run.
+    state : bool
+        Also record the controller's ``~/state`` and the plant's ``wrench`` (the command
+        and the force per sample stamp, for identification).
     env : dict, optional
         Base environment (``ROS_DOMAIN_ID``).
 
     Returns
     -------
-    tuple
-        ``(truth, shm_segments)``: the recorded ``{index: (measured_force, x)}`` and the
-        number of Fast DDS shared-memory segments the controller process mapped (0 with
-        UDPv4 only).
+    dict
+        The recorder's document (``truth`` by sample index, ``state`` and ``wrench`` by
+        stamp) and ``shm_segments``: the Fast DDS shared-memory segments the controller
+        process mapped (0 with UDPv4 only).
     """
     from .netns import shared_memory_segments
 
     base = env or _env()
     namespace = f'/bench_{os.getpid()}_two_hosts_loop'
     ns = ['-r', f'__ns:={namespace}']
-    plant_params = ['-p', 'surface.profile:=flat']
-    for key, value in (plant_values or {}).items():
-        plant_params += ['-p', f'{key}:={value}']
-    robot_env = cell.env(cell.robot, base, transport='default')
+
+    def assignments(values):
+        return [word for key, value in values.items()
+                for word in ('-p', f'{key}:={_ros_value(value)}')]
+
+    robot_env = cell.env(cell.robot, base, transport=robot_transport)
     controller = cell.start(cell.controller,
-                            [os.path.join(_VENV_BIN, 'force_controller'), '--ros-args', *ns],
+                            [os.path.join(_VENV_BIN, 'force_controller'), '--ros-args', *ns,
+                             *assignments(controller_values or {})],
                             cell.env(cell.controller, base, transport='profile'))
     plant = cell.start(cell.robot, [os.path.join(_VENV_BIN, 'sim_plant'), '--ros-args', *ns,
-                                    *plant_params], robot_env)
+                                    *assignments({'surface.profile': 'flat',
+                                                  **(plant_values or {})})], robot_env)
+    options = ['--state', '--wrench'] if state else []
+    for at, values in actions:
+        options += ['--set-at', str(at), *[f'{k}={_ros_value(v)}' for k, v in values.items()]]
     try:
-        truth = _recorded(cell, cell.robot, robot_env, namespace, duration + 1.0)
-        shm = len(shared_memory_segments(controller.pid))
+        try:
+            recorded = _recorded(cell, cell.robot, robot_env, namespace, duration, options)
+        except (RuntimeError, subprocess.TimeoutExpired) as error:
+            logs = {name: cell.output(proc).strip()[-300:]
+                    for name, proc in (('force_controller', controller), ('sim_plant', plant))}
+            raise RuntimeError(f'{error}; {logs}') from error
+        recorded['shm_segments'] = len(shared_memory_segments(controller.pid))
     finally:
         cell.stop(controller)
         cell.stop(plant)
-    return truth, shm
+    return recorded
 
 
 def two_hosts_latency(cell, window, *, sweep=(), sweep_duration=1.0, env=None):
@@ -544,7 +589,169 @@ def two_hosts_latency(cell, window, *, sweep=(), sweep_duration=1.0, env=None):
     return out
 
 
-def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, env=None):
+ADDED_DELAY = 0.004
+"""Delay added to sim_plant's ``plant.delay`` in the ``two_hosts.added_delay`` runs [s]."""
+
+_MARGIN_FACTORS = (0.9, 1.1)
+_SETPOINT_STEP = 1.0    # [N] the small set-point step that excites the margin runs
+_LINEAR_LIMIT = 2.0     # [N] force deviation up to which a margin run is fitted (no saturation)
+
+
+def _first_moving(truth):
+    return next(k for k in sorted(truth) if truth[k][3] > 0.0)
+
+
+def _growth_rate(t, deviation, start):
+    """Growth rate [1/s] of the oscillation in ``deviation`` after ``start``, up to 2 N."""
+    from ..analysis.oscillation import find_oscillation
+
+    first = int(np.searchsorted(t, start))
+    over = np.nonzero(np.abs(deviation[first:]) > _LINEAR_LIMIT)[0]
+    end = first + int(over[0]) if over.size else len(t)
+    return find_oscillation(t[first:end], deviation[first:end]).growth_rate
+
+
+def _offline_margin_run(params, scale, gains, duration):
+    """Offline counterpart of a margin run: 50 N steady contact, gains x scale, +1 N step."""
+    from ..runtime.simulation import simulate
+
+    f_d = params['force_setpoint']
+    p = params.replace(**{'pid.kp': scale * gains.kp, 'pid.kd': scale * gains.kd,
+                          'pid.ki': scale * gains.ki, 'pid.derivative_on': 'measurement',
+                          'force_setpoint': f_d + _SETPOINT_STEP,
+                          'plant.initial_penetration': f_d / params['plant.stiffness']})
+    result = simulate(p, 'step', duration)
+    return _growth_rate(result.t, f_d + _SETPOINT_STEP - result.true_force, 0.1)
+
+
+def two_hosts_added_delay(cell, *, extra_delay=ADDED_DELAY, transport_delay_ms=0.0,
+                          quick=False, env=None):
+    """
+    Show that the design for a larger delay predicts what the loop across the hosts does.
+
+    sim_plant's ``plant.delay`` is raised by ``extra_delay``; the loop's delay is that plus
+    the measured ``transport_delay_ms``.  The speed design for that delay gives gains, their
+    gain margin and ``v_max``; the loop across the hosts then shows them:
+
+    ``v_max``
+        The designed gains on the ramp surface at the designed ``v_max``: the loop's peak
+        force error after the ramp's onset, against ``task.max_force_error``; the loop is
+        linear there, so its own ``v_max`` is ``v * e_max / peak``.  With the design for
+        the smaller delay at its own ``v_max`` (not ``quick``) the error exceeds ``e_max``.
+    ``margin``
+        The designed gains scaled live to 0.9 and 1.1 times the predicted margin (the
+        sampled loop with sim_plant's Euler robot), then a 1 N set-point step: the growth
+        rate of the oscillation (negative: it decays) interpolated to zero is the margin
+        the loop shows.
+
+    Returns
+    -------
+    dict
+        ``design`` (gains, predicted margins, ``v_max``), ``v_max`` (predicted, observed,
+        peak errors loop and offline, fidelity), ``nominal_design`` (the smaller delay's
+        design on this loop), ``margin`` (predicted, observed, the runs).
+    """
+    from ..analysis.margins import discrete_margins
+    from ..analysis.model import plant_from_params
+    from ..base.params import resolve
+    from ..design.speed_design import design
+    from ..runtime.plant import Surface
+    from ..runtime.simulation import Scenario, simulate
+
+    base = env or _env()
+    nominal = resolve({})
+    rate = nominal['control.rate']
+    plant_delay = nominal['plant.delay'] + extra_delay
+    transport = transport_delay_ms * 1e-3
+    loop = resolve({'plant.delay': plant_delay + transport})
+    designed = design(loop)
+    gains = designed.gains
+    sim_margin = discrete_margins(plant_from_params(loop), gains, rate, robot='euler')
+    e_max = nominal['task.max_force_error']
+    f_d = nominal['force_setpoint']
+    doc = {'extra_delay_ms': extra_delay * 1e3, 'plant_delay_ms': plant_delay * 1e3,
+           'loop_delay_ms': (plant_delay + transport) * 1e3,
+           'design': {'kp': gains.kp, 'kd': gains.kd, 'ki': gains.ki, 'v_max': designed.v_max,
+                      'gain_margin': sim_margin.gain_margin,
+                      'gain_margin_physical_robot': designed.discrete.gain_margin,
+                      'phase_margin_deg': sim_margin.phase_margin_deg,
+                      'binding_constraint': designed.binding_constraint}}
+    whole = round(transport * rate) / rate     # the offline plant's delay is whole samples
+
+    def speed_run(run_gains, speed):
+        start = 1.5 * speed                     # onset 1.5 s of travel after contact
+        surface = {'surface.profile': 'ramp', 'surface.start': start}
+        values = {'pid.kp': run_gains.kp, 'pid.kd': run_gains.kd, 'pid.ki': run_gains.ki,
+                  'task.tangential_velocity': speed}
+        recorded = two_hosts_loop(cell, 3.5, plant_values={'plant.delay': plant_delay,
+                                                           **surface},
+                                  controller_values=values | {'plant.delay': plant_delay
+                                                              + transport},
+                                  env=base)
+        truth = recorded['truth']
+        k0 = _first_moving(truth)
+        peak = max(abs(f_d - data[1]) for k, data in truth.items() if data[4] >= start)
+        params = resolve({'plant.delay': plant_delay + whole, **surface, **values})
+        scenario = Scenario(name='surface', duration=4.0, setpoint=f_d, initial_force=0.0,
+                            surface=Surface.from_params(params), tangential_velocity=0.0,
+                            y0=0.0, onset=0.0, period=math.nan)
+        offline = simulate(params, scenario, supervised=True)
+        j0 = int(np.argmax(offline.x > 0.0))
+        onset = offline.y >= start
+        diffs = [truth[k0 + i][2] - offline.measured_force[j0 + i]
+                 for i in range(len(offline.t) - j0) if k0 + i in truth]
+        return {'tangential_velocity': speed, 'peak_error_n': peak,
+                'offline_peak_error_n': float(np.max(np.abs(f_d - offline.true_force[onset]))),
+                'fidelity_rms_percent': 100.0 * math.sqrt(sum(d * d for d in diffs)
+                                                          / len(diffs)) / f_d,
+                'samples': len(diffs)}
+
+    run = speed_run(gains, designed.v_max)
+    doc['v_max'] = run | {'predicted': designed.v_max, 'max_force_error_n': e_max,
+                          'observed': designed.v_max * e_max / run['peak_error_n']}
+    doc['v_max']['ratio'] = doc['v_max']['observed'] / designed.v_max
+    if not quick:
+        older = design(resolve({'plant.delay': nominal['plant.delay'] + transport}))
+        run = speed_run(older.gains, older.v_max)
+        doc['nominal_design'] = run | {
+            'kp': older.gains.kp, 'kd': older.gains.kd, 'v_max': older.v_max,
+            'gain_margin': discrete_margins(plant_from_params(loop), older.gains, rate,
+                                            robot='euler').gain_margin}
+    runs = []
+    switch, step, duration = 2.0, 2.2, 4.0   # the step to f_d has settled (< 1 mN) at 2 s
+    for factor in _MARGIN_FACTORS:
+        scale = factor * sim_margin.gain_margin
+        values = {'pid.kp': gains.kp, 'pid.kd': gains.kd, 'pid.ki': gains.ki,
+                  'pid.derivative_on': 'measurement', 'safety.allow_low_margin': True,
+                  'safety.oscillation_threshold': 100.0, 'plant.delay': plant_delay + transport}
+        recorded = two_hosts_loop(
+            cell, duration, plant_values={'plant.delay': plant_delay},
+            controller_values=values,
+            actions=[(switch, {'pid.kp': scale * gains.kp, 'pid.kd': scale * gains.kd,
+                               'pid.ki': scale * gains.ki}),
+                     (step, {'force_setpoint': f_d + _SETPOINT_STEP})], env=base)
+        truth = recorded['truth']
+        keys = sorted(truth)
+        t = np.array([truth[k][0] for k in keys])
+        deviation = f_d + _SETPOINT_STEP - np.array([truth[k][1] for k in keys])
+        # The set-point step reached the controller about ``step`` s after the enable,
+        # when the recording began; the fit starts 0.1 s later.
+        begin = t[0] + step + 0.1
+        runs.append({'factor': factor, 'gain_scale': scale,
+                     'growth_rate': _growth_rate(t, deviation, begin),
+                     'offline_growth_rate': _offline_margin_run(loop, scale, gains, 2.0)})
+    low, high = runs
+    observed = math.nan
+    if high['growth_rate'] != low['growth_rate']:
+        observed = low['gain_scale'] - low['growth_rate'] * (
+            (high['gain_scale'] - low['gain_scale']) / (high['growth_rate'] - low['growth_rate']))
+    doc['margin'] = {'predicted': sim_margin.gain_margin, 'observed': observed,
+                     'ratio': observed / sim_margin.gain_margin, 'runs': runs}
+    return doc
+
+
+def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, added_delay=True,
+              quick=False, env=None):
     """
     Measure the loop with the controller on one host and the robot on another (``two_hosts``).
 
@@ -563,7 +770,8 @@ def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, en
         ``plant.delay`` that fits the offline run best), ``fidelity_rms_percent`` (RMS
         difference to the offline run with ``plant.delay`` + the transport delay in whole
         samples, % of f_d), ``fidelity`` (the whole comparison), ``link`` (veth packets),
-        ``shm_segments``, ``setup``; or ``{'skipped': reason}`` where network namespaces
+        ``shm_segments``, ``setup``, ``added_delay`` (:func:`two_hosts_added_delay`, not
+        with ``added_delay=False``); or ``{'skipped': reason}`` where network namespaces
         cannot be made.
     """
     from .netns import Cell, NetnsUnavailable
@@ -576,11 +784,15 @@ def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, en
     with cell:
         measured = two_hosts_latency(cell, window, sweep=sweep, sweep_duration=sweep_duration,
                                      env=base)
-        truth, loop_shm = two_hosts_loop(cell, fidelity_duration, env=base)
+        recorded = two_hosts_loop(cell, fidelity_duration + 1.0, env=base)
         addresses = {'robot': cell.robot.address, 'controller': cell.controller.address,
                      'subnet': cell.subnet}
-    loop = compare_with_offline(truth, fidelity_duration)
-    transport = loop['extra_delay_ms']
+        truth = {k: (data[2], data[3]) for k, data in recorded['truth'].items()}
+        loop = compare_with_offline(truth, fidelity_duration)
+        transport = loop['extra_delay_ms']
+        delayed = (two_hosts_added_delay(cell, transport_delay_ms=transport, quick=quick,
+                                         env=base)
+                   if added_delay else {'skipped': 'short run'})
     whole = min(int(round(transport)), len(loop['rms_percent_by_extra_delay_ms']) - 1)
     two, same = measured['two_hosts'], measured['same_host']
     doc = {key: two['latency'][key] for key in ('p50_ms', 'p99_ms', 'max_ms', 'lost',
@@ -597,8 +809,9 @@ def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, en
         'fidelity_rms_percent': loop['rms_percent_by_extra_delay_ms'][whole],
         'fidelity': loop,
         'link': measured['link'],
-        'shm_segments': measured['shm_segments'] | {'loop_controller': loop_shm},
+        'shm_segments': measured['shm_segments'] | {'loop_controller': recorded['shm_segments']},
         'setup': TWO_HOSTS_SETUP | {'addresses': addresses},
+        'added_delay': delayed,
     })
     return doc
 
@@ -830,7 +1043,8 @@ def run_bench(quick=False, window=None, progress=None):
     doc['fidelity'] = fidelity(1.0 if short else (2.0 if quick else 3.0), env=env)
     say(f'fidelity: {doc["fidelity"]["rms_percent"]:.3f} % of f_d')
     doc['two_hosts'] = two_hosts(window, sweep=sweep, sweep_duration=sweep_duration, env=env,
-                                 fidelity_duration=1.0 if short else (2.0 if quick else 3.0))
+                                 fidelity_duration=1.0 if short else (2.0 if quick else 3.0),
+                                 added_delay=not short, quick=quick)
     say(_two_hosts_line(doc['two_hosts']))
     doc['core'] = core_speed(quick or short)
     doc['core']['design_service'] = design_service_latency(2 if short else (3 if quick else 10),
@@ -886,6 +1100,30 @@ def _two_hosts_report(section):
               f'{_fmt(section["transport_delay_ms"], 2)} ms; RMS '
               f'{_fmt(section["fidelity_rms_percent"])} % of f_d against the offline run with '
               f'it added ({fid["samples"]} samples, {fid["missing"]} missing)']
+    added = section.get('added_delay', {})
+    if 'skipped' in added or not added:
+        return lines + [f'added delay: skipped ({added.get("skipped", "not run")})']
+    speed, margin, design = added['v_max'], added['margin'], added['design']
+    lines += [f'plant.delay + {added["extra_delay_ms"]:g} ms (loop {added["loop_delay_ms"]:.2f} '
+              f'ms): design kp {design["kp"]:.5g}, kd {design["kd"]:.5g}',
+              f'  v_max predicted {speed["predicted"]:.4f} m/s, shown by the loop '
+              f'{speed["observed"]:.4f} m/s (peak error {speed["peak_error_n"]:.3f} N at the '
+              f'predicted speed, offline {speed["offline_peak_error_n"]:.3f} N, e_max '
+              f'{speed["max_force_error_n"]:g} N; fidelity '
+              f'{_fmt(speed["fidelity_rms_percent"])} %)',
+              f'  gain margin predicted {margin["predicted"]:.3f}, shown by the loop '
+              f'{_fmt(margin["observed"])} (growth '
+              + ', '.join(f'{r["growth_rate"]:+.2f}/s at {r["factor"]:g}x' for r in margin['runs'])
+              + ')']
+    if 'nominal_design' in added:
+        old = added['nominal_design']
+        lines.append(f'  the design for the shorter delay at its v_max {old["v_max"]:.4f} m/s: '
+                     f'peak error {old["peak_error_n"]:.3f} N (offline '
+                     f'{old["offline_peak_error_n"]:.3f} N)')
+    if 'identification' in added:
+        ident = added['identification']
+        lines.append('  identification: ' + (f'skipped ({ident["skipped"]})' if 'skipped' in ident
+                                             else f'T {ident["delay_ms"]:.2f} ms'))
     return lines
 
 

@@ -466,7 +466,7 @@ def _driver(options, ros_args):
 
 
 def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
-                 timeout=30.0, args=None):
+                 wrench=False, actions=(), timeout=30.0, args=None):
     """
     Enable the controller of ``namespace`` and record the plant's ``~/truth``.
 
@@ -487,6 +487,11 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
     state : bool
         Also record ``force_controller/state`` (a subscriber makes the controller serialise
         it for every sample).
+    wrench : bool
+        Also record the plant's ``wrench`` (best effort, as the controller subscribes it).
+    actions : sequence of tuple
+        ``(seconds after enable, {parameter: value})``: set these controller parameters
+        then, in one ``set_parameters_atomically`` request each.
     timeout : float
         Longest wait for the controller's service (discovery) and the enable reply [s].
     args : list of str, optional
@@ -496,22 +501,30 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
     -------
     dict
         ``truth``: ``{sample index: [time, true_force, measured_force, x, y, surface_x]}``
-        (the index is ``round(time * 1000)``); ``state``: ``{index from the first state
-        stamp [ms]: [filtered_force, error, command]}``; ``enable_wait_s``: from the start
-        to the enable reply [s]; ``error``: why the recording failed, or ``''``.
+        (the index is ``round(time * 1000)``); ``state``: ``{header stamp [ns]:
+        [filtered_force, error, command]}``; ``wrench``: ``{header stamp [ns]: [force.x,
+        force.y, force.z]}`` (the stamps are the plant's, the state carries the stamp of the
+        sample it answers); ``actions``: per action ``[seconds, successful, reason]``;
+        ``enable_wait_s``: from the start to the enable reply [s]; ``error``: why the
+        recording failed, or ``''``.
     """
+    from rcl_interfaces.srv import SetParametersAtomically
     from rclpy.context import Context
+    from rclpy.parameter import Parameter
 
     prefix = '' if namespace in ('', '/') else namespace.rstrip('/')
     context = Context()
     rclpy.init(args=args or [], context=context)
     node = rclpy.create_node('bench_recorder', context=context)
-    executor = SingleThreadedExecutor(context=context)
+    # The EventsExecutor (spin_once only, see _spin) keeps up with a lockstep loop, which
+    # runs as fast as its round trip; a SingleThreadedExecutor fell behind by more than the
+    # plant's ~/truth history (100) on a loaded machine and lost samples.
+    executor = make_executor('events', context=context)
     executor.add_node(node)
-    result = {'truth': {}, 'state': {}, 'enable_wait_s': math.nan, 'error': ''}
-    truth, states = result['truth'], result['state']
+    result = {'truth': {}, 'state': {}, 'wrench': {}, 'actions': [], 'enable_wait_s': math.nan,
+              'error': ''}
+    truth, states, wrenches = result['truth'], result['state'], result['wrench']
     recording = [not enable]
-    epoch = []
 
     def on_truth(msg):
         if recording[0]:
@@ -521,15 +534,21 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
     def on_state(msg):
         if recording[0]:
             ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-            if not epoch:
-                epoch.append(ns)
-            states[(ns - epoch[0]) // 1_000_000] = [msg.vector.x, msg.vector.y, msg.vector.z]
+            states[ns] = [msg.vector.x, msg.vector.y, msg.vector.z]
+
+    def on_wrench(msg):
+        if recording[0]:
+            ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            force = msg.wrench.force
+            wrenches[ns] = [force.x, force.y, force.z]
 
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(Float64MultiArray, f'{prefix}/sim_plant/truth', on_truth, qos)
     if state:
         node.create_subscription(Vector3Stamped, f'{prefix}/force_controller/state', on_state,
                                  qos)
+    if wrench:
+        node.create_subscription(WrenchStamped, f'{prefix}/wrench', on_wrench, SENSOR_QOS)
 
     def spin_until(condition, seconds):
         deadline = time.monotonic() + seconds
@@ -546,8 +565,11 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
         if enable:
             client = node.create_client(SetBool, f'{prefix}/force_controller/enable')
             if not spin_until(client.service_is_ready, timeout):
+                seen = sorted(f'{ns.rstrip("/")}/{name}'
+                              for name, ns in node.get_node_names_and_namespaces())
                 result['error'] = (f'{prefix}/force_controller/enable not discovered within '
                                    f'{timeout:g} s')
+                result['nodes_seen'] = seen
                 return result
             future = client.call_async(SetBool.Request(data=True))
             recording[0] = True
@@ -555,8 +577,25 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
                 result['error'] = 'force_controller/enable refused or unanswered'
                 return result
             result['enable_wait_s'] = time.monotonic() - start
-        end = time.monotonic() + duration
-        spin_until(lambda: complete() or time.monotonic() > end, duration + 1.0)
+        begin = time.monotonic()
+        pending = sorted(actions, key=lambda action: action[0])
+        setter = node.create_client(SetParametersAtomically,
+                                    f'{prefix}/force_controller/set_parameters_atomically')
+        replies = []
+        end = begin + duration
+        while not complete() and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.002 if pending else 0.01)
+            while pending and time.monotonic() - begin >= pending[0][0]:
+                _, values = pending.pop(0)
+                request = SetParametersAtomically.Request(parameters=[
+                    Parameter(key, value=value).to_parameter_msg()
+                    for key, value in values.items()])
+                replies.append((time.monotonic() - begin, setter.call_async(request)))
+        spin_until(lambda: all(future.done() for _, future in replies), timeout)
+        for sent, future in replies:
+            reply = future.result() if future.done() else None
+            result['actions'].append([sent, bool(reply and reply.result.successful),
+                                      reply.result.reason if reply else 'no reply'])
     finally:
         executor.shutdown()
         node.destroy_node()
@@ -564,10 +603,30 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
     return result
 
 
+def _parameter_value(text):
+    """``'0.01'`` -> 0.01, ``'true'`` -> True, anything else stays a string."""
+    lowered = text.lower()
+    if lowered in ('true', 'false'):
+        return lowered == 'true'
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
 def _recorder(options, ros_args):
+    actions = []
+    for at, *assignments in options.set_at:
+        values = {}
+        for assignment in assignments:
+            key, _, value = assignment.partition('=')
+            values[key] = _parameter_value(value)
+        actions.append((float(at), values))
     result = record_truth(options.namespace, options.duration, enable=not options.no_enable,
-                          samples=options.samples, state=options.state,
-                          timeout=options.timeout, args=ros_args)
+                          samples=options.samples, state=options.state, wrench=options.wrench,
+                          actions=actions, timeout=options.timeout, args=ros_args)
     return _emit(result)
 
 
@@ -615,6 +674,10 @@ def _parser():
     recorder.add_argument('--samples', type=int, default=None,
                           help='stop after this many truth samples')
     recorder.add_argument('--state', action='store_true', help='also record ~/state')
+    recorder.add_argument('--wrench', action='store_true', help='also record wrench')
+    recorder.add_argument('--set-at', nargs='+', action='append', default=[],
+                          metavar=('SECONDS', 'NAME=VALUE'),
+                          help='set controller parameters this long after enable')
     recorder.add_argument('--no-enable', action='store_true', help='do not call ~/enable')
     recorder.add_argument('--timeout', type=float, default=30.0, help='[s]')
     driver = sub.add_parser('driver', help='fixed-rate source and round-trip timer')

@@ -34,6 +34,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 import weakref
 from dataclasses import dataclass
 
@@ -289,6 +290,9 @@ class Cell:
                     host.interface)
                 _ip('-n', host.netns, 'link', 'set', 'lo', 'up')
                 _ip('-n', host.netns, 'link', 'set', host.interface, 'up')
+            for host in self.hosts:
+                self._wait_until_running(host)
+            for host in self.hosts:
                 if not self.multicast:
                     done = subprocess.run(host.command(
                         [sys.executable, '-c', 'open("/proc/sys/net/ipv4/igmp_max_memberships",'
@@ -300,6 +304,26 @@ class Cell:
             self.close()
             raise
         _OPEN.add(self)
+
+    @staticmethod
+    def _wait_until_running(host, timeout=10.0):
+        """
+        Wait until ``host``'s veth end is operationally up (carrier on both ends).
+
+        The kernel reports the carrier of a new veth pair up to about a second after both
+        ends were set up (link events are batched).  Fast DDS takes the interfaces that are
+        running when a participant is created and never looks again: a node started
+        before that would announce only 127.0.0.1 and never be discovered by the other host
+        (measured: every node started within that second stayed alone).
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            done = _ip('-n', host.netns, '-j', 'link', 'show', host.interface)
+            if json.loads(done.stdout)[0].get('operstate') == 'UP':
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f'{host.netns}: {host.interface} not up after {timeout:g} s')
+            time.sleep(0.01)
 
     def __enter__(self):
         return self
