@@ -98,6 +98,11 @@ def test_two_hosts_keys(document):
     assert section['shm_segments']['same_host'] > 0
     assert section['link']['rx_packets'] >= section['sent']
     assert section['setup']['addresses']['robot'].startswith('10.77.')
+    # The step across the hosts identified (a short run: 1 s of contact) and the added-delay
+    # runs left out of a short run.
+    assert section['identification']['expected_delay_ms'] >= 8.0
+    assert math.isfinite(section['identification']['delay_ms'])
+    assert section['added_delay'] == {'skipped': 'short run'}
 
 
 MS = 1_000_000  # ns

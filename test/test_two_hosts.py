@@ -235,3 +235,25 @@ def test_only_the_default_transport_maps_shared_memory(transport, shared_memory)
             proc.wait(timeout=30)
     assert bool(segments) == shared_memory, segments
     assert all(path.startswith('/dev/shm/fastrtps_') for path in segments)
+
+
+@pytest.mark.parametrize('delay', [0.008, 0.012])
+def test_the_margin_read_from_growth_rates_is_the_sampled_loops_margin(delay):
+    # The bench reads the gain margin the loop shows from the growth rate of the
+    # oscillation after a 1 N set-point step at 0.95 and 1.05 times the predicted margin. On
+    # the offline loop (the objects sim_plant and the controller run) that reading must give
+    # the sampled loop's margin with the simulator's Euler robot, an independent computation
+    # (a frequency response), and the oscillation must decay below it and grow above it.
+    from forcectl_ros.analysis.margins import discrete_margins
+    from forcectl_ros.analysis.model import plant_from_params
+    from forcectl_ros.design.speed_design import design
+    from forcectl_ros.tools import bench
+    from forcectl_ros.tools.bench import _offline_margin_run, margin_from_growth
+
+    loop = resolve({'plant.delay': delay})
+    gains = design(loop).gains
+    margin = discrete_margins(plant_from_params(loop), gains, 1000.0, robot='euler').gain_margin
+    rates = [(factor * margin, _offline_margin_run(loop, factor * margin, gains, 2.0))
+             for factor in bench._MARGIN_FACTORS]
+    assert rates[0][1] < -0.3 and rates[1][1] > 0.3, rates
+    assert margin_from_growth(rates) == pytest.approx(margin, rel=0.01)

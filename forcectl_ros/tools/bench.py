@@ -81,6 +81,7 @@ __all__ = [
     'two_hosts_loop',
     'ADDED_DELAY',
     'two_hosts_added_delay',
+    'margin_from_growth',
     'two_hosts',
     'core_speed',
     'design_service_latency',
@@ -592,9 +593,37 @@ def two_hosts_latency(cell, window, *, sweep=(), sweep_duration=1.0, env=None):
 ADDED_DELAY = 0.004
 """Delay added to sim_plant's ``plant.delay`` in the ``two_hosts.added_delay`` runs [s]."""
 
-_MARGIN_FACTORS = (0.9, 1.1)
+_MARGIN_FACTORS = (0.95, 1.05)
+"""Gain scales of the margin runs, in units of the predicted margin: close enough for the
+growth rate to be linear in the scale (0.9 and 1.1 read 2 % low at 8 ms, where the growth
+rate bends above the margin), far enough for it to stand out (about 0.6/s)."""
 _SETPOINT_STEP = 1.0    # [N] the small set-point step that excites the margin runs
 _LINEAR_LIMIT = 2.0     # [N] force deviation up to which a margin run is fitted (no saturation)
+
+
+def _identified(recorded, expected_delay):
+    """
+    Identify the loop from a run's ``~/state`` commands and ``wrench`` forces (by stamp).
+
+    The forcectl identification (:func:`forcectl_ros.analysis.identification.identify`)
+    with the simulator's forward-Euler robot, the model sim_plant steps.
+    """
+    from ..analysis.identification import IdentificationSettings, identify
+    from ..base.params import resolve
+
+    state = {int(k): v for k, v in recorded['state'].items()}
+    wrench = {int(k): v for k, v in recorded['wrench'].items()}
+    stamps = sorted(set(state) & set(wrench))
+    if len(stamps) < 2:
+        return {'skipped': f'{len(stamps)} samples with both a command and a force'}
+    t = (np.array(stamps) - stamps[0]) * 1e-9
+    settings = IdentificationSettings.from_params(resolve({}), robot='euler')
+    fit = identify(t, [state[k][2] for k in stamps], [wrench[k][0] for k in stamps], settings)
+    return {'delay_ms': fit.delay * 1e3, 'delay_std_ms': fit.delay_std * 1e3,
+            'expected_delay_ms': expected_delay * 1e3,
+            'stiffness': fit.stiffness, 'robot_time_constant': fit.robot_time_constant,
+            'excited': fit.excited, 'reason': fit.reason, 'samples': fit.samples,
+            'rms_percent': fit.rms_percent}
 
 
 def _first_moving(truth):
@@ -609,6 +638,33 @@ def _growth_rate(t, deviation, start):
     over = np.nonzero(np.abs(deviation[first:]) > _LINEAR_LIMIT)[0]
     end = first + int(over[0]) if over.size else len(t)
     return find_oscillation(t[first:end], deviation[first:end]).growth_rate
+
+
+def margin_from_growth(points):
+    """
+    Return the gain scale where the oscillation neither grows nor decays.
+
+    Parameters
+    ----------
+    points : sequence of tuple
+        Two ``(gain scale, growth rate [1/s])`` measurements, one on each side of the
+        margin; the growth rate is close to linear in the scale there.
+
+    Returns
+    -------
+    float
+        The scale of growth rate 0 by linear interpolation (``nan`` if the rates are
+        equal or not finite).
+
+    Examples
+    --------
+    >>> round(margin_from_growth([(2.7, -1.25), (3.3, 1.25)]), 6)
+    3.0
+    """
+    (low, rate_low), (high, rate_high) = points
+    if not (math.isfinite(rate_low) and math.isfinite(rate_high)) or rate_low == rate_high:
+        return math.nan
+    return low - rate_low * (high - low) / (rate_high - rate_low)
 
 
 def _offline_margin_run(params, scale, gains, duration):
@@ -639,17 +695,22 @@ def two_hosts_added_delay(cell, *, extra_delay=ADDED_DELAY, transport_delay_ms=0
         linear there, so its own ``v_max`` is ``v * e_max / peak``.  With the design for
         the smaller delay at its own ``v_max`` (not ``quick``) the error exceeds ``e_max``.
     ``margin``
-        The designed gains scaled live to 0.9 and 1.1 times the predicted margin (the
+        The designed gains scaled live to 0.95 and 1.05 times the predicted margin (the
         sampled loop with sim_plant's Euler robot), then a 1 N set-point step: the growth
         rate of the oscillation (negative: it decays) interpolated to zero is the margin
         the loop shows.
+    ``identification``
+        The supervised step with the added delay, identified from the controller's
+        commands and the sensor's forces (the forcectl identification): the delay it finds.
 
     Returns
     -------
     dict
         ``design`` (gains, predicted margins, ``v_max``), ``v_max`` (predicted, observed,
         peak errors loop and offline, fidelity), ``nominal_design`` (the smaller delay's
-        design on this loop), ``margin`` (predicted, observed, the runs).
+        design on this loop), ``margin`` (predicted, observed, the runs),
+        ``identification`` (the loop with the added delay identified from a step: the
+        delay found against the loop's).
     """
     from ..analysis.margins import discrete_margins
     from ..analysis.model import plant_from_params
@@ -689,8 +750,13 @@ def two_hosts_added_delay(cell, *, extra_delay=ADDED_DELAY, transport_delay_ms=0
                                                               + transport},
                                   env=base)
         truth = recorded['truth']
+        after = [abs(f_d - data[1]) for data in truth.values() if data[4] >= start]
+        if not after:
+            reached = max((data[4] for data in truth.values()), default=math.nan)
+            raise RuntimeError(f'the tool never reached the ramp at y = {start:.4f} m in '
+                               f'{len(truth)} samples (y at most {reached:.4f} m)')
+        peak = max(after)
         k0 = _first_moving(truth)
-        peak = max(abs(f_d - data[1]) for k, data in truth.items() if data[4] >= start)
         params = resolve({'plant.delay': plant_delay + whole, **surface, **values})
         scenario = Scenario(name='surface', duration=4.0, setpoint=f_d, initial_force=0.0,
                             surface=Surface.from_params(params), tangential_velocity=0.0,
@@ -740,13 +806,13 @@ def two_hosts_added_delay(cell, *, extra_delay=ADDED_DELAY, transport_delay_ms=0
         runs.append({'factor': factor, 'gain_scale': scale,
                      'growth_rate': _growth_rate(t, deviation, begin),
                      'offline_growth_rate': _offline_margin_run(loop, scale, gains, 2.0)})
-    low, high = runs
-    observed = math.nan
-    if high['growth_rate'] != low['growth_rate']:
-        observed = low['gain_scale'] - low['growth_rate'] * (
-            (high['gain_scale'] - low['gain_scale']) / (high['growth_rate'] - low['growth_rate']))
+    observed = margin_from_growth([(r['gain_scale'], r['growth_rate']) for r in runs])
     doc['margin'] = {'predicted': sim_margin.gain_margin, 'observed': observed,
                      'ratio': observed / sim_margin.gain_margin, 'runs': runs}
+    # Identification on the step from touching (the loop's own excitation).
+    recorded = two_hosts_loop(cell, 3.0, plant_values={'plant.delay': plant_delay}, state=True,
+                              env=base)
+    doc['identification'] = _identified(recorded, plant_delay + transport)
     return doc
 
 
@@ -770,10 +836,12 @@ def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, ad
         ``plant.delay`` that fits the offline run best), ``fidelity_rms_percent`` (RMS
         difference to the offline run with ``plant.delay`` + the transport delay in whole
         samples, % of f_d), ``fidelity`` (the whole comparison), ``link`` (veth packets),
-        ``shm_segments``, ``setup``, ``added_delay`` (:func:`two_hosts_added_delay`, not
-        with ``added_delay=False``); or ``{'skipped': reason}`` where network namespaces
-        cannot be made.
+        ``shm_segments``, ``setup``, ``identification`` (the loop identified from the
+        step's commands and forces: ``delay_ms`` and the others of :func:`_identified`),
+        ``added_delay`` (:func:`two_hosts_added_delay`, not with ``added_delay=False``);
+        or ``{'skipped': reason}`` where network namespaces cannot be made.
     """
+    from ..base.params import resolve
     from .netns import Cell, NetnsUnavailable
 
     base = env or _env()
@@ -784,15 +852,20 @@ def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, ad
     with cell:
         measured = two_hosts_latency(cell, window, sweep=sweep, sweep_duration=sweep_duration,
                                      env=base)
-        recorded = two_hosts_loop(cell, fidelity_duration + 1.0, env=base)
+        recorded = two_hosts_loop(cell, fidelity_duration + 1.0, state=True, env=base)
         addresses = {'robot': cell.robot.address, 'controller': cell.controller.address,
                      'subnet': cell.subnet}
         truth = {k: (data[2], data[3]) for k, data in recorded['truth'].items()}
         loop = compare_with_offline(truth, fidelity_duration)
         transport = loop['extra_delay_ms']
-        delayed = (two_hosts_added_delay(cell, transport_delay_ms=transport, quick=quick,
-                                         env=base)
-                   if added_delay else {'skipped': 'short run'})
+        identified = _identified(recorded, resolve({})['plant.delay'] + transport * 1e-3)
+        delayed = {'skipped': 'short run'}
+        if added_delay:
+            try:
+                delayed = two_hosts_added_delay(cell, transport_delay_ms=transport,
+                                                quick=quick, env=base)
+            except (RuntimeError, subprocess.TimeoutExpired) as error:
+                delayed = {'error': str(error)}
     whole = min(int(round(transport)), len(loop['rms_percent_by_extra_delay_ms']) - 1)
     two, same = measured['two_hosts'], measured['same_host']
     doc = {key: two['latency'][key] for key in ('p50_ms', 'p99_ms', 'max_ms', 'lost',
@@ -811,6 +884,7 @@ def two_hosts(window, *, fidelity_duration=3.0, sweep=(), sweep_duration=1.0, ad
         'link': measured['link'],
         'shm_segments': measured['shm_segments'] | {'loop_controller': recorded['shm_segments']},
         'setup': TWO_HOSTS_SETUP | {'addresses': addresses},
+        'identification': identified,
         'added_delay': delayed,
     })
     return doc
@@ -1101,6 +1175,8 @@ def _two_hosts_report(section):
               f'{_fmt(section["fidelity_rms_percent"])} % of f_d against the offline run with '
               f'it added ({fid["samples"]} samples, {fid["missing"]} missing)']
     added = section.get('added_delay', {})
+    if 'error' in added:
+        return lines + [f'added delay: failed: {added["error"][:300]}']
     if 'skipped' in added or not added:
         return lines + [f'added delay: skipped ({added.get("skipped", "not run")})']
     speed, margin, design = added['v_max'], added['margin'], added['design']
@@ -1120,10 +1196,14 @@ def _two_hosts_report(section):
         lines.append(f'  the design for the shorter delay at its v_max {old["v_max"]:.4f} m/s: '
                      f'peak error {old["peak_error_n"]:.3f} N (offline '
                      f'{old["offline_peak_error_n"]:.3f} N)')
+    nominal = section.get('identification', {})
     if 'identification' in added:
         ident = added['identification']
-        lines.append('  identification: ' + (f'skipped ({ident["skipped"]})' if 'skipped' in ident
-                                             else f'T {ident["delay_ms"]:.2f} ms'))
+        lines.append('  identified T: ' + (
+            f'skipped ({ident["skipped"]})' if 'skipped' in ident else
+            f'{ident["delay_ms"]:.3f} +- {ident["delay_std_ms"]:.3f} ms (loop '
+            f'{ident["expected_delay_ms"]:.2f} ms; {_fmt(nominal.get("delay_ms", math.nan), 2)}'
+            f' ms identified without the added delay)'))
     return lines
 
 
