@@ -220,6 +220,21 @@ def test_design_meets_its_constraints(capsys):
     assert doc['v_max'] > 3.0 * 0.004211 / 0.314
 
 
+@pytest.mark.parametrize('profile, shown, hidden', [
+    ('ramp', 'steady state error', 'error amplitude'),
+    ('sine', 'error amplitude', 'steady state error'),
+])
+def test_design_text_shows_the_check_metrics_of_its_scenario(capsys, profile, shown, hidden):
+    status, out, err = _run(capsys, 'design', '--set', f'surface.profile={profile}')
+    assert status == 0, err
+    check = out[out.index('simulated check'):]
+    assert re.search(rf'^  {shown} +-?[0-9.e+-]+ N', check, re.MULTILINE), check
+    assert hidden not in check
+    if profile == 'ramp':   # the ramp presses harder than f_d: e = f_d - f is negative
+        assert re.search(r'^  steady state error +-[0-9.]+ N, e = f_d - f$', check,
+                         re.MULTILINE), check
+
+
 def test_infeasible_design_is_one_line_status_1(capsys):
     status, out, err = _run(capsys, 'design', '--json', '--set',
                             'design.min_phase_margin_deg=179')

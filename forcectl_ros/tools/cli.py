@@ -228,9 +228,16 @@ def _design_rows(doc):
         ('binding constraint', doc['binding_constraint'], '(sampled loop)'),
         ('simulated check', None, ''),
     ]
-    for key, value in doc['check'].items():
-        if isinstance(value, (int, float, str, bool)):
-            rows.append((key.replace('_', ' '), value, ''))
+    check = doc['check']
+    # Only the metrics of the check's scenario: a sine has no steady state, a ramp no
+    # amplitude; the error's sign is the convention e = f_d - f.
+    skip = {'error_amplitude'} if check.get('scenario') != 'sine' else {'steady_state_error'}
+    units = {'tangential_velocity': 'm/s', 'simulated_error': 'N', 'predicted_error': 'N',
+             'peak_error': 'N |e|', 'error_amplitude': 'N', 'steady_state_error': 'N, e = f_d - f',
+             'max_force_error': 'N'}
+    for key, value in check.items():
+        if key not in skip and isinstance(value, (int, float, str, bool)):
+            rows.append((key.replace('_', ' '), value, units.get(key, '')))
     return rows
 
 
