@@ -16,6 +16,7 @@ output.  The worker imports only the analysis core (numpy, scipy, python-control
 
 import os
 import pickle
+import shutil
 import subprocess
 import sys
 
@@ -24,11 +25,15 @@ import numpy as np
 from ..analysis.identification import identify_loop
 from ..base.errors import ForceCtlError
 
-__all__ = ['identify_loop_in_process', 'FIT_TIMEOUT']
+__all__ = ['identify_loop_in_process', 'FIT_TIMEOUT', 'FIT_NICENESS']
 
 FIT_TIMEOUT = 60.0
 """Longest time the fit process may take, its start included [s] (a 5 s, 1 kHz record:
 about 0.3 s of fit plus about 1 s to start the interpreter and import the core)."""
+
+FIT_NICENESS = 19
+"""Niceness of the fit process (``nice -n``): the lowest priority, so it runs on what the
+control loop leaves."""
 
 _PACKAGE_PARENT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -63,9 +68,15 @@ def identify_loop_in_process(t, command, force, params, *, timeout=FIT_TIMEOUT):
     env = dict(os.environ)
     env['PYTHONPATH'] = os.pathsep.join(
         [_PACKAGE_PARENT] + ([env['PYTHONPATH']] if env.get('PYTHONPATH') else []))
+    # At the lowest CPU priority: the interpreter's start and the fit must not take the
+    # cores from the control loop that asked for it (a start at normal priority on the
+    # two-core machine held a 1 kHz loop for 0.28 s, past its 50 ms watchdog).
+    nice = shutil.which('nice')
+    command = ([nice, '-n', str(FIT_NICENESS)] if nice else []) + [sys.executable, '-m',
+                                                                   __name__]
     try:
-        done = subprocess.run([sys.executable, '-m', __name__], input=payload,
-                              capture_output=True, timeout=timeout, env=env, check=False)
+        done = subprocess.run(command, input=payload, capture_output=True, timeout=timeout,
+                              env=env, check=False)
     except subprocess.TimeoutExpired:
         raise ForceCtlError(f'the identification fit took longer than {timeout:g} s') from None
     if done.returncode != 0 or not done.stdout:

@@ -877,7 +877,7 @@ def _fault_rows(recording, phases=()):
                 note=(listing or f'none in {heard} statuses heard'))]
 
 
-from .demo_adaptation import ADAPTATION  # noqa: E402 (a phase of its own module)
+from .demo_adaptation import ADAPTATION, RETRACT_OVERRIDES  # noqa: E402 (a phase of its own module)
 
 APPROACH = Phase('approach', 'enable, approach from a gap, hold a low force', _run_approach,
                  _rows_approach)
@@ -989,7 +989,7 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
         # off the hard part and retract further than the default 10 mm before it trips.
         'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false',
                              'diagnostics.rate:=10.0', 'safety.max_approach_distance:=0.05',
-                             *CONTROLLER_OVERRIDES],
+                             *RETRACT_OVERRIDES, *CONTROLLER_OVERRIDES],
         'design_service': ['design.apply_to:=force_controller', *DESIGN_OVERRIDES],
     }
     bag = os.path.join(out_dir, 'bag')

@@ -27,7 +27,7 @@ import numpy as np
 
 from .demo_phase import DemoError, Phase, Row, relative_tolerance
 
-__all__ = ['HARD_STIFFNESS', 'ADAPTATION', 'MODES']
+__all__ = ['RETRACT_OVERRIDES', 'HARD_STIFFNESS', 'ADAPTATION', 'MODES']
 
 HARD_STIFFNESS = 15000.0
 """Stiffness of the hard section of the part [N/m]."""
@@ -39,6 +39,13 @@ _LEAD = 0.5          # the part starts this long ahead of the tool [s of travel]
 _HARD = 3.0          # length of the hard section [s of travel]
 _AFTER = 1.2         # run on this long after the part [s of travel]
 _DITHER = 0.02       # adapt.dither_amplitude in the schedule crossing [m/s]
+_RESET_TRIES = 20     # ~/reset tries 0.5 s (simulated) apart after a trip: 10 s
+
+RETRACT_OVERRIDES = ('safety.retract_velocity:=0.01', 'safety.retract_time:=2.0')
+"""``-p`` rules the demo starts ``force_controller`` with: after an over-force trip (the
+unstable crossings of this phase can overshoot the limit on the 15 000 N/m part) the robot
+backs off 20 mm at 10 mm/s instead of holding the force where it stopped (the default
+``safety.retract_velocity`` 0), so the fault can be reset."""
 _DIAGNOSTICS = 50.0  # diagnostics.rate during the phase [Hz]: the estimate's trace
 
 
@@ -120,10 +127,11 @@ def _run(ctx):
             run['fault'] = f"{tripped['values']['fault']}: {tripped['values'].get('reason', '')}"
             run['fault_time'] = tripped['sim_time']
             ctx.say(f"demo: adapt.mode {mode}: fault {run['fault']}")
-            # Remove the part under the tool (continuous), clear the fault, go on.
-            recorder.set_parameters(recorder.plant_params, {
-                'surface.stiffness_positions': [], 'surface.stiffness_values': []})
-            for _ in range(5):       # an over-force reset waits for the force to fall
+            # Clear the fault, then remove the part under the tool (continuous), go on. An
+            # over-force reset waits for the retract (safety.retract_*, RETRACT_OVERRIDES)
+            # to bring the force below the limit, on the hard part: there the retract
+            # relieves five times the force it would on the soft one.
+            for _ in range(_RESET_TRIES):
                 reply = recorder.call(recorder.reset, Trigger.Request(), 5.0,
                                       '/force_controller/reset')
                 if reply.success:
@@ -131,6 +139,8 @@ def _run(ctx):
                 recorder.wait_sim(0.5, 'the cause of the fault to go')
             else:
                 raise DemoError(f'/force_controller/reset refused: {reply.message}')
+            recorder.set_parameters(recorder.plant_params, {
+                'surface.stiffness_positions': [], 'surface.stiffness_values': []})
             reply = recorder.call(recorder.enable, SetBool.Request(data=True), 5.0,
                                   '/force_controller/enable')
             if not reply.success:

@@ -38,6 +38,9 @@ one tick late, and fewer steps leave the record less of that)."""
 DESIGN_OVERRIDES = ('design.plant_from:=force_controller',)
 """``-p`` rules the demo starts ``design_service`` with (it designs on the controller's plant)."""
 
+_RETRIES = 1
+"""How often the phase repeats an aborted experiment."""
+
 SENSOR_NOISE = 0.2
 """``sensor.noise_std`` the phase gives ``sim_plant`` first [N]: the condition the accuracy of
 identification is specified for; the fit compares its residual with the sensor noise."""
@@ -95,13 +98,27 @@ def _run(ctx):
     ctx.mark('identify')
     ctx.facts['start'] = recorder.sim_time()
     identify = _client(recorder, Trigger, '/force_controller/identify')
-    started = time.monotonic()
-    reply = recorder.call(identify, Trigger.Request(), 60.0, '/force_controller/identify')
-    ctx.facts['identify_latency'] = time.monotonic() - started
-    try:
-        document = json.loads(reply.message)
-    except ValueError:   # the rows fail with it
-        document = {'fit.reason': f'answered no JSON: {reply.message[:200]}'}
+    attempts = []
+    for attempt in range(1 + _RETRIES):
+        started = time.monotonic()
+        reply = recorder.call(identify, Trigger.Request(), 60.0, '/force_controller/identify')
+        ctx.facts['identify_latency'] = time.monotonic() - started
+        try:
+            document = json.loads(reply.message)
+        except ValueError:   # the rows fail with it
+            document = {'fit.reason': f'answered no JSON: {reply.message[:200]}'}
+        status = (document.get('excitation') or {}).get('status')
+        attempts.append({'success': bool(reply.success), 'status': status,
+                         'reason': document.get('fit.reason')})
+        if reply.success or status != 'aborted' or attempt == _RETRIES:
+            break
+        # An experiment the cell interrupted (a stall of the loaded machine tripped the
+        # watchdog, a disturbance pushed the force past the bound): say so, settle, again,
+        # as an operator would. The rows judge the last attempt; the facts keep them all.
+        ctx.say(f'demo: ~/identify aborted ({document.get("fit.reason")}); once more')
+        recorder.wait_settled(ctx.timing.step, 3.0 * ctx.timing.step, 0.5, 0.2,
+                              'the set-point again', near=f_d)
+    ctx.facts['attempts'] = attempts
     ctx.facts.update(identify=document, identify_success=bool(reply.success))
     if not reply.success:
         ctx.say(f'demo: ~/identify did not succeed: {document.get("fit.reason")}')
