@@ -39,9 +39,12 @@ _LEAD = 0.5          # the part starts this long ahead of the tool [s of travel]
 _HARD = 3.0          # length of the hard section [s of travel]
 _AFTER = 1.2         # run on this long after the part [s of travel]
 _DITHER = 0.02       # adapt.dither_amplitude in the schedule crossing [m/s]
+_PLANT_KEYS = ('plant.stiffness', 'plant.delay', 'plant.robot_time_constant')
 _RESET_TRIES = 20     # ~/reset tries 0.5 s (simulated) apart after a trip: 10 s
 
-RETRACT_OVERRIDES = ('safety.retract_velocity:=0.01', 'safety.retract_time:=2.0')
+_RETRACT_TIME = 2.0   # safety.retract_time of the demo's controller [s]
+
+RETRACT_OVERRIDES = ('safety.retract_velocity:=0.01', f'safety.retract_time:={_RETRACT_TIME}')
 """``-p`` rules the demo starts ``force_controller`` with: after an over-force trip (the
 unstable crossings of this phase can overshoot the limit on the 15 000 N/m part) the robot
 backs off 20 mm at 10 mm/s instead of holding the force where it stopped (the default
@@ -80,7 +83,10 @@ def _run(ctx):
     recorder.set_parameters(recorder.controller_params, {
         'pid.kp': float(params['pid.kp']), 'pid.kd': float(params['pid.kd']),
         'pid.ki': float(params['pid.ki']), 'adapt.mode': 'off',
-        'force_setpoint': float(params['force_setpoint']), 'diagnostics.rate': _DIAGNOSTICS})
+        'force_setpoint': float(params['force_setpoint']), 'diagnostics.rate': _DIAGNOSTICS,
+        # the configured plant, as offline: an earlier identify phase may have applied the
+        # measured one (a delay 0.3 ms off biases the estimate by several per cent)
+        **{key: float(params[key]) for key in _PLANT_KEYS}})
     if 'ramp' not in ctx.all_facts:   # run on its own: the ramp under the tool, as offline
         recorder.set_parameters(recorder.plant_params, {
             'surface.slope': float(params['surface.slope']),
@@ -127,10 +133,13 @@ def _run(ctx):
             run['fault'] = f"{tripped['values']['fault']}: {tripped['values'].get('reason', '')}"
             run['fault_time'] = tripped['sim_time']
             ctx.say(f"demo: adapt.mode {mode}: fault {run['fault']}")
-            # Clear the fault, then remove the part under the tool (continuous), go on. An
-            # over-force reset waits for the retract (safety.retract_*, RETRACT_OVERRIDES)
-            # to bring the force below the limit, on the hard part: there the retract
-            # relieves five times the force it would on the soft one.
+            # Let the retract after an over-force (safety.retract_*, RETRACT_OVERRIDES) back
+            # off on the hard part, where it relieves five times the force it would on the
+            # soft one; then remove the part under the tool (continuous), clear the fault
+            # (an over-force reset waits for the force to be below the limit), go on.
+            recorder.wait_sim(_RETRACT_TIME + 0.5, 'the retract')
+            recorder.set_parameters(recorder.plant_params, {
+                'surface.stiffness_positions': [], 'surface.stiffness_values': []})
             for _ in range(_RESET_TRIES):
                 reply = recorder.call(recorder.reset, Trigger.Request(), 5.0,
                                       '/force_controller/reset')
@@ -139,8 +148,6 @@ def _run(ctx):
                 recorder.wait_sim(0.5, 'the cause of the fault to go')
             else:
                 raise DemoError(f'/force_controller/reset refused: {reply.message}')
-            recorder.set_parameters(recorder.plant_params, {
-                'surface.stiffness_positions': [], 'surface.stiffness_values': []})
             reply = recorder.call(recorder.enable, SetBool.Request(data=True), 5.0,
                                   '/force_controller/enable')
             if not reply.success:

@@ -123,6 +123,7 @@ def _run(ctx):
     if not reply.success:
         ctx.say(f'demo: ~/identify did not succeed: {document.get("fit.reason")}')
         ctx.facts['end'] = recorder.sim_time()
+        _restore_sensor(ctx)
         return
     ctx.say(f'demo: identified K={document["plant.stiffness"]:.5g} N/m, '
             f'T={1e3 * document["plant.delay"]:.4g} ms, '
@@ -140,6 +141,14 @@ def _run(ctx):
         recorder.wait_settled(ctx.timing.ramp_designed, 3.0 * ctx.timing.ramp_designed,
                               ctx.timing.average, 0.05, 'the loop with those gains')
     ctx.facts['end'] = recorder.sim_time()
+    _restore_sensor(ctx)
+
+
+def _restore_sensor(ctx):
+    # Leave the sensor as the phase found it: the next phase compares with an offline run
+    # of the configured cell.
+    ctx.recorder.set_parameters(ctx.recorder.plant_params, {
+        'sensor.noise_std': float(ctx.params['sensor.noise_std'])})
 
 
 def _identified(document, key):
