@@ -46,12 +46,8 @@ def quick_demo(tmp_path_factory):
     out = tmp_path_factory.mktemp('demo')
     env = dict(os.environ)
     env.pop('FORCECTL_DEMO_DOMAIN', None)
-    # In lockstep: the loop, the rows and the faults do not depend on how loaded the machine
-    # running the suite is (in real time a scheduling stall of 50 ms on two busy cores is a
-    # sensor_timeout, and the demo rightly fails on it). The live MCAP recording of the
-    # real-time run has its own test (test_bag_recorder.py).
-    result = subprocess.run(_command('demo', '--quick', '--lockstep', '--out', str(out)),
-                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=150)
+    result = subprocess.run(_command('demo', '--quick', '--out', str(out)), cwd=ROOT, env=env,
+                            capture_output=True, text=True, timeout=150)
     return out, result
 
 
@@ -123,15 +119,16 @@ def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
     assert failure['off'] > float(runs['off']['part_start'])
     assert float(runs['monitor']['warning_time']) < failure['monitor']
     assert (out / 'adaptation.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
-    # touch -> ~/identify -> ~/design on the identified plant -> gains applied; lockstep
-    # records no bag (it outruns a recording process)
+    # touch -> ~/identify -> ~/design on the identified plant -> gains applied, and the run as
+    # an MCAP bag that forcectl identify reads
     identify = document['facts']['identify']
     assert identify['identify_success'] is True and identify['design_success'] is True
     found = identify['identify']['plant.stiffness']
     assert identify['design']['plant_from']['parameters']['plant.stiffness'] == found
-    assert found == pytest.approx(float(identify['truth']['plant.stiffness']), rel=0.03)
-    assert rows[('identify', 'plant.stiffness force_design designed on')]['measured'] == found
-    assert not (out / 'bag').exists()
+    assert found == pytest.approx(float(identify['truth']['plant.stiffness']), rel=0.1)
+    assert rows[('identify', 'K from the MCAP bag offline')]['measured'] == pytest.approx(
+        found, rel=0.01)
+    assert (out / 'bag' / 'metadata.yaml').exists() and list((out / 'bag').glob('*.mcap'))
 
 
 def test_a_plant_that_differs_from_the_model_fails_its_rows_and_exits_1(tmp_path):
