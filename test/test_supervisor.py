@@ -32,17 +32,18 @@ def make(params=None, law_fields=None, **safety):
 
 
 class Feed:
-    """Feed samples at 1 kHz with stamps = receive times."""
+    """Feed samples at 1 kHz with stamps = receive times (+ ``offset``: a stepped clock)."""
 
     def __init__(self, sup, t=0.0):
         self.sup = sup
         self.t = t
+        self.offset = 0.0
 
     def __call__(self, force, n=1):
         out = None
         for _ in range(n):
             self.t += DT
-            out = self.sup.on_sample(force, self.t, self.t)
+            out = self.sup.on_sample(force, self.t + self.offset, self.t)
         return out
 
 
@@ -212,9 +213,9 @@ def test_stamp_jump_does_not_count_as_contact_time():
     feed = in_contact(sup)
     feed(50.0, 200)
     feed(0.0, 10)                                       # 10 ms below the threshold
-    command = sup.on_sample(0.0, feed.t + 5.0, feed.t + DT)
+    feed.offset = 5.0                                   # the sensor clock steps 5 s
+    command = feed(0.0)
     assert command.state == 'contact'                   # 11 ms of stamp time, not 5 s
-    feed.t += 5.0
     assert feed(0.0, 38).state == 'contact'
     assert feed(0.0, 3).state == 'approach'
 

@@ -358,8 +358,9 @@ _SPECS = [
        'Filtered pulling (negative) force beyond this while enabled latches fault '
        'pulling_force: the sensor sign or axis is wrong [N].', gt=0.0, le=1e5, scopes=_C),
     _p('safety.max_approach_distance', float, 0.01,
-       'Travel toward the surface (integral of the commanded normal velocity) without contact '
-       'after which fault no_contact latches [m].', gt=0.0, le=1.0, scopes=_C),
+       'Travel toward the surface without contact (the commanded normal velocity integrated '
+       'on the stamps and on the receive clock, from what the robot still carried at the last '
+       'contact) after which fault no_contact latches [m].', gt=0.0, le=1.0, scopes=_C),
     _p('safety.retract_velocity', float, 0.0,
        'Speed of the bounded retract after over_force, 0 = off [m/s].', ge=0.0, scopes=_C),
     _p('safety.retract_time', float, 0.0, 'Duration of the bounded retract [s].', ge=0.0,

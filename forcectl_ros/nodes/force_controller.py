@@ -347,12 +347,17 @@ class ForceControllerNode(Node):
     # ------------------------------------------------------------ parameters
     def _safety_settings(self, params):
         # The approach travel is capped by max_force / stiffness with the stiffest plant the
-        # node has been told of: a lower plant.stiffness at run time never loosens it.
+        # node has been told of, and counts what the slowest robot it was told of still has
+        # to execute: a lower plant.stiffness, delay or time constant at run time never
+        # loosens it.
         reference = getattr(self, '_gate_reference', None)
-        stiffness = params['plant.stiffness']
+        keys = ('plant.stiffness', 'plant.robot_time_constant', 'plant.delay')
+        values = {key: params[key] for key in keys}
         if reference is not None:
-            stiffness = max(stiffness, reference['plant.stiffness'])
-        return SafetySettings.from_params(params, stiffness=stiffness)
+            values = {key: max(value, reference[key]) for key, value in values.items()}
+        return SafetySettings.from_params(params, stiffness=values['plant.stiffness'],
+                                          robot_time_constant=values['plant.robot_time_constant'],
+                                          delay=values['plant.delay'])
 
     def _check(self, params, changed):
         reference = getattr(self, '_gate_reference', None)   # None at start

@@ -55,14 +55,19 @@ Behaviour
 - Pulling force: enabled and the filtered force below ``-safety.pull_force_limit``
   -> fault ``pulling_force`` (latched): pressing was expected, the sensor sign
   (``force_sign``) or axis (``axis.normal``) is wrong.
-- No contact: the commanded normal velocity integrated over the stamps since
-  contact was last confirmed by the force (in ``contact`` with the raw force at or
-  above ``contact_threshold``), signed (a retract counts back), kept across
-  disable/enable and resets; above ``safety.max_approach_distance`` (at most
-  ``safety.max_force / plant.stiffness``) -> fault
-  ``no_contact`` (latched; :meth:`reset` and :meth:`enable` refuse until the
-  limit is raised).  A sensor on the wrong axis reads nothing: the approach
-  would push without bound.
+- No contact: the approach travel (:attr:`Supervisor.approach_travel`) since contact
+  was last confirmed by the force (in ``contact`` with the raw force at or above
+  ``contact_threshold``): the commanded normal velocity integrated over the stamps and,
+  separately, over the receive clock (each command for as long as it stood, until the
+  next one: through a stall, dropped samples, a stamp jump or a crawling stamp clock, up
+  to the watchdog's stop), whichever is larger, starting at the travel the robot had
+  not executed yet when the force confirmed contact (a model robot: ``plant.delay``,
+  then the lag ``plant.robot_time_constant``); signed (a retract counts back), kept
+  across disable/enable and resets; above ``safety.max_approach_distance`` (at most
+  ``safety.max_force / plant.stiffness``) -> fault ``no_contact`` (latched; judged on
+  each sample without confirmed contact and on each :meth:`Supervisor.on_tick`;
+  :meth:`reset` and :meth:`enable` refuse until the limit is raised).  A sensor on the
+  wrong axis reads nothing: the approach would push without bound.
 - Tare: refused in a fault, in contact and while the raw force is above
   ``contact_threshold``; abandoned when force comes while averaging.
 - Contact: after enable (and after a reset) the state is ``approach``
@@ -115,6 +120,7 @@ in the law's update or right after it, before ``_supervise``, so every protectio
 """
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 from ..base.errors import ParameterError
@@ -194,6 +200,11 @@ class SafetySettings:
         Modelled surface stiffness [N/m] (``plant.stiffness``; 0 = unknown): the travel
         limit is at most ``max_force / stiffness``, so an approach the sensor does not see
         pushes at most the force ceiling into the surface.
+    robot_time_constant, delay : float
+        Modelled robot velocity lag tau [s] and transport delay T [s]
+        (``plant.robot_time_constant``, ``plant.delay``), >= 0: the travel since the last
+        confirmed contact starts at the commanded travel the robot has not executed yet
+        (the commands of the last T plus ``tau`` times the modelled robot velocity).
     """
 
     wrench_timeout: float = 0.05
@@ -218,6 +229,8 @@ class SafetySettings:
     pull_force_limit: float = 5.0
     max_approach_distance: float = 0.01
     stiffness: float = 0.0
+    robot_time_constant: float = 0.05
+    delay: float = 0.008
 
     def __post_init__(self):
         """Check every field (NaN-safe), including the physical bounds of the protections."""
@@ -226,7 +239,8 @@ class SafetySettings:
                     'max_acceleration', 'sample_period', 'max_force', 'pull_force_limit',
                     'max_approach_distance')
         nonnegative = ('force_limit', 'retract_velocity', 'retract_time', 'contact_threshold',
-                       'contact_hysteresis', 'tangential_velocity', 'stiffness')
+                       'contact_hysteresis', 'tangential_velocity', 'stiffness',
+                       'robot_time_constant', 'delay')
         for name in positive:
             value = getattr(self, name)
             if not (_finite(value) and value > 0.0):
@@ -263,8 +277,8 @@ class SafetySettings:
 
     @staticmethod
     def _key(name):
-        if name == 'stiffness':
-            return 'plant.stiffness'
+        if name in ('stiffness', 'robot_time_constant', 'delay'):
+            return f'plant.{name}'
         if name == 'tangential_velocity':
             return 'task.tangential_velocity'
         if name in ('max_velocity', 'max_acceleration'):
@@ -304,6 +318,9 @@ class SafetySettings:
         values['sample_period'] = 1.0 / float(params['control.rate'])
         values['tare_samples'] = int(params.get('sensor.tare_samples', 100))
         values['stiffness'] = float(params.get('plant.stiffness', 0.0))
+        for name in ('robot_time_constant', 'delay'):
+            if f'plant.{name}' in params:
+                values[name] = float(params[f'plant.{name}'])
         values.update(overrides)
         settings = cls(**values)
         setpoint = params.get('force_setpoint', 0.0)
@@ -403,7 +420,9 @@ class SupervisorStatus:
         stream behind one far-future stamp, stamps that turned zero); counted in
         ``discontinuities`` too.
     approach_travel : float
-        Commanded travel toward the surface since contact was last confirmed [m].
+        Travel toward the surface since contact was last confirmed [m]: the larger of the
+        commands integrated over the stamps and over the receive clock, starting at the
+        travel the robot still had to execute then (see :class:`Supervisor`).
     tare_result : str
         Outcome of the last tare (``''`` before one).
     adaptation : AdaptationStatus or None
@@ -600,7 +619,13 @@ class Supervisor:
         self._unfed = [0, 0, 0]       # since then: dropped for the stamp, bad, stamp jumps
         self._last_raw = None
         self._raw_over = 0            # accepted samples in a row with the raw force over the limit
-        self._travel = 0.0
+        self._travel = 0.0            # commanded travel on the stamps (approach bound)
+        self._travel_receive = 0.0    # the same on the receive clock
+        self._mark = None             # receive time up to which _travel_receive is counted
+        self._robot_v = 0.0           # modelled robot velocity [m/s] ...
+        self._pending = deque()       # ... and the commands still in its delay [start, end, u]
+        self._delayed = 0.0           # their travel [m]
+        self._confirmed = False       # the last accepted sample confirmed contact
         self._skipped = 0.0
         self._discontinuities = 0
         self._last_discontinuity = math.nan
@@ -702,6 +727,70 @@ class Supervisor:
         return self._law.filtered_force + (bias if bias > 0.0 else 0.0)
 
     @property
+    def approach_travel(self):
+        """
+        Travel toward the surface since contact was last confirmed by the force [m].
+
+        The larger of two integrals of the commanded normal velocity: over the sample
+        stamps, and over the receive clock (each command for as long as it stood: until the
+        next command, through a scheduling stall, dropped samples or a stamp jump, up to a
+        watchdog stop).  Both start, when the force confirms contact, at the commanded
+        travel the robot has not executed yet: the commands of the last ``plant.delay``
+        plus ``plant.robot_time_constant`` times the velocity of the model robot (delay,
+        then a first-order lag, driven by the commands on the receive clock).  This is
+        what ``safety.max_approach_distance`` bounds.
+        """
+        return max(self._travel, self._travel_receive)
+
+    def _account(self, now):
+        # The command in force since the mark moved the robot until ``now`` (receive clock):
+        # count it, and run the robot model: the commands wait ``delay`` in _pending, then
+        # drive a first-order velocity lag (exact for commands held over their spans).
+        if not _finite(now):
+            return
+        mark = self._mark
+        self._mark = now
+        if mark is None or not now > mark:
+            return
+        u = self._normal
+        travel = u * (now - mark)
+        self._travel_receive += travel
+        pending = self._pending
+        pending.append([mark, now, u])
+        delayed = self._delayed + travel
+        cutoff = now - self._s.delay
+        if pending[0][0] < cutoff:
+            tau = self._s.robot_time_constant
+            v = self._robot_v
+            while pending and pending[0][0] < cutoff:
+                segment = pending[0]
+                start, end, command = segment
+                if end > cutoff:
+                    end = cutoff
+                    segment[0] = cutoff
+                else:
+                    pending.popleft()
+                delayed -= command * (end - start)
+                v = command + (v - command) * math.exp(-(end - start) / tau) if tau > 0.0 \
+                    else command
+            self._robot_v = v
+            if not pending:
+                delayed = 0.0
+        self._delayed = delayed
+
+    def _remaining_travel(self):
+        # Commanded travel the modelled robot has not executed yet [m]: the commands still
+        # in the delay plus tau times the velocity it moves at.
+        return self._delayed + self._s.robot_time_constant * self._robot_v
+
+    def _restart_travel(self):
+        # Contact confirmed by the force: the approach travel restarts at what the robot
+        # still has to execute of the commands so far (never credited below zero).
+        remaining = max(0.0, self._remaining_travel())
+        self._travel = remaining
+        self._travel_receive = remaining
+
+    @property
     def watchdog_time(self):
         """
         Receive time [s] of the newest sample that fed the watchdog (``None`` before one).
@@ -800,6 +889,8 @@ class Supervisor:
         if fault not in FAULTS:
             raise ValueError(f'unknown fault {fault!r}; one of {", ".join(FAULTS)}')
         self._raw_over = 0
+        self._confirmed = False
+        self._account(time)
         self._fault_time = time if _finite(time) else None
         self._clear_contact_timers()
         self._detector.reset()
@@ -854,8 +945,9 @@ class Supervisor:
                 return False, f'in fault {self._fault}: call reset first'
             if self._enabled:
                 return True, f'already enabled ({self._state})'
-            if self._travel >= self._s.approach_limit:
+            if self.approach_travel >= self._s.approach_limit:
                 return False, self._travel_text()
+            self._account(time)
             self._enabled = True
             self._law.reset(filtered_force=self._law.filtered_force)
             self._detector.reset()
@@ -866,6 +958,7 @@ class Supervisor:
             return True, 'enabled'
         if not self._enabled:
             return True, 'already disabled'
+        self._account(time)
         self._enabled = False
         self._stop()
         self._abort_excitation('disabled')
@@ -913,8 +1006,9 @@ class Supervisor:
                                f'safety.pull_force_limit {s.pull_force_limit:g} N: check '
                                'force_sign and axis.normal (or disable, reset and tare a '
                                'sensor that reads below zero at rest)')
-        if fault == 'no_contact' and self._travel >= s.approach_limit:
+        if fault == 'no_contact' and self.approach_travel >= s.approach_limit:
             return False, self._travel_text()
+        self._account(now)
         self._fault = ''
         self._consecutive_bad = 0
         self._fault_time = None
@@ -1057,6 +1151,7 @@ class Supervisor:
         """
         self._samples += 1
         s = self._s
+        self._account(receive_time)       # the standing command moved the robot until now
         if not _finite(force) or abs(force) > s.sensor_range:
             self._dropped_bad += 1
             self._consecutive_bad += 1
@@ -1090,7 +1185,8 @@ class Supervisor:
         if self._tare_target:
             self._tare_feed(raw)
         force = raw - self._bias
-        # Commanded travel of the previous command over dt (approach bound, retract: signed).
+        # Commanded travel of the previous command over dt (approach bound, retract: signed);
+        # _account counted it on the receive clock.
         self._travel += self._normal * dt
         if self._fault == 'sensor_timeout' and not s.latch_sensor_timeout and feeds:
             self._fault = ''
@@ -1193,18 +1289,21 @@ class Supervisor:
                        f'safety.pull_force_limit {s.pull_force_limit:g} N while pressing: '
                        'is force_sign or axis.normal wrong?', receive_time)
             return
+        confirmed = self._confirmed = False
         if state == 'approach':
             enter = s.contact_threshold + s.contact_hysteresis
             if filtered > enter and force > enter:
                 self._detector.reset()
                 self._clear_contact_timers()
-                self._travel = 0.0
+                self._restart_travel()
+                self._confirmed = True
                 self._go('contact', f'contact: filtered force {filtered:.1f} N, raw '
                          f'{force:.1f} N', receive_time)
                 return
         elif state == 'contact':
             if force >= s.contact_threshold:
-                self._travel = 0.0            # contact confirmed by the force
+                self._restart_travel()        # contact confirmed by the force
+                confirmed = self._confirmed = True
             self._contact_loss(force, filtered, now, receive_time)
             if excitation is not None:
                 # The excitation oscillates on purpose within its own, tighter force
@@ -1216,7 +1315,7 @@ class Supervisor:
                 if self._detector.feed(self._law.error, now, saturated):
                     self._trip('oscillation', self._detector.cause, receive_time)
                     return
-        if self._travel > s.approach_limit:
+        if not confirmed and self.approach_travel > s.approach_limit:
             self._trip('no_contact', self._travel_text(force), receive_time)
 
     def _travel_text(self, force=None):
@@ -1225,7 +1324,7 @@ class Supervisor:
         limit = s.approach_limit
         cap = '' if limit == s.max_approach_distance else (
             f', capped at safety.max_force / plant.stiffness = {limit * 1e3:.3g} mm')
-        return (f'no contact after {self._travel * 1e3:.1f} mm of commanded approach '
+        return (f'no contact after {self.approach_travel * 1e3:.1f} mm of commanded approach '
                 f'(safety.max_approach_distance {s.max_approach_distance * 1e3:g} mm{cap}'
                 f'{seen}): is the sensor on axis.normal with the right force_sign? Raise the '
                 'limit to approach further')
@@ -1358,6 +1457,11 @@ class Supervisor:
         """
         if not _finite(now) or not self._enabled:
             return None
+        self._account(now)
+        if not self._fault and not self._confirmed and \
+                self.approach_travel > self._s.approach_limit:
+            # The robot ran on the standing command (a silent sensor, a stall) past the limit.
+            self._trip('no_contact', self._travel_text(), now)
         if self._fault:
             normal = self._retract(now)
             self._normal = normal
@@ -1385,5 +1489,5 @@ class Supervisor:
             transitions=self._transition_count, last_transition=self._last_transition,
             discontinuities=self._discontinuities,
             last_discontinuity=self._last_discontinuity, reanchors=self._reanchors,
-            approach_travel=self._travel, tare_result=self._tare_result,
+            approach_travel=self.approach_travel, tare_result=self._tare_result,
             adaptation=self._adapt.status() if self._adapt is not None else None)

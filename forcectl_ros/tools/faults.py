@@ -1304,7 +1304,9 @@ def scenario_wrong_axis(quick=False):
     A sensor on another axis reads nothing: the approach is bounded by
     ``safety.max_approach_distance``.  The true force can rise by at most
     ``plant.stiffness * max_approach_distance`` (30 N with the defaults), well below the
-    2 f_d over-force limit the controller cannot see.
+    2 f_d over-force limit the controller cannot see, whatever the robot still carries when
+    the force goes (the loop's start transient moves it at up to 0.1 m/s: a loaded machine
+    that stalls the in-process loop injects the fault in it).
     """
     with Loop(_LENIENT) as loop:
         p = loop.params
@@ -1315,6 +1317,7 @@ def scenario_wrong_axis(quick=False):
             if not lost:
                 lost['t'] = time.monotonic()
                 lost['force'] = loop.injector.plant.true_force
+                lost['velocity'] = loop.injector.plant.normal_velocity
             sample.force = 0.0
             return sample
 
@@ -1329,13 +1332,22 @@ def scenario_wrong_axis(quick=False):
         enable_on = loop.enable(True)
         distance = p['safety.max_approach_distance']
         bound = _bound(loop, distance / p['safety.approach_velocity'])
+        # The supervisor counts each command for as long as it stood (receive clock): a
+        # stall of the loop in which the limit is crossed adds its length at the approach
+        # velocity (a real robot moves on; this one stalls with the loop, one process).
+        times = [c['t'] for c in loop.injector.commands
+                 if lost['t'] <= c['t'] <= (rec['t'] if rec else math.inf)]
+        stall = max((b - a for a, b in zip(times, times[1:])), default=0.0)
+        over = p['safety.approach_velocity'] * stall
         checks = {'fault_no_contact': rec is not None,
-                  'travel_at_the_limit': abs(status.approach_travel - distance) < 0.0005,
+                  'travel_at_the_limit': -0.0005 < status.approach_travel - distance
+                  < over + 0.0005,
                   'true_force_rise_bounded': rise <= p['plant.stiffness'] * distance + 2.0,
                   'below_the_force_limit': lost['force'] + rise < p.force_limit,
                   'reset_refused': not refused and 'max_approach_distance' in refused_msg,
                   'enable_refused': enable_off[0] and not enable_on[0]}
         details = {'true_force_rise_n': rise, 'travel_m': status.approach_travel,
+                   'robot_velocity_at_loss_m_s': lost['velocity'], 'longest_stall_s': stall,
                    'reason': status.reason, 'refused_reset': refused_msg,
                    'enable_reply': enable_on[1]}
         return _result('wrong_axis', loop, 1, [rec['t'] - lost['t']] if rec else [], bound,
