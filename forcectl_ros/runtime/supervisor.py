@@ -749,9 +749,12 @@ class Supervisor:
         if not _finite(now):
             return
         mark = self._mark
-        self._mark = now
-        if mark is None or not now > mark:
+        if mark is None:
+            self._mark = now
             return
+        if not now > mark:            # a time already counted (a sample received earlier)
+            return
+        self._mark = now
         u = self._normal
         travel = u * (now - mark)
         self._travel_receive += travel

@@ -1333,12 +1333,15 @@ def scenario_wrong_axis(quick=False):
         distance = p['safety.max_approach_distance']
         bound = _bound(loop, distance / p['safety.approach_velocity'])
         # The supervisor counts each command for as long as it stood (receive clock): a
-        # stall of the loop in which the limit is crossed adds its length at the approach
-        # velocity (a real robot moves on; this one stalls with the loop, one process).
-        times = [c['t'] for c in loop.injector.commands
-                 if lost['t'] <= c['t'] <= (rec['t'] if rec else math.inf)]
-        stall = max((b - a for a, b in zip(times, times[1:])), default=0.0)
-        over = p['safety.approach_velocity'] * stall
+        # stall of the loop adds the standing command times its length (a real robot moves
+        # on; this one stalls with the loop, one process), at the limit or just before the
+        # loss (then the start transient's command: no_contact at the first sample).
+        end = rec['t'] if rec else math.inf
+        before = [c for c in loop.injector.commands if c['t'] < lost['t']][-1:]
+        window = before + [c for c in loop.injector.commands if lost['t'] <= c['t'] <= end]
+        gaps = [(b['t'] - a['t'], abs(a['normal'])) for a, b in zip(window, window[1:])]
+        stall = max((gap for gap, _ in gaps), default=0.0)
+        over = max((gap * speed for gap, speed in gaps), default=0.0)
         checks = {'fault_no_contact': rec is not None,
                   'travel_at_the_limit': -0.0005 < status.approach_travel - distance
                   < over + 0.0005,
