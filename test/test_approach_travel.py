@@ -15,11 +15,9 @@ import collections
 import copy
 
 import pytest
-from node_harness import RosHarness
 
 from forcectl_ros.base.errors import ParameterError
 from forcectl_ros.base.params import default_params_path, load_params_file, resolve
-from forcectl_ros.nodes.force_controller import ForceControllerNode
 from forcectl_ros.runtime.control_law import ControlLawSettings, ForceControlLaw
 from forcectl_ros.runtime.plant import PlantSimulator
 from forcectl_ros.runtime.supervisor import SafetySettings, Supervisor
@@ -242,21 +240,3 @@ def test_the_robot_model_comes_from_the_plant_parameters(params):
                                                      'plant.delay': 0.012}))
     assert (s.robot_time_constant, s.delay) == (0.08, 0.012)
 
-
-@pytest.mark.ros
-@pytest.mark.parametrize('changes, expected', [
-    ({'plant.robot_time_constant': 0.02, 'plant.delay': 0.002}, (0.05, 0.008)),  # kept
-    ({'plant.robot_time_constant': 0.07, 'plant.delay': 0.012}, (0.07, 0.012)),  # taken
-])
-def test_a_faster_robot_set_at_run_time_never_shortens_the_counted_travel(changes, expected):
-    # Like the stiffness cap: the node counts what the slowest robot it was told of carries.
-    ros = RosHarness()
-    try:
-        node = ros.add(ForceControllerNode(context=ros.context))
-        results = ros.set_parameters('force_controller', changes, atomically=True)
-        assert results[0].successful, results[0].reason
-        assert node.get_parameter('plant.delay').value == changes['plant.delay']
-        s = node.supervisor.settings
-        assert (s.robot_time_constant, s.delay) == expected
-    finally:
-        ros.close()

@@ -251,3 +251,19 @@ def test_docs_parameter_tables_match_the_schema():
     for scope in (CONTROLLER, PLANT, DESIGN):
         for name in specs_for(scope):
             assert f'| `{name}` |' in text
+
+
+@pytest.mark.parametrize('changes, expected', [
+    ({'plant.robot_time_constant': 0.02, 'plant.delay': 0.002}, (0.05, 0.008)),  # kept
+    ({'plant.robot_time_constant': 0.07, 'plant.delay': 0.012}, (0.07, 0.012)),  # taken
+])
+def test_a_faster_robot_set_at_run_time_never_shortens_the_approach_travel(ros, changes,
+                                                                           expected):
+    # Like the stiffness cap: the supervisor counts what the slowest robot the node was told
+    # of still carries when the force confirms contact (docs/safety.md "Approach travel").
+    node = ros.add(ForceControllerNode(context=ros.context))
+    results = ros.set_parameters('force_controller', changes, atomically=True)
+    assert results[0].successful, results[0].reason
+    assert node.get_parameter('plant.delay').value == changes['plant.delay']
+    s = node.supervisor.settings
+    assert (s.robot_time_constant, s.delay) == expected
