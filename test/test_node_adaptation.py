@@ -5,15 +5,19 @@ Real nodes in a private context (node_harness); the lockstep equality with the o
 in test_node_lockstep.py (case PD-schedule).
 """
 
+import re
+
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from node_harness import PAPER_YAML, RosHarness, parameter, run_to_exit
 
-from forcectl_ros.base.params import load_params_file
-from forcectl_ros.nodes.force_controller import ForceControllerNode
+from forcectl_ros.base.errors import ParameterError
+from forcectl_ros.base.params import load_parameters, load_params_file
+from forcectl_ros.nodes.force_controller import ForceControllerNode, check_schedule_margin
 from forcectl_ros.nodes.msgs import SENSOR_PUBLISHER_QOS
 from forcectl_ros.nodes.sim_plant import SimPlantNode
+from forcectl_ros.runtime.adaptation import Adaptation, AdaptSettings
 
 pytestmark = pytest.mark.ros
 
@@ -59,6 +63,75 @@ def test_bad_values_at_run_time_are_refused_naming_the_key(ros, values, needle):
     assert not result.successful and needle in result.reason
     assert node.params['adapt.mode'] == 'off' and node.supervisor.adaptation is None
 
+
+
+# The PD of Table 1 at 3 000 N/m: continuous gain margin 3.58 (the gate's), so x1.79 is the
+# most the gate accepts with design.min_gain_margin 2; its sampled margin 3.376 (the live one).
+@pytest.mark.parametrize('values, key, rule', [
+    ({'adapt.max_scale': 2.0}, 'adapt.max_scale',
+     'the schedule would run the gains x2 (adapt.max_scale 2 on plant.stiffness 3000 N/m): '
+     'gain margin 1.79 below design.min_gain_margin 2'),
+    ({'adapt.reference_stiffness': 6000.0}, 'adapt.reference_stiffness',
+     'the schedule would run the gains x2 (K_ref 6000 N/m on plant.stiffness 3000 N/m): '
+     'gain margin 1.79 below design.min_gain_margin 2'),
+    ({'adapt.reference_stiffness': 60000.0, 'adapt.max_scale': 3.0},
+     'adapt.reference_stiffness', 'the schedule would run the gains x20'),
+    ({'adapt.max_scale': 1.5, 'design.min_gain_margin': 2.5}, 'adapt.max_scale',
+     'the schedule would run the gains x1.5 (adapt.max_scale 1.5 on plant.stiffness 3000 N/m): '
+     'gain margin 2.39 below design.min_gain_margin 2.5'),
+])
+def test_a_schedule_that_could_exceed_the_margin_gate_is_refused(values, key, rule):
+    items = [f'{k}={v}' for k, v in {'adapt.mode': 'schedule', **values}.items()]
+    params = load_parameters(None, items)
+    with pytest.raises(ParameterError, match='^' + re.escape(f'{key}: {rule}')):
+        check_schedule_margin(params, tuple(values))
+    # the same values are inert until the schedule runs them, and the override accepts them
+    check_schedule_margin(params.replace(**{'adapt.mode': 'monitor'}), tuple(values))
+    check_schedule_margin(params.replace(**{'safety.allow_low_margin': True}), tuple(values))
+
+
+@pytest.mark.parametrize('values', [{'adapt.max_scale': 1.5}, {'adapt.max_scale': 1.0},
+                                    {'adapt.reference_stiffness': 5000.0}])
+def test_a_schedule_within_the_margin_gate_is_accepted(values):
+    items = [f'{k}={v}' for k, v in {'adapt.mode': 'schedule', **values}.items()]
+    check_schedule_margin(load_parameters(None, items), ('adapt.mode', *values))
+
+
+LIVE = 'the running gains would have a live gain margin '
+
+
+@pytest.mark.parametrize('mode, estimate, values, refused', [
+    ('schedule', 15000.0, {'adapt.mode': 'monitor'}, 'adapt.mode: ' + LIVE + '0.675 at the '
+     'stiffness estimate 15000 N/m (gain scale 1), below design.min_gain_margin 2'),
+    ('schedule', 15000.0, {'adapt.mode': 'off'}, 'adapt.mode: ' + LIVE + '0.675'),
+    ('schedule', 15000.0, {'adapt.min_scale': 1.0}, 'adapt.min_scale: ' + LIVE + '0.675'),
+    ('schedule', 15000.0, {'adapt.min_scale': 0.5}, 'adapt.min_scale: ' + LIVE + '1.35'),
+    ('schedule', 15000.0, {'adapt.max_stiffness': 4000.0},
+     'adapt.max_stiffness: ' + LIVE + '0.9 at the stiffness estimate 15000 N/m (gain scale '
+     '0.75)'),
+    ('schedule', 15000.0, {'adapt.reference_stiffness': 5000.0}, None),   # 2.03: enough
+    ('schedule', 4000.0, {'adapt.mode': 'off'}, None),           # live margin 2.53: fine
+    ('schedule', 15000.0, {'adapt.min_scale': 0.3}, None),       # 2.25
+    ('schedule', 15000.0, {'pid.kp': 0.008}, None),              # still scaled
+    ('monitor', 15000.0, {'pid.kp': 0.005}, 'pid.kp: ' + LIVE),
+    ('monitor', 15000.0, {'pid.kp': 0.003}, None),               # lower than running: allowed
+    ('monitor', 15000.0, {'adapt.mode': 'off'}, None),           # the same gains
+    ('monitor', 2000.0, {'pid.kp': 0.005}, None),                # softer: the gate's business
+])
+def test_run_time_changes_are_judged_at_the_stiffness_estimate(mode, estimate, values, refused):
+    params = load_parameters(None, [f'adapt.mode={mode}'])
+    adaptation = Adaptation(AdaptSettings.from_params(params))
+    adaptation._estimator.value = estimate     # as if it had measured the surface
+    if mode == 'schedule':
+        adaptation._scale = min(1.0, 3000.0 / estimate)     # and scheduled the gains for it
+    candidate = params.replace(**values)
+    if refused is None:
+        check_schedule_margin(candidate, tuple(values), params, adaptation)
+        return
+    with pytest.raises(ParameterError, match='^' + re.escape(refused)):
+        check_schedule_margin(candidate, tuple(values), params, adaptation)
+    check_schedule_margin(candidate.replace(**{'safety.allow_low_margin': True}),
+                          tuple(values), params, adaptation)
 
 def test_sim_plant_refuses_a_bad_profile_at_run_time_and_applies_a_good_one(ros):
     node = ros.add(SimPlantNode(context=ros.context, parameter_overrides=[
@@ -133,8 +206,24 @@ def test_live_mode_switch_diagnostics_and_the_warning(ros):
     for key in ('phase_margin_live', 'stiffness_uncertainty', 'observer_amplitude',
                 'dither_amplitude', 'adaptation_warning', 'stiffness_trusted'):
         assert key in keys
-    # monitor on the same estimate: the configured gains, the live margin 5 times lower: WARN
-    (result,) = ros.set_parameters('force_controller', {'adapt.mode': 'monitor'})
+    # Leaving schedule on this estimate would run the configured gains 5 times below their
+    # margin: refused (the margin gate's rule at the stiffness the controller knows) ...
+    for mode in ('monitor', 'off'):
+        (result,) = ros.set_parameters('force_controller', {'adapt.mode': mode})
+        assert not result.successful
+        assert result.reason.startswith(
+            'adapt.mode: the running gains would have a live gain margin 0.675 at the stiffness '
+            'estimate 15000 N/m (gain scale 1), below design.min_gain_margin 2'), result.reason
+        assert node.supervisor.adaptation.mode == 'schedule'
+    # ... and so is a schedule whose gains could exceed the gate's (x2: margin 1.79 < 2)
+    (result,) = ros.set_parameters('force_controller', {'adapt.max_scale': 2.0})
+    assert not result.successful and result.reason.startswith(
+        'adapt.max_scale: the schedule would run the gains x2'), result.reason
+    # monitor with the explicit override: the configured gains, the live margin 5 times
+    # lower: WARN
+    (result,) = ros.set_parameters('force_controller', {'adapt.mode': 'monitor',
+                                                        'safety.allow_low_margin': True},
+                                   atomically=True)
     assert result.successful and node.law.gains == (0.004211, 0.001111, 0.0)
     for k in range(300, 320):
         msg.header.stamp.sec, msg.header.stamp.nanosec = 1, k * 1_000_000

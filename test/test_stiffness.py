@@ -100,7 +100,8 @@ def test_bad_profiles_are_refused_with_one_line_naming_the_key(positions, values
 
 
 @pytest.mark.parametrize('text, expected', [
-    ('[0.02, 0.05]', (0.02, 0.05)), ('[1, 2]', (1.0, 2.0)), ('[]', ()), ('', ())])
+    ('[0.02, 0.05]', (0.02, 0.05)), ('[1, 2]', (1.0, 2.0)), ('[]', ()), ('', ()),
+    ('[2e-2, 5E-2]', (0.02, 0.05)), ('[1e+00]', (1.0,))])   # YAML 1.1 reads these as text
 def test_set_takes_yaml_flow_lists(text, expected):
     params = load_parameters(None, [f'surface.stiffness_positions={text}',
                                     'surface.stiffness_values=' + (
@@ -109,7 +110,8 @@ def test_set_takes_yaml_flow_lists(text, expected):
     assert params['surface.stiffness_positions'] == expected
 
 
-@pytest.mark.parametrize('text', ['0.02', '[a, b]', '[0.02, true]', '{a: 1}', '[0.02'])
+@pytest.mark.parametrize('text', ['0.02', '[a, b]', '[0.02, true]', '{a: 1}', '[0.02',
+                                  '[2e-2x]', "['0.02']"])
 def test_set_refuses_what_is_not_a_list_of_numbers(text):
     with pytest.raises(ParameterTypeError, match=r'^surface\.stiffness_positions: must be a '
                                                  r'list of numbers'):
@@ -201,7 +203,9 @@ def test_the_dither_lock_in_refreshes_a_decrease_the_calm_loop_cannot_show():
     assert 1400 < change < 1600
     assert values[change - 1] == pytest.approx(15000.0, rel=0.05)
     assert values[change + 1000] == pytest.approx(3000.0, rel=0.05)   # within 1 s
-    assert est.dither_resets >= 1
+    # the lock-in restarted (on its own change detector, or because the ringing estimate,
+    # which the open-loop dither excites too, saw the new stiffness first) and agrees
+    assert est.dither_estimate == pytest.approx(3000.0, rel=0.05)
 
 
 @pytest.mark.parametrize('kwargs, key', [

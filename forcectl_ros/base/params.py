@@ -10,6 +10,7 @@ and as ROS parameters of the nodes.  Pure Python: no rclpy import.
 import difflib
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -474,6 +475,9 @@ def coerce_value(key, value):
         raise ParameterTypeError(key, f'must be a number (got {value!r})') from None
 
 
+_YAML_EXPONENT = re.compile(r'[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+')
+
+
 def _coerce_list(key, value):
     # A list of floats: a sequence (YAML, ROS double/integer array) or its text '[a, b]'.
     if isinstance(value, str):
@@ -492,6 +496,8 @@ def _coerce_list(key, value):
                                  f'(got {value!r})')
     items = []
     for item in value:
+        if isinstance(item, str) and _YAML_EXPONENT.fullmatch(item.strip()):
+            item = float(item)    # YAML 1.1 reads 2e4 and 1e+06 (no dot) as text
         if isinstance(item, (bool, str, bytes)):
             raise ParameterTypeError(key, f'must be a list of numbers (got item {item!r})')
         try:

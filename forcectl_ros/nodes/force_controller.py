@@ -92,7 +92,8 @@ from .ros_params import NodeParameters
 from .runner import run
 
 __all__ = ['ForceControllerNode', 'main', 'NODE_NAME', 'READ_ONLY', 'LIVE_KEYS', 'ENVELOPE',
-           'check_gain_margin', 'check_envelope', 'STATE_CODES', 'ADAPTATION_FIELDS']
+           'check_gain_margin', 'check_schedule_margin', 'check_envelope', 'STATE_CODES',
+           'ADAPTATION_FIELDS']
 
 NODE_NAME = 'force_controller'
 
@@ -196,6 +197,93 @@ def check_gain_margin(params, changed, reference=None):
                 f'(stiffness {plant_params["plant.stiffness"]:g} N/m) is below '
                 f'design.min_gain_margin {limit:g} (set safety.allow_low_margin to accept it)')
 
+
+
+_SCHEDULE_KEYS = ('adapt.mode', 'adapt.reference_stiffness', 'adapt.max_scale',
+                  'adapt.min_scale', 'adapt.min_stiffness', 'adapt.max_stiffness', *_MARGIN_KEYS)
+
+
+def check_schedule_margin(params, changed, reference=None, adaptation=None):
+    """
+    Refuse adaptation settings that would run the gains below ``design.min_gain_margin``.
+
+    The margin gate (:func:`check_gain_margin`) judges the configured gains on the
+    configured plant; the schedule runs them times a scale, and the adaptation knows the
+    stiffness under the tool.  Two more rules close the ways around the gate (unless
+    ``safety.allow_low_margin``):
+
+    - With ``adapt.mode: schedule`` the highest loop gain the schedule can produce on the
+      configured plant is the gains times ``max(adapt.max_scale, K_ref / plant.stiffness)``
+      (``adapt.max_scale`` when the estimate is too low, ``K_ref / K_0`` when it is right:
+      ``K_hat s = K_ref``).  Those gains must pass the margin gate.
+    - At run time, with a published estimate ``K_hat`` stiffer than ``plant.stiffness``:
+      the live gain margin the running loop would have after the change,
+      ``GM_0 K_0 / (K_hat s)`` with the scale ``s`` the new settings give at ``K_hat``
+      (1 outside ``schedule``; the estimate as the new bounds would clamp it), must reach
+      ``design.min_gain_margin`` or at least not fall below the live margin now.  This
+      refuses leaving ``schedule``, a higher ``adapt.min_scale`` or a lower
+      ``adapt.max_stiffness`` on a surface known to need lower gains, and higher gains.
+
+    Parameters
+    ----------
+    params : Mapping
+        Candidate parameters.
+    changed : tuple of str
+        Keys being changed.
+    reference : Mapping, optional
+        The parameters the node started with (the larger minimum margin of the two).
+    adaptation : forcectl_ros.runtime.adaptation.Adaptation, optional
+        The running adaptation (``None`` at start or with ``adapt.mode: off``).
+
+    Raises
+    ------
+    ParameterError
+        Naming the first changed key that matters.
+    """
+    relevant = [key for key in changed if key in _SCHEDULE_KEYS]
+    if params['safety.allow_low_margin'] or not relevant:
+        return
+    limit = params['design.min_gain_margin']
+    if reference is not None:
+        limit = max(limit, reference['design.min_gain_margin'])
+    mode = params['adapt.mode']
+    stiffness = params['plant.stiffness']
+    if mode == 'schedule':
+        k_ref = params['adapt.reference_stiffness'] or stiffness
+        by_reference = k_ref / stiffness
+        factor = max(params['adapt.max_scale'], by_reference)
+        if factor > 1.0:
+            base = gains_from_params(params)
+            gains = type(base)(base.kp * factor, base.kd * factor, base.ki * factor)
+            margin = stability_margins(plant_from_params(params), gains).gain_margin
+            if not margin >= limit:
+                if by_reference >= params['adapt.max_scale']:
+                    key, what = 'adapt.reference_stiffness', f'K_ref {k_ref:g} N/m'
+                else:
+                    key, what = 'adapt.max_scale', f'adapt.max_scale {factor:g}'
+                raise ParameterError(key, (
+                    f'the schedule would run the gains x{factor:.3g} ({what} on plant.stiffness '
+                    f'{stiffness:g} N/m): gain margin {margin:.3g} below design.min_gain_margin '
+                    f'{limit:g} (set safety.allow_low_margin to accept it)'))
+    if adaptation is None:
+        return
+    estimate = adaptation.stiffness_estimate
+    if not estimate > stiffness:
+        return    # softer than configured: the rules above and the gate judged it
+    settings = AdaptSettings.from_params(params, mode='monitor' if mode == 'off' else mode)
+    scale = 1.0
+    if mode == 'schedule':
+        seen = min(max(estimate, settings.min_stiffness), settings.max_stiffness)
+        scale = min(max(settings.reference_stiffness / seen, settings.min_scale),
+                    settings.max_scale)
+    live = loop_tables(settings).gain_margin * stiffness / (estimate * scale)
+    if live >= limit or live >= adaptation.gain_margin_live():
+        return
+    key = relevant[0]
+    raise ParameterError(key, (
+        f'the running gains would have a live gain margin {live:.3g} at the stiffness '
+        f'estimate {estimate:.0f} N/m (gain scale {scale:.3g}), below design.min_gain_margin '
+        f'{limit:g} (set safety.allow_low_margin to accept it)'))
 
 ENVELOPE = ('command.max_velocity', 'command.max_acceleration', 'safety.approach_velocity',
             'safety.wrench_timeout', 'safety.max_bad_samples', 'safety.sensor_range',
@@ -365,6 +453,9 @@ class ForceControllerNode(Node):
         identify = getattr(self, '_identify', None)
         if identify is None or not identify.applying:  # an identified plant is a measurement
             check_gain_margin(params, changed, reference)
+            supervisor = getattr(self, 'supervisor', None)
+            check_schedule_margin(params, changed, reference,
+                                  supervisor.adaptation if supervisor is not None else None)
         # Build the new settings now so that their own checks can refuse the change.
         ControlLawSettings.from_params(params)
         self._safety_settings(params)

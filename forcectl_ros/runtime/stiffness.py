@@ -78,7 +78,7 @@ import math
 from ..base.errors import ParameterError
 
 __all__ = ['StiffnessEstimator', 'bandpass_coefficients', 'AGREEMENT', 'PUBLISH_FACTOR',
-           'EVALUATE_EVERY']
+           'EVALUATE_EVERY', 'STEP_UP', 'STEP_UP_UNCERTAINTY', 'SHRINK']
 
 PUBLISH_FACTOR = 2.5
 """A lower dither (lock-in) estimate with ``u`` up to this times ``adapt.max_uncertainty``
@@ -91,6 +91,18 @@ EVALUATE_EVERY = 4
 AGREEMENT = 0.15
 """Largest relative difference between the instrumental-variable and the band-pass
 least-squares value at which the estimate is trusted (a cross-check, see the module)."""
+
+STEP_UP = 1.3
+"""A ringing estimate this many times the published one (with a relative standard error of
+at most :data:`STEP_UP_UNCERTAINTY` times ``adapt.max_uncertainty``) is a stiffness increase:
+the statistics from before it are weighed down by :data:`SHRINK` (at most once per forgetting
+time), so that the estimate follows the new surface within a fraction of a forgetting time."""
+
+STEP_UP_UNCERTAINTY = 3.0
+"""See :data:`STEP_UP`."""
+
+SHRINK = 0.3
+"""Weight left to the statistics from before a detected increase (:data:`STEP_UP`)."""
 
 _MAX_LAG = 16
 """Longest lag ``L`` of the differences [samples]: ``min(n + 1, 16)``; ``L <= n + 1``
@@ -176,7 +188,7 @@ class StiffnessEstimator:
         '_sby', '_sbb', 'dither_frequency', '_rot', '_phasor', '_g', '_p', '_gf', '_pf',
         '_mz1', '_mz2', '_xz1', '_xz2', '_fm', '_fx', '_p11', '_p12', '_p22', '_pff',
         '_dvar', '_dw', '_noise_in', '_count', '_cos_limit', '_changes', 'dither_resets',
-        'dither_step', '_tick',
+        'dither_step', '_tick', '_shrunk_at', '_window', '_limit_up',
         'value', 'raw', 'uncertainty', 'trusted', 'updates', 'samples', 'band_output',
         'ringing_estimate', 'ringing_uncertainty', 'band_estimate', 'dither_estimate',
         'dither_uncertainty',
@@ -198,6 +210,7 @@ class StiffnessEstimator:
         self.forgetting_time = _positive('adapt.forgetting_time', forgetting_time)
         self.max_uncertainty = _positive('adapt.max_uncertainty', max_uncertainty)
         self._limit = PUBLISH_FACTOR * self.max_uncertainty
+        self._limit_up = STEP_UP_UNCERTAINTY * self.max_uncertainty
         self.band_q = _positive('adapt.band_q', band_q)
         self.band_frequency = _positive('adapt.band_frequency', band_frequency)
         self._b0, self._a1, self._a2 = bandpass_coefficients(self.band_frequency, self.band_q,
@@ -228,6 +241,8 @@ class StiffnessEstimator:
         self._noise_in = (abs(band) * self.dither_frequency * self.period) ** 2
         self.dither_resets = 0
         self.dither_step = 1.0
+        self._shrunk_at = -(10 ** 9)
+        self._window = int(round(self.forgetting_time / self.period))
         self._cos_limit = math.cos(math.radians(30.0))
         # Trust needs data over about a forgetting time: half the weight of a full window.
         self._min_weight = 0.5 / (1.0 - self._lam)
@@ -275,15 +290,34 @@ class StiffnessEstimator:
         """Drop the statistics (the published value stays, not trusted)."""
         self._sw = self._sz = self._sy = self._sp = self._szy = self._szp = 0.0
         self._sdz = self._syy = self._syp = self._spp = self._sby = self._sbb = 0.0
+        self._forget_lock_in()
+        self.raw = math.nan
+        self.uncertainty = math.inf
+        self.trusted = False
+        self.ringing_estimate = self.band_estimate = math.nan
+        self.ringing_uncertainty = math.inf
+
+    def _shrink(self, factor):
+        self._sw *= factor
+        self._sz *= factor
+        self._sy *= factor
+        self._sp *= factor
+        self._szy *= factor
+        self._szp *= factor
+        self._sdz *= factor
+        self._syy *= factor
+        self._syp *= factor
+        self._spp *= factor
+        self._sby *= factor
+        self._sbb *= factor
+
+    def _forget_lock_in(self):
         self._mz1 = self._mz2 = self._xz1 = self._xz2 = self._fm = self._fx = 0j
         self._p11 = self._p12 = self._p22 = self._pff = 0.0   # their noise variances / N0
         self._dvar = self._dw = 0.0
         self._changes = 0
-        self.raw = math.nan
-        self.uncertainty = math.inf
-        self.trusted = False
-        self.ringing_estimate = self.band_estimate = self.dither_estimate = math.nan
-        self.ringing_uncertainty = self.dither_uncertainty = math.inf
+        self.dither_estimate = math.nan
+        self.dither_uncertainty = math.inf
 
     def observe(self, force, command, dt, contact, dither=False):
         """
@@ -397,6 +431,13 @@ class StiffnessEstimator:
                 residual = 0.0
             u = math.sqrt(0.5 * residual / sw * sdz * self._var) / den / k
             ringing_ok = u <= self.max_uncertainty and abs(band - k) <= AGREEMENT * k
+            if (k > STEP_UP * self.value and u <= self._limit_up
+                    and self.samples - self._shrunk_at >= self._window):
+                # The loop rings on a stiffer surface than the published one: the data from
+                # before the change would hold the estimate back for a forgetting time; they
+                # weigh SHRINK times less from here (at most once per forgetting time).
+                self._shrunk_at = self.samples
+                self._shrink(SHRINK)
         else:
             k = num / den if den != 0.0 else math.nan
             u = math.inf
@@ -406,6 +447,11 @@ class StiffnessEstimator:
         kd = math.nan
         ud = math.inf
         dither_ok = False
+        if ringing_ok and not abs(self.dither_estimate - k) <= AGREEMENT * k:
+            # The ringing sees another stiffness than the lock-in's filters hold (which the
+            # ringing paused): they forget it, or a stale lock-in value would be published as
+            # a decrease as soon as the ringing stops.
+            self._forget_lock_in()
         if dither and self.dither_frequency > 0.0:
             kd, ud, dither_ok = self._dither_estimate()
         if dither_ok and not ringing_ok:      # a ringing loop: the ringing estimate wins
