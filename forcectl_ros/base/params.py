@@ -281,8 +281,8 @@ _SPECS = [
        'Time constant of the exponential forgetting of the estimator [s].', gt=0.0, le=10.0,
        scopes=_CA),
     _p('adapt.max_uncertainty', float, 0.03,
-       'Relative standard error at or below which a lower estimate is trusted and published '
-       '(a higher one at 3 times it) [-].',
+       'Relative standard error at or below which an estimate is trusted and published (a '
+       'lower dither lock-in one up to 2.5 times it, on its stiff side) [-].',
        gt=0.0, lt=1.0, scopes=_CA),
     _p('adapt.dither_amplitude', float, 0.0,
        'Largest velocity amplitude of the dither that keeps the estimate fresh; 0 = off '
