@@ -591,6 +591,7 @@ class Adaptation:
         self._backoff = 1.0
         self._applied = None
         self._law_settings = None
+        self._at_value = self._at_backoff = self._at_target = math.nan
         self._events = []
         self._low_margin = False
         self._observer_high = False
@@ -877,18 +878,25 @@ class Adaptation:
             self._backoff = min(1.0, self._backoff * (self._up if fast else self._relax))
 
     def _schedule(self, law):
+        value = self._estimator.value
+        backoff = self._backoff
+        settings = law.settings
+        scale = self._scale
+        if (scale == self._at_target and scale == self._applied and value == self._at_value
+                and backoff == self._at_backoff and settings is self._law_settings):
+            return     # applied, at the target, and nothing it depends on changed
+        self._at_value = value
+        self._at_backoff = backoff
         s = self._s
-        est = self._estimator
-        target = s.reference_stiffness / est.value * self._backoff
+        target = s.reference_stiffness / value * backoff
         target = s.max_scale if target > s.max_scale else (
             s.min_scale if target < s.min_scale else target)
-        scale = self._scale
+        self._at_target = target
         if target < scale:
             scale = max(target, scale * self._down)
         elif target > scale:
             scale = min(target, scale * self._up)
         self._scale = scale
-        settings = law.settings
         applied = self._applied
         # The law's gains follow in steps of at most 0.2 % (and exactly at the target): a
         # set_gains per sample while the scale slews would cost more than the rest.
