@@ -24,6 +24,11 @@ pytestmark = pytest.mark.ros
 
 DURATION = 2.5  # s of simulated time: approach, contact, the step's overshoot and settling
 RTOL = 1e-9
+RTOL_ADAPTIVE = 1e-8
+"""The node's sample times come from integer-nanosecond stamps, the offline run's from
+``k / rate``: they differ in the last bit, and the stiffness estimator amplifies that where it
+restarts a lock-in from empty filters (a quotient of small sums): 1.6e-9 of the command at
+most (2e-10 without those restarts)."""
 
 
 def _values(**changes):
@@ -117,7 +122,8 @@ def test_lockstep_force_trace_equals_simulate(changes):
         scale = np.maximum(np.abs(reference), 1e-12 + 1e-6 * np.max(np.abs(reference)))
         relative = np.max(np.abs(dds - reference) / scale)
         worst = max(worst, relative)
-        assert relative <= RTOL, f'{name}: max relative difference {relative:.3g}'
+        assert relative <= (RTOL_ADAPTIVE if adaptive else RTOL), \
+            f'{name}: max relative difference {relative:.3g}'
     print(f'lockstep max relative difference {worst:.3g} over {n} samples')
     if adaptive:
         adaptation = np.array([recorder.adaptation[k] for k in range(n)])

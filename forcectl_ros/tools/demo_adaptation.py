@@ -68,6 +68,13 @@ def _controller_status(recording_or_recorder, start_receive=None, start_sim=None
     return out
 
 
+def _estimate_below(recorder, stiffness, since):
+    """Tell whether the newest force_controller status has an estimate below ``stiffness``."""
+    statuses = _controller_status(recorder, start_receive=since)
+    value = statuses[-1]['values'].get('stiffness_estimate') if statuses else None
+    return value is not None and float(value) < stiffness
+
+
 def _run(ctx):
     import time
 
@@ -159,6 +166,12 @@ def _run(ctx):
             ctx.say(f'demo: adapt.mode {mode}: crossed the part without a fault')
         run['end'] = recorder.sim_time()
         runs[mode] = run
+        if mode == 'schedule':
+            # Leaving schedule while the estimate still holds the hard part's stiffness would
+            # run the configured gains below their margin there: the controller refuses it
+            # (docs/adaptation.md, "Gain schedule"). The dither brings the estimate back.
+            recorder.wait_until(lambda since=receive: _estimate_below(
+                recorder, 1.5 * k0, since), 10.0, 'the stiffness estimate back on the soft part')
         # off between the runs: the next one starts from a fresh estimate (plant.stiffness)
         recorder.set_parameters(recorder.controller_params, {'adapt.mode': 'off',
                                                              'adapt.dither_amplitude': 0.0})
