@@ -37,6 +37,8 @@ def ros():
      'YAML reads on/off'),
     ('force_controller', ['-p', 'adapt.dither_amplitude:=0.2'],
      'force_controller: error: adapt.dither_amplitude: must be <= command.max_velocity / 2'),
+    ('force_controller', ['-p', 'adapt.mode:=schedule', '-p', 'adapt.max_scale:=2.0'],
+     'force_controller: error: adapt.max_scale: the schedule would run the gains x2'),
     ('sim_plant', ['-p', 'surface.stiffness_positions:=[0.04, 0.02]',
                    '-p', 'surface.stiffness_values:=[1.0, 2.0]'],
      'sim_plant: error: surface.stiffness_positions: must be strictly increasing'),
