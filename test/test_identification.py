@@ -339,6 +339,41 @@ def test_a_fault_aborts_the_excitation():
     assert sup.current_command().normal == 0.0
 
 
+@pytest.mark.parametrize('ended', ['aborted', 'done'])
+def test_the_oscillation_detector_rests_two_windows_after_an_experiment(ended):
+    """The PID taking back an experiment's deviation is no growing oscillation; later is."""
+    params = _params(**{'sensor.noise_std': 0.0})
+    sup = _supervisor(params)
+    sup.enable(True)
+    t = 0.0
+    for _ in range(5):
+        t += 0.001
+        sup.on_sample(50.0, t, t)
+    excitation = Excitation(ExcitationSettings.from_params(params))
+    assert sup.start_excitation(excitation)[0]
+    for _ in range(100):
+        t += 0.001
+        sup.on_sample(50.0, t, t)
+    if ended == 'aborted':
+        excitation.abort('a test')
+    else:
+        excitation.check(t + excitation.settings.duration, 50.0)   # its duration is over
+    assert not excitation.active
+    window = params['safety.oscillation_window']
+    end, first_trip = t, None
+    while t < end + 5.0 * window and first_trip is None:
+        t += 0.001
+        age = t - end                  # a 4 Hz force error whose amplitude grows 10 N/s
+        sup.on_sample(50.0 + (2.0 + 10.0 * age) * math.sin(2 * math.pi * 4.0 * age), t, t)
+        if sup.fault_name:
+            first_trip = age
+    # Two windows of rest (a fresh detector tripped at the end of the second: 5.5 N after
+    # 2.7 N in one real-time run; here it would at 1.0 s), then the growing oscillation
+    # trips as always, two windows later.
+    assert sup.fault_name == 'oscillation'
+    assert 3.0 * window < first_trip <= 4.0 * window + 0.01   # two to rest, two to judge
+
+
 def test_tangential_motion_is_held_during_the_experiment():
     params = _params(**{'task.tangential_velocity': 0.01})
     result, record = run_experiment(params)

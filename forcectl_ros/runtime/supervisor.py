@@ -644,6 +644,7 @@ class Supervisor:
         self._transition_count = 0
         self._last_transition = None
         self._excitation = None
+        self._detector_hold_until = -math.inf   # stamp time until which the detector rests
 
     # ------------------------------------------------------------ read-only
     @property
@@ -1308,10 +1309,16 @@ class Supervisor:
                 self._restart_travel()        # contact confirmed by the force
                 confirmed = self._confirmed = True
             self._contact_loss(force, filtered, now, receive_time)
-            if excitation is not None:
+            if excitation is not None or now < self._detector_hold_until:
                 # The excitation oscillates on purpose within its own, tighter force
-                # bound; the detector starts afresh when it ends.
+                # bound; the detector starts afresh two windows after it ended, when the
+                # PID has taken the deviation it left (up to identify.max_force_deviation)
+                # back: a fresh detector read that recovery as a growing oscillation
+                # (error peak 5.5 N after 2.7 N) and tripped. Over-force, contact loss and
+                # every other protection judge those samples as usual.
                 self._detector.reset()
+                if excitation is not None:
+                    self._detector_hold_until = now + 2.0 * self._detector.window
             elif self._state == 'contact':
                 vmax = self._law.settings.max_velocity
                 saturated = 1 if u >= vmax else (-1 if u <= -vmax else 0)

@@ -125,7 +125,7 @@ class _Recorder:
         from geometry_msgs.msg import Vector3Stamped
         from rcl_interfaces.msg import ParameterEvent
         from rcl_interfaces.srv import SetParameters, SetParametersAtomically
-        from rclpy.experimental import EventsExecutor
+        from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import qos_profile_parameter_events
         from std_msgs.msg import Float64MultiArray
@@ -159,10 +159,11 @@ class _Recorder:
             from .bags import BagRecorder
 
             self.bag = BagRecorder(self.node, bag, bag_topics)
-        # rclpy's EventsExecutor (spin_once in a loop: its spin() runs no callbacks in rclpy
-        # 7.1.6): a lockstep loop outran the SingleThreadedExecutor, which lost 40 % of
-        # ~/truth past its queue (gaps up to 0.33 s in the rows' data).
-        self.executor = EventsExecutor(context=context)
+        # The SingleThreadedExecutor: rclpy 7.1.6's EventsExecutor fails on the bag's raw
+        # subscriptions (SystemError: null argument to internal routine in spin_once). In
+        # lockstep the loop outruns this recorder (gaps in ~/truth), so the demo's rows are
+        # judged on the real-time run.
+        self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
