@@ -40,6 +40,7 @@ _HARD = 3.0          # length of the hard section [s of travel]
 _AFTER = 1.2         # run on this long after the part [s of travel]
 _DITHER = 0.02       # adapt.dither_amplitude in the schedule crossing [m/s]
 _PLANT_KEYS = ('plant.stiffness', 'plant.delay', 'plant.robot_time_constant')
+_RECOVERY_ROUNDS = 4  # reset + enable rounds after a trip of the crossing
 _RESET_TRIES = 20     # ~/reset tries 0.5 s (simulated) apart after a trip: 10 s
 
 _RETRACT_TIME = 2.0   # safety.retract_time of the demo's controller [s]
@@ -75,10 +76,55 @@ def _estimate_below(recorder, stiffness, since):
     return value is not None and float(value) < stiffness
 
 
-def _run(ctx):
+def _recover(recorder):
+    """
+    Clear a trip of the crossing and press on the soft part again.
+
+    The part under the tool is removed (continuous), then: reset, enable, wait for contact.
+    A robot that stopped at a force above the limit trips over_force again when it is
+    enabled; that trip retracts (``RETRACT_OVERRIDES``), so the next round starts lower.
+    """
     import time
 
     from std_srvs.srv import SetBool, Trigger
+
+    recorder.set_parameters(recorder.plant_params, {
+        'surface.stiffness_positions': [], 'surface.stiffness_values': []})
+    message = ''
+    for _ in range(_RECOVERY_ROUNDS):
+        for _ in range(_RESET_TRIES):   # an over-force reset waits for the force to fall
+            reply = recorder.call(recorder.reset, Trigger.Request(), 5.0,
+                                  '/force_controller/reset')
+            if reply.success:
+                break
+            recorder.wait_sim(0.5, 'the cause of the fault to go')
+        else:
+            raise DemoError(f'/force_controller/reset refused: {reply.message}')
+        since = time.monotonic()
+        reply = recorder.call(recorder.enable, SetBool.Request(data=True), 5.0,
+                              '/force_controller/enable')
+        message = reply.message
+
+        def settled(since=since):
+            statuses = _controller_status(recorder, start_receive=since)
+            return any(status['level'] >= 2 and status['values'].get('fault')
+                       for status in statuses) or any(
+                status['values'].get('state') == 'contact' for status in statuses)
+
+        if reply.success:
+            recorder.wait_until(settled, 30.0, 'contact or a fault after the reset')
+            recorder.wait_sim(0.5, 'a trip right after the contact')
+            statuses = _controller_status(recorder, start_receive=since)
+            if not any(status['level'] >= 2 and status['values'].get('fault')
+                       for status in statuses):
+                return
+            message = statuses[-1]['message']
+        recorder.wait_sim(_RETRACT_TIME + 0.5, 'the retract after the new trip')
+    raise DemoError(f'no contact again after {_RECOVERY_ROUNDS} resets: {message}')
+
+
+def _run(ctx):
+    import time
 
     recorder, params = ctx.recorder, ctx.params
     v_y = params['task.tangential_velocity']
@@ -140,27 +186,7 @@ def _run(ctx):
             run['fault'] = f"{tripped['values']['fault']}: {tripped['values'].get('reason', '')}"
             run['fault_time'] = tripped['sim_time']
             ctx.say(f"demo: adapt.mode {mode}: fault {run['fault']}")
-            # Let the retract after an over-force (safety.retract_*, RETRACT_OVERRIDES) back
-            # off on the hard part, where it relieves five times the force it would on the
-            # soft one; then remove the part under the tool (continuous), clear the fault
-            # (an over-force reset waits for the force to be below the limit), go on.
-            recorder.wait_sim(_RETRACT_TIME + 0.5, 'the retract')
-            recorder.set_parameters(recorder.plant_params, {
-                'surface.stiffness_positions': [], 'surface.stiffness_values': []})
-            for _ in range(_RESET_TRIES):
-                reply = recorder.call(recorder.reset, Trigger.Request(), 5.0,
-                                      '/force_controller/reset')
-                if reply.success:
-                    break
-                recorder.wait_sim(0.5, 'the cause of the fault to go')
-            else:
-                raise DemoError(f'/force_controller/reset refused: {reply.message}')
-            reply = recorder.call(recorder.enable, SetBool.Request(data=True), 5.0,
-                                  '/force_controller/enable')
-            if not reply.success:
-                raise DemoError(f'/force_controller/enable refused: {reply.message}')
-            recorder.wait_until(lambda: recorder.latest()[1] > 0.5 * params['force_setpoint'],
-                                30.0, 'contact again after the reset')
+            _recover(recorder)
             recorder.wait_sim(1.0, 'the force to settle after the reset')
         else:
             ctx.say(f'demo: adapt.mode {mode}: crossed the part without a fault')
