@@ -322,8 +322,8 @@ def test_abort_beyond_the_bound_is_bumpless_and_bounded():
     assert np.max(np.abs(result.true_force[after] - 50.0)) < 1.0     # the PID has it again
 
 
-def test_a_fault_aborts_the_excitation():
-    params = _params()
+def _experiment_in_contact(params):
+    # An enabled supervisor pressing at 50 N, five samples, then an experiment started.
     sup = _supervisor(params)
     sup.enable(True)
     t = 0.0
@@ -332,6 +332,12 @@ def test_a_fault_aborts_the_excitation():
         sup.on_sample(50.0, t, t)
     excitation = Excitation(ExcitationSettings.from_params(params))
     assert sup.start_excitation(excitation) == (True, 'prbs excitation started')
+    return sup, excitation, t
+
+
+def test_a_fault_aborts_the_excitation():
+    params = _params()
+    sup, excitation, t = _experiment_in_contact(params)
     sup.on_sample(50.0, t + 0.001, t + 0.001)
     assert excitation.active
     sup.fault('frame_mismatch', 'wrong frame', t)
@@ -343,14 +349,7 @@ def test_a_fault_aborts_the_excitation():
 def test_the_oscillation_detector_rests_two_windows_after_an_experiment(ended):
     """The PID taking back an experiment's deviation is no growing oscillation; later is."""
     params = _params(**{'sensor.noise_std': 0.0})
-    sup = _supervisor(params)
-    sup.enable(True)
-    t = 0.0
-    for _ in range(5):
-        t += 0.001
-        sup.on_sample(50.0, t, t)
-    excitation = Excitation(ExcitationSettings.from_params(params))
-    assert sup.start_excitation(excitation)[0]
+    sup, excitation, t = _experiment_in_contact(params)
     for _ in range(100):
         t += 0.001
         sup.on_sample(50.0, t, t)
