@@ -28,3 +28,13 @@ def _module_ros_domain():
         os.environ.pop('ROS_DOMAIN_ID', None)
     else:
         os.environ['ROS_DOMAIN_ID'] = previous
+
+
+@pytest.fixture
+def ros():
+    """Yield a node_harness.RosHarness (private context, one executor); close it after."""
+    from node_harness import RosHarness
+
+    harness = RosHarness()
+    yield harness
+    harness.close()

@@ -11,20 +11,13 @@ import json
 import math
 
 import pytest
-from node_harness import PAPER_YAML, RosHarness, parameter
+from node_harness import PAPER_YAML, parameter
 from std_srvs.srv import Trigger
 
 from forcectl_ros.base.params import load_params_file
 from forcectl_ros.nodes.design_service import DesignServiceNode
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 def _node(ros, **changes):

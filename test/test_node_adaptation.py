@@ -10,7 +10,7 @@ import re
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
-from node_harness import PAPER_YAML, RosHarness, parameter, run_to_exit
+from node_harness import PAPER_YAML, parameter, run_to_exit
 
 from forcectl_ros.base.errors import ParameterError
 from forcectl_ros.base.params import load_parameters, load_params_file
@@ -20,13 +20,6 @@ from forcectl_ros.nodes.sim_plant import SimPlantNode
 from forcectl_ros.runtime.adaptation import Adaptation, AdaptSettings
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 @pytest.mark.parametrize('executable, args, message', [

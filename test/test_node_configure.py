@@ -13,7 +13,7 @@ import math
 
 import pytest
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from node_harness import RosHarness, parameter
+from node_harness import parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import SetBool, Trigger
 
@@ -26,13 +26,6 @@ from forcectl_ros.runtime.supervisor import SafetySettings, Supervisor
 pytestmark = pytest.mark.ros
 
 START_NS = 1_000_000_000
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 def _node_and_reference(ros):

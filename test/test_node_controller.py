@@ -12,7 +12,7 @@ import time
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Twist, TwistStamped, Vector3Stamped, WrenchStamped
-from node_harness import RosHarness, parameter
+from node_harness import parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import SetBool, Trigger
 
@@ -89,13 +89,6 @@ class Loop:
     def expect(self, force, k):
         command = self.reference.on_sample(force, k * 1_000_000 / 1e9, 0.0)
         return command if command is not None else self.reference.current_command()
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 @pytest.mark.parametrize('axis, tangential, sign, stamped, reliable', [

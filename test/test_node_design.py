@@ -10,7 +10,7 @@ import math
 import time
 
 import pytest
-from node_harness import PAPER_YAML, RosHarness, parameter
+from node_harness import PAPER_YAML, parameter
 from rcl_interfaces.srv import GetParameters
 from std_srvs.srv import Trigger
 
@@ -33,13 +33,6 @@ def _paper(node_name, **changes):
 
 def _overrides(values):
     return [parameter(k, v) for k, v in values.items()]
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 def _design(ros, node_name='force_design', timeout=60.0):

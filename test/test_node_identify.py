@@ -10,7 +10,7 @@ is edited.
 import json
 
 import pytest
-from node_harness import PAPER_YAML, RosHarness, parameter
+from node_harness import PAPER_YAML, parameter
 from rcl_interfaces.srv import GetParameters
 from std_srvs.srv import SetBool, Trigger
 
@@ -31,13 +31,6 @@ def _values(node_name, **changes):
     values = load_params_file(PAPER_YAML, node_name)
     values.update(changes)
     return [parameter(k, v) for k, v in values.items()]
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 def _cell(ros, **controller):

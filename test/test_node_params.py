@@ -10,7 +10,7 @@ import os
 import subprocess
 
 import pytest
-from node_harness import REPO, VENV_BIN, RosHarness, parameter, run_to_exit
+from node_harness import REPO, VENV_BIN, parameter, run_to_exit
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters
 
@@ -27,13 +27,6 @@ pytestmark = pytest.mark.ros
 _TYPES = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
           bool: ParameterType.PARAMETER_BOOL, str: ParameterType.PARAMETER_STRING,
           tuple: ParameterType.PARAMETER_DOUBLE_ARRAY}
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 @pytest.mark.parametrize('factory, scope, read_only', [

@@ -10,7 +10,7 @@ import time
 
 import pytest
 from geometry_msgs.msg import Twist, Vector3Stamped, WrenchStamped
-from node_harness import RosHarness, parameter
+from node_harness import parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import SetBool, Trigger
 
@@ -65,13 +65,6 @@ class Driver:
 
     def call(self, srv_type, name, request):
         return self.ros.call(srv_type, f'/force_controller/{name}', request)
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 def _in_contact(driver, samples=250):

@@ -9,7 +9,7 @@ import math
 
 import pytest
 from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
-from node_harness import RosHarness, parameter
+from node_harness import parameter
 from std_msgs.msg import Float64MultiArray
 
 from forcectl_ros.base.params import resolve
@@ -18,13 +18,6 @@ from forcectl_ros.nodes.sim_plant import TRUTH_FIELDS, SimPlantNode
 from forcectl_ros.runtime.plant import PlantSimulator
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 def _plant(ros, **values):
