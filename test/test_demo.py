@@ -82,6 +82,13 @@ def _machine_dependent(row, document):
         return False
     if row['phase'] == 'identify':
         return row['quantity'] != 'plant.stiffness force_design designed on'
+    # The same holds for the online estimate over DDS, which sees the loop as identification
+    # does (one real-time run in six: K_hat 13 470 N/m on the 15 000 N/m part, 10 % low, and
+    # the gain scale with it); the adaptation's verdicts (off trips, monitor warns first,
+    # schedule rides through without a fault) are judged strictly.
+    if row['phase'] == 'adaptation' and row['quantity'].startswith(
+            ('adapt schedule: stiffness estimate', 'adapt schedule: gain scale')):
+        return True
     return (row['phase'] == 'all' and row['quantity'].startswith('faults raised')
             and all(fault['fault'] == 'sensor_timeout' for fault in document['faults']))
 
