@@ -388,6 +388,10 @@ def _run_approach(ctx):
 
     recorder = ctx.recorder
     recorder.wait_until(lambda: len(recorder.truth) > 0, 20.0, 'the first ~/truth sample')
+    # force_design offers ~/design once its warm-up design (0.4-2 s of one core) is done:
+    # started meanwhile, the loop shared the two cores with it and stalled past the 50 ms
+    # watchdog (a sensor_timeout 4.3 s into a make demo run).
+    recorder.wait_until(recorder.design.service_is_ready, 30.0, 'force_design ready')
     recorder.wait_steady()
     ctx.say(f'demo: enable the controller (approach from a {_GAP * 1000:g} mm gap, '
             f'hold {_LOW_FORCE:g} N)')
@@ -881,6 +885,8 @@ def _fault_rows(recording, phases=()):
                 note=(listing or f'none in {heard} statuses heard'))]
 
 
+_DEMO_WATCHDOG = 0.25   # safety.wrench_timeout of the demo's controller, at least [s]
+
 from .demo_adaptation import ADAPTATION, RETRACT_OVERRIDES  # noqa: E402 (a phase of its own module)
 
 APPROACH = Phase('approach', 'enable, approach from a gap, hold a low force', _run_approach,
@@ -991,8 +997,12 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
                       *plant_rules],
         # max_approach_distance 50 mm: an unstable loop in the adaptation phase may bounce
         # off the hard part and retract further than the default 10 mm before it trips.
+        # The watchdog at 0.25 s at least: the demo's five processes on a shared two-core
+        # machine hold one another 50-250 ms now and then (docs/cli.md, forcectl demo).
         'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false',
                              'diagnostics.rate:=10.0', 'safety.max_approach_distance:=0.05',
+                             'safety.wrench_timeout:='
+                             f'{max(_DEMO_WATCHDOG, float(params["safety.wrench_timeout"]))}',
                              *RETRACT_OVERRIDES, *CONTROLLER_OVERRIDES],
         'design_service': ['design.apply_to:=force_controller', *DESIGN_OVERRIDES],
     }
