@@ -46,26 +46,9 @@ def quick_demo(tmp_path_factory):
     out = tmp_path_factory.mktemp('demo')
     env = dict(os.environ)
     env.pop('FORCECTL_DEMO_DOMAIN', None)
-    result = subprocess.run(_command('demo', '--quick', '--params', _lenient_watchdog(out),
-                                     '--out', str(out)), cwd=ROOT, env=env,
+    result = subprocess.run(_command('demo', '--quick', '--out', str(out)), cwd=ROOT, env=env,
                             capture_output=True, text=True, timeout=150)
     return out, result
-
-
-def _lenient_watchdog(folder):
-    # The paper's parameters with a 0.25 s sensor watchdog instead of 50 ms: the suite's own
-    # processes on two cores hold a node for 50-170 ms now and then, which the demo rightly
-    # reports as a sensor_timeout fault (and fails on). The watchdog itself is tested in
-    # test_node_safety.py and test_faults_loop.py; here the rest of the demo is.
-    import yaml
-
-    with open(os.path.join(ROOT, 'config', 'paper.yaml'), encoding='utf-8') as stream:
-        document = yaml.safe_load(stream)
-    document['/**']['ros__parameters'].setdefault('safety', {})['wrench_timeout'] = 0.25
-    path = os.path.join(str(folder), 'params.yaml')
-    with open(path, 'w', encoding='utf-8') as stream:
-        yaml.safe_dump(document, stream)
-    return path
 
 
 def _rows(document):
