@@ -61,8 +61,13 @@ def test_ctrl_c_with_samples_flowing_exits_0_without_an_error_line(attempt):
             ros.client_node.create_subscription(
                 Twist, f'{ns}/cmd_vel', lambda m, c=counts[ns]: c.__setitem__(0, c[0] + 1),
                 100)
+            # The plant starts in contact at f_d: six processes starting on a loaded machine
+            # may discover each other a second apart, and an approach whose commands have not
+            # reached the plant yet ends in no_contact after 10 mm (the protection working,
+            # not a shutdown error; seen once in CI).
             plant = procs.start('sim_plant', '-r', f'__ns:={ns}', '-p',
-                                'surface.profile:=flat')
+                                'surface.profile:=flat', '-p',
+                                f'plant.initial_penetration:={50.0 / 3000.0!r}')
             controller = procs.start('force_controller', '-r', f'__ns:={ns}', '-p',
                                      'autostart:=true')
             pairs.append((ns, plant, controller))
