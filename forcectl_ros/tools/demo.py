@@ -715,21 +715,28 @@ def _rows_ramp(recording):
         start, end = facts['switch_request'] - 0.05, facts['switch'] + 0.3
         ros, offline = _window(recording, start, end)
 
-        def largest_step(force, mask):
+        period = 1.0 / float(recording.params['sensor.rate'])
+
+        def largest_step(time, force, mask):
+            # Per sample period: a truth sample the recorder lost (a loaded machine) makes
+            # one difference span two periods; that is two samples' change, not a step.
             index = np.nonzero(mask)[0]
             if index.size < 3:
                 return None
-            return float(np.max(np.abs(np.diff(force[index[0] - 1:index[-1] + 1]))))
+            span = slice(index[0] - 1, index[-1] + 1)
+            periods = np.maximum(1.0, np.round(np.diff(time[span]) / period))
+            return float(np.max(np.abs(np.diff(force[span])) / periods))
 
-        measured = largest_step(recording.truth[:, 1], ros)
-        reference = (largest_step(recording.offline.true_force, offline)
+        measured = largest_step(recording.truth[:, 0], recording.truth[:, 1], ros)
+        reference = (largest_step(recording.offline.t, recording.offline.true_force, offline)
                      if offline is not None else None)
         rows.append(Row(
             'ramp', 'largest change of the true force in one sample at the sine -> ramp '
             'switch', 'N', measured, reference, relative_tolerance(reference, 0.5, 0.1),
             rule='at_most', reference_kind=_TWIN,
             note='sim_plant (and the replay) shift a new surface profile to the height '
-                 'under the tool (surface_offset), so a profile change makes no force step'))
+                 'under the tool (surface_offset), so a profile change makes no force step; '
+                 'per sample period (a recorded sample lost spans two)'))
     return rows
 
 
