@@ -314,7 +314,7 @@ def _record_truth(env, namespace, duration):
     plant = _start([os.path.join(_VENV_BIN, 'sim_plant'), '--ros-args', *ns,
                     '-p', 'surface.profile:=flat'], env)
     try:
-        recorded = record_truth(namespace, duration)
+        recorded = record_truth(namespace, duration, from_motion=True)
     finally:
         _stop(controller)
         _stop(plant)
@@ -347,7 +347,7 @@ def fidelity(duration=3.0, env=None):
     """
     env = env or _env()
     namespace = f'/bench_{os.getpid()}_fidelity'
-    truth = _record_truth(env, namespace, duration + 1.0)
+    truth = _record_truth(env, namespace, duration + 0.2)
     return compare_with_offline(truth, duration)
 
 

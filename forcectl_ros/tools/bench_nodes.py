@@ -466,7 +466,7 @@ def _driver(options, ros_args):
 
 
 def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
-                 wrench=False, actions=(), timeout=30.0, args=None):
+                 wrench=False, actions=(), timeout=30.0, args=None, from_motion=False):
     """
     Enable the controller of ``namespace`` and record the plant's ``~/truth``.
 
@@ -496,6 +496,12 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
         Longest wait for the controller's service (discovery) and the enable reply [s].
     args : list of str, optional
         ``rclpy.init`` arguments.
+    from_motion : bool
+        Count ``duration`` from the first truth sample in which the tool has moved
+        (``x > 0``), waited for up to ``timeout`` s after the enable reply: the controller
+        may answer its services before the plant's samples reach it or its commands reach
+        the plant (DDS matching; a recording of a fixed length after the enable held a
+        motionless plant in about one run of ten).
 
     Returns
     -------
@@ -526,10 +532,13 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
     truth, states, wrenches = result['truth'], result['state'], result['wrench']
     recording = [not enable]
 
+    moved = [False]
+
     def on_truth(msg):
         if recording[0]:
             data = list(msg.data)
             truth[int(round(data[0] * 1000.0))] = data
+            moved[0] = moved[0] or data[3] > 0.0
 
     def on_state(msg):
         if recording[0]:
@@ -577,6 +586,10 @@ def record_truth(namespace, duration, *, enable=True, samples=None, state=False,
                 result['error'] = 'force_controller/enable refused or unanswered'
                 return result
             result['enable_wait_s'] = time.monotonic() - start
+        if from_motion and not spin_until(lambda: moved[0], timeout):
+            result['error'] = (f'the plant did not move within {timeout:g} s after the '
+                               'enable reply (no command arrived)')
+            return result
         begin = time.monotonic()
         pending = sorted(actions, key=lambda action: action[0])
         setter = node.create_client(SetParametersAtomically,
