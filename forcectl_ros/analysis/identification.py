@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..base.errors import ParameterError, RecordingError
+from ..base.errors import ParameterError, RecordingError, checked_number
 from .margins import ROBOT_MODELS, discrete_margins, stability_margins
 from .model import PidGains, Plant
 
@@ -84,18 +84,6 @@ _MIN_SAMPLES = 200
 _EXP_SPAN = 500.0       # largest exponent span of one chunk of the recursion
 
 
-def _number(key, value, *, positive=False, nonnegative=False):
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(key, f'must be a number (got {value!r})') from None
-    if not math.isfinite(number):
-        raise ParameterError(key, f'must be a finite number (got {value!r})')
-    if positive and not number > 0.0:
-        raise ParameterError(key, f'must be > 0 (got {value!r})')
-    if nonnegative and not number >= 0.0:
-        raise ParameterError(key, f'must be >= 0 (got {value!r})')
-    return number
 
 
 @dataclass(frozen=True)
@@ -137,15 +125,15 @@ class IdentificationSettings:
 
     def __post_init__(self):
         """Check every field (NaN-safe), naming the parameter key."""
-        _number('safety.contact_threshold', self.contact_threshold, nonnegative=True)
+        checked_number('safety.contact_threshold', self.contact_threshold, nonnegative=True)
         if self.robot not in ROBOT_MODELS:
             raise ParameterError('identify.robot_model', f"must be one of "
                                  f"{', '.join(ROBOT_MODELS)} (got {self.robot!r})")
-        _number('identify.max_delay', self.max_delay, positive=True)
-        _number('identify.drift_time', self.drift_time, nonnegative=True)
-        _number('identify.max_gap', self.max_gap, positive=True)
-        _number('identify.max_residual_ratio', self.max_residual_ratio, nonnegative=True)
-        low, high = (_number('tau_range', value, positive=True) for value in self.tau_range)
+        checked_number('identify.max_delay', self.max_delay, positive=True)
+        checked_number('identify.drift_time', self.drift_time, nonnegative=True)
+        checked_number('identify.max_gap', self.max_gap, positive=True)
+        checked_number('identify.max_residual_ratio', self.max_residual_ratio, nonnegative=True)
+        low, high = (checked_number('tau_range', value, positive=True) for value in self.tau_range)
         if not low < high:
             raise ParameterError('tau_range', f'must be increasing (got {self.tau_range!r})')
 
@@ -753,7 +741,7 @@ def filter_force(t, force, filter_time_constant, initial=None, first_interval=No
     first_interval : float, optional
         Interval before the first sample [s] (default the median interval).
     """
-    tau_lp = _number('filter.time_constant', filter_time_constant, positive=True)
+    tau_lp = checked_number('filter.time_constant', filter_time_constant, positive=True)
     t = np.asarray(t, dtype=float)
     f = np.asarray(force, dtype=float)
     finite = np.isfinite(f)

@@ -13,12 +13,11 @@ Frequency responses here are exact (the delay is ``e^(-j w T)``); only
 need a rational model (root locus, python-control cross-checks).
 """
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..base.errors import ParameterError
+from ..base.errors import ParameterError, checked_number
 
 __all__ = [
     'Plant',
@@ -36,19 +35,6 @@ __all__ = [
 ]
 
 
-def _check(key, value, *, positive=False, nonnegative=False):
-    """Raise ParameterError unless value is a finite number with the sign rule (NaN-safe)."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(key, f'must be a number (got {value!r})') from None
-    if not math.isfinite(number):
-        raise ParameterError(key, f'must be a finite number (got {value!r})')
-    if positive and not number > 0.0:
-        raise ParameterError(key, f'must be > 0 (got {value!r})')
-    if nonnegative and not number >= 0.0:
-        raise ParameterError(key, f'must be >= 0 (got {value!r})')
-    return number
 
 
 @dataclass(frozen=True)
@@ -84,7 +70,7 @@ class Plant:
                 ('delay', 'plant.delay', 'nonnegative'),
                 ('stiffness', 'plant.stiffness', 'positive'),
                 ('filter_time_constant', 'filter.time_constant', 'positive')):
-            value = _check(key, getattr(self, name), **{rule: True})
+            value = checked_number(key, getattr(self, name), **{rule: True})
             object.__setattr__(self, name, value)
 
     def with_stiffness(self, stiffness):
@@ -118,7 +104,7 @@ class PidGains:
 
     def __post_init__(self):
         for name in ('kp', 'kd', 'ki'):
-            value = _check(f'pid.{name}', getattr(self, name), nonnegative=True)
+            value = checked_number(f'pid.{name}', getattr(self, name), nonnegative=True)
             object.__setattr__(self, name, value)
         if self.kp == 0.0 and self.kd == 0.0 and self.ki == 0.0:
             raise ParameterError('pid.kp', 'pid.kp, pid.kd and pid.ki must not all be 0')
@@ -138,7 +124,7 @@ class PidGains:
         factor : float
             Multiplier of all three gains, > 0.
         """
-        factor = _check('K_GM', factor, positive=True)
+        factor = checked_number('K_GM', factor, positive=True)
         return PidGains(self.kp * factor, self.kd * factor, self.ki * factor)
 
     def with_kp(self, kp):

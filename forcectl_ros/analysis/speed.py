@@ -19,13 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
+from ..base.errors import checked_number
 from .disturbance import (
     ramp_peak_error,
     ramp_steady_state_error,
     sine_force_error_amplitude,
     sine_force_error_amplitude_paper,
 )
-from .model import _check
 
 __all__ = [
     'RampTask',
@@ -130,14 +130,14 @@ class TaskSpeed:
 
 def ramp_rate(slope, tangential_velocity):
     """Return the ramp rate ``M = slope v_y`` [m/s]."""
-    return _check('surface.slope', slope) * _check('task.tangential_velocity',
+    return checked_number('surface.slope', slope) * checked_number('task.tangential_velocity',
                                                      tangential_velocity)
 
 
 def sine_frequency(tangential_velocity, wavelength):
     """Return ``w = 2 pi v_y / lambda`` [rad/s]."""
-    return (2.0 * math.pi * _check('task.tangential_velocity', tangential_velocity)
-            / _check('surface.wavelength', wavelength, positive=True))
+    return (2.0 * math.pi * checked_number('task.tangential_velocity', tangential_velocity)
+            / checked_number('surface.wavelength', wavelength, positive=True))
 
 
 def ramp_rate_max(gains, e_max):
@@ -146,7 +146,7 @@ def ramp_rate_max(gains, e_max):
 
     ``inf`` with integral action (``e_ss = 0``); 0 if ``Kp = Ki = 0``.
     """
-    e_max = _check('task.max_force_error', e_max, positive=True)
+    e_max = checked_number('task.max_force_error', e_max, positive=True)
     if gains.ki > 0.0:
         return math.inf
     return e_max * gains.kp
@@ -158,7 +158,7 @@ def ramp_v_max(gains, slope, e_max):
 
     ``inf`` with integral action or on a flat surface (``slope = 0``).
     """
-    slope = abs(_check('surface.slope', slope))
+    slope = abs(checked_number('surface.slope', slope))
     rate_max = ramp_rate_max(gains, e_max)
     if slope == 0.0 or rate_max == math.inf:
         return math.inf
@@ -174,8 +174,8 @@ def ramp_v_max_peak(plant, gains, slope, e_max):
     float
         [m/s]; ``inf`` on a flat surface, 0 if the loop is unstable.
     """
-    slope = abs(_check('surface.slope', slope))
-    e_max = _check('task.max_force_error', e_max, positive=True)
+    slope = abs(checked_number('surface.slope', slope))
+    e_max = checked_number('task.max_force_error', e_max, positive=True)
     if slope == 0.0:
         return math.inf
     unit = ramp_peak_error(plant, gains, 1.0)
@@ -207,8 +207,8 @@ def sine_omega_max(plant, gains, amplitude, e_max, *, omega_min=1e-3, omega_max=
     """
     from .margins import frequency_grid
 
-    amplitude = _check('surface.amplitude', amplitude)
-    e_max = _check('task.max_force_error', e_max, positive=True)
+    amplitude = checked_number('surface.amplitude', amplitude)
+    e_max = checked_number('task.max_force_error', e_max, positive=True)
     if amplitude == 0.0:
         return math.inf
     grid = frequency_grid(plant)
@@ -227,7 +227,7 @@ def sine_omega_max(plant, gains, amplitude, e_max, *, omega_min=1e-3, omega_max=
 
 def sine_v_max(plant, gains, amplitude, e_max, wavelength):
     """Return ``lambda omega_max / (2 pi)`` [m/s] (see :func:`sine_omega_max`)."""
-    wavelength = _check('surface.wavelength', wavelength, positive=True)
+    wavelength = checked_number('surface.wavelength', wavelength, positive=True)
     return wavelength * sine_omega_max(plant, gains, amplitude, e_max) / (2.0 * math.pi)
 
 

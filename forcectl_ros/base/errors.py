@@ -6,7 +6,10 @@ Every error a user can cause is one of these: it subclasses ``ValueError`` or
 naming the offending key and the rule it broke.
 """
 
+import math
+
 __all__ = [
+    'checked_number',
     'ForceCtlError',
     'ParameterError',
     'ParameterTypeError',
@@ -75,3 +78,29 @@ class InfeasibleDesignError(ForceCtlError, ValueError):
 
 class RecordingError(ForceCtlError, ValueError):
     """A recording (bag, CSV, time series) that cannot be read or used; the message names it."""
+
+
+def checked_number(key, value, *, positive=False, nonnegative=False):
+    """
+    Return ``value`` as a finite float, or raise :class:`ParameterError` naming ``key``.
+
+    Parameters
+    ----------
+    key : str
+        Name of the value in the message (a parameter key, ``'K_GM'``...).
+    value : object
+        The value to check (anything ``float()`` takes).
+    positive, nonnegative : bool
+        Also require ``> 0`` or ``>= 0`` (NaN-safe: a NaN fails every rule).
+    """
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(key, f'must be a number (got {value!r})') from None
+    if not math.isfinite(number):
+        raise ParameterError(key, f'must be a finite number (got {value!r})')
+    if positive and not number > 0.0:
+        raise ParameterError(key, f'must be > 0 (got {value!r})')
+    if nonnegative and not number >= 0.0:
+        raise ParameterError(key, f'must be >= 0 (got {value!r})')
+    return number

@@ -289,17 +289,17 @@ def measure_latency(names, window, *, sweep=(), sweep_duration=1.0, env=None):
             _stop(proc)
     if result.get('error'):
         raise RuntimeError(result['error'])
-    out = {}
-    for name in names:
-        measured = result['targets'][name]
-        sustained = [p['rate_hz'] for p in measured['sweep']
-                     if p['lost'] == 0 and p['p99_ms'] < 2.0]
-        out[name] = {'latency': _summary(measured['phases'][0]),
-                     'slice_p99_ms': measured['phases'][0]['slice_p99_ms'],
-                     'sweep': [_summary(p) | {'rate_hz': p['rate_hz']}
-                               for p in measured['sweep']],
-                     'max_rate_hz': max(sustained) if sustained else 0.0}
-    return out
+    return {name: _target_summary(result['targets'][name]) for name in names}
+
+
+def _target_summary(measured):
+    # One target of a latency run: the window, its slices, the rate sweep and the highest
+    # rate sustained without loss at p99 < 2 ms.
+    sustained = [p['rate_hz'] for p in measured['sweep'] if p['lost'] == 0 and p['p99_ms'] < 2.0]
+    return {'latency': _summary(measured['phases'][0]),
+            'slice_p99_ms': measured['phases'][0]['slice_p99_ms'],
+            'sweep': [_summary(p) | {'rate_hz': p['rate_hz']} for p in measured['sweep']],
+            'max_rate_hz': max(sustained) if sustained else 0.0}
 
 
 # ------------------------------------------------------------------------------ fidelity
@@ -578,15 +578,7 @@ def two_hosts_latency(cell, window, *, sweep=(), sweep_duration=1.0, env=None):
     if result.get('error'):
         raise RuntimeError(result['error'])
     out = {'link': {key: after[key] - before[key] for key in after}, 'shm_segments': shm}
-    for name in hosts:
-        measured = result['targets'][name]
-        sustained = [p['rate_hz'] for p in measured['sweep']
-                     if p['lost'] == 0 and p['p99_ms'] < 2.0]
-        out[name] = {'latency': _summary(measured['phases'][0]),
-                     'slice_p99_ms': measured['phases'][0]['slice_p99_ms'],
-                     'sweep': [_summary(p) | {'rate_hz': p['rate_hz']}
-                               for p in measured['sweep']],
-                     'max_rate_hz': max(sustained) if sustained else 0.0}
+    out.update({name: _target_summary(result['targets'][name]) for name in hosts})
     return out
 
 
