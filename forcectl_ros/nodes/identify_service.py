@@ -36,7 +36,7 @@ from std_srvs.srv import Trigger
 
 from ..base.errors import ForceCtlError
 from ..base.jsonio import to_json
-from ..design.documents import IDENTIFIED_KEYS, identification_summary, refusal_document
+from ..design.identified import IDENTIFIED_KEYS, identification_summary, refusal_document
 from ..runtime.excitation import Excitation, ExcitationSettings
 from ..runtime.fit_process import identify_loop_in_process
 

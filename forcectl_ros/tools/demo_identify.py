@@ -26,7 +26,8 @@ import time
 
 from .demo_phase import Phase, Row, relative_tolerance
 
-__all__ = ['IDENTIFY', 'CONTROLLER_OVERRIDES', 'DESIGN_OVERRIDES', 'SENSOR_NOISE', 'TOLERANCES']
+__all__ = ['IDENTIFY', 'CONTROLLER_OVERRIDES', 'DESIGN_OVERRIDES', 'SENSOR_NOISE', 'TOLERANCES',
+           'plant_of_sim']
 
 CONTROLLER_OVERRIDES = ('identify.apply:=true', 'identify.robot_model:=euler',
                         'identify.bit_time:=0.04')
@@ -71,7 +72,7 @@ def _client(recorder, srv_type, name):
     return client
 
 
-def _plant_of_sim(recorder):
+def plant_of_sim(recorder):
     """Return sim_plant's ``plant.*`` and whether it runs in lockstep (its parameters)."""
     from rcl_interfaces.srv import GetParameters
 
@@ -91,7 +92,7 @@ def _run(ctx):
         recorder.set_parameters(recorder.controller_params, {'force_setpoint': f_d})
         recorder.wait_settled(ctx.timing.step, 3.0 * ctx.timing.step, 0.5, 0.2,
                               'the set-point', near=f_d)
-    ctx.facts['truth'], ctx.facts['lockstep'] = _plant_of_sim(recorder)
+    ctx.facts['truth'], ctx.facts['lockstep'] = plant_of_sim(recorder)
     # The sensor of the accuracy specification (and of any real cell) is noisy: the fit's
     # residual check compares the residual with the noise, which a noise-free sensor lacks.
     recorder.set_parameters(recorder.plant_params, {'sensor.noise_std': SENSOR_NOISE})
