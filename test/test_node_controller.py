@@ -105,7 +105,7 @@ def test_commands_equal_the_core_on_every_axis_sign_and_type(ros, axis, tangenti
     others = [a for a in 'xyz' if a not in (axis, tangential)]
     states = set()
     for k in range(400):
-        pressing = 30.0 + 25.0 * math.sin(k / 40.0)  # through approach into contact
+        pressing = 30.0 - 30.0 * math.cos(k / 40.0)  # from 0 N through approach into contact
         state, msg = loop.send({axis: sign * pressing, others[0]: 99.0})
         expected = loop.expect(pressing, k)
         assert state.vector.z == expected.normal
@@ -125,21 +125,23 @@ def test_commands_equal_the_core_on_every_axis_sign_and_type(ros, axis, tangenti
 
 
 def test_frame_mismatch_faults_and_reset_clears_it(ros):
+    # 3 N: pressing, below the contact threshold plus hysteresis, so the loop stays in
+    # approach (the filter starts at the first sample); the approach bound well away.
     loop = Loop(ros, {'autostart': True, 'sensor.frame_id': 'ft_sensor',
-                      'safety.wrench_timeout': 10.0})
+                      'safety.wrench_timeout': 10.0, 'safety.max_approach_distance': 0.05})
     for _ in range(5):
-        loop.send({'x': 10.0}, frame_id='ft_sensor')
+        loop.send({'x': 3.0}, frame_id='ft_sensor')
     assert loop.node.state == 'approach'
-    state, _ = loop.send({'x': 10.0}, frame_id='world')
+    state, _ = loop.send({'x': 3.0}, frame_id='world')
     assert loop.node.state == 'fault' and loop.node.supervisor.fault_name == 'frame_mismatch'
     assert state.vector.z == 0.0
     assert (loop.commands[-1].linear.x, loop.commands[-1].linear.y) == (0.0, 0.0)
-    state, _ = loop.send({'x': 10.0}, frame_id='ft_sensor')
+    state, _ = loop.send({'x': 3.0}, frame_id='ft_sensor')
     assert state.vector.z == 0.0 and loop.node.state == 'fault'
     reply = ros.call(Trigger, '/force_controller/reset', Trigger.Request())
     assert reply.success, reply.message
     assert loop.node.state == 'approach'
-    state, _ = loop.send({'x': 10.0}, frame_id='ft_sensor')
+    state, _ = loop.send({'x': 3.0}, frame_id='ft_sensor')
     assert state.vector.z > 0.0
 
 
@@ -196,9 +198,10 @@ def test_bad_and_duplicate_samples_hold_the_command_then_fault(ros):
 
 
 def test_silent_sensor_trips_the_watchdog_on_receive_time(ros):
-    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 0.05})
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 0.05,
+                      'safety.max_approach_distance': 0.05})   # 3 N: approach throughout
     for _ in range(10):
-        loop.send({'x': 10.0})
+        loop.send({'x': 3.0})
     count = len(loop.commands)
     ros.spin_until(lambda: loop.node.supervisor.fault_name == 'sensor_timeout', 5.0,
                    'sensor_timeout')
@@ -206,7 +209,7 @@ def test_silent_sensor_trips_the_watchdog_on_receive_time(ros):
     assert loop.commands[count].linear.x == 0.0
     assert all(c.linear.x == 0.0 for c in loop.commands[count:])
     # Fresh samples resume (not latched by default).
-    state, _ = loop.send({'x': 10.0})
+    state, _ = loop.send({'x': 3.0})
     assert loop.node.state == 'approach' and state.vector.z > 0.0
 
 
@@ -293,8 +296,8 @@ def test_unstamped_samples_fall_back_on_receive_time(ros):
     # (receive-time) intervals between the samples; Kp * e > 0 does not.
     loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 10.0, 'pid.kd': 0.0})
     msg = WrenchStamped()  # stamp 0: a driver that does not stamp its samples
-    msg.wrench.force.x = 10.0
     for n in range(1, 6):
+        msg.wrench.force.x = 0.0 if n == 1 else 10.0   # the filter starts at the first
         loop.wrench_pub.publish(msg)
         ros.spin_until(lambda n=n: loop.node.supervisor.status().samples >= n, 10.0,
                        f'unstamped sample {n}')

@@ -862,6 +862,37 @@ def test_no_trip_on_the_papers_scenarios(params, scenario, gains, extra):
     assert result.state[-1] == 'contact'
 
 
+@pytest.mark.parametrize('gains', [PD, PID], ids=['PD', 'PID'])
+@pytest.mark.parametrize('start_force', [50.0, 20.0, 80.0])
+def test_a_loop_started_in_contact_reads_the_force_it_has(params, gains, start_force):
+    # Enabled with the tool already pressing (autostart, a restart in contact), wired as the
+    # node wires it (no simulate() start state): the filter starts at the first sample. From
+    # 0 N the filter read a step and the law's derivative answered it: the 50 N start dipped
+    # to 25.5 N here (20 N: 16.4 N, 80 N: 41.6 N), and over DDS a node pushed to 106 N.
+    kp, kd, ki = (float(g) for g in gains)
+    q = params.replace(**{'plant.initial_penetration': start_force / params['plant.stiffness'],
+                          'pid.kp': kp, 'pid.kd': kd, 'pid.ki': ki})
+    sup = Supervisor(ForceControlLaw(ControlLawSettings.from_params(q)),
+                     SafetySettings.from_params(q))
+    plant = PlantSimulator.from_params(q, dt=DT)
+    sup.enable(True, 0.0)
+    command, forces, filtered = 0.0, [], []
+    for k in range(1500):
+        answer = sup.on_sample(plant.measured_force, k * DT, k * DT)
+        command = answer.normal if answer is not None else command
+        filtered.append(sup.status().filtered_force)
+        plant.step(command)
+        forces.append(plant.true_force)
+    assert sup.fault_name == '' and sup.state == 'contact'
+    assert filtered[0] == pytest.approx(start_force, abs=1e-9)
+    f_d = q['force_setpoint']
+    if start_force == f_d:      # at the equilibrium: nothing to do
+        assert max(abs(f - f_d) for f in forces) < 0.5
+    else:                       # a set-point step from an equilibrium (the PID: 24 %)
+        assert max(forces) < max(start_force, f_d) + 0.3 * abs(f_d - start_force)
+        assert forces[-1] == pytest.approx(f_d, abs=1.0)
+
+
 # ------------------------------------------------------------------------ property test
 LIMITS = dict(max_velocity=0.25, max_acceleration=50.0)
 events = st.lists(st.tuples(

@@ -11,7 +11,10 @@ the same thing, in the node and in the offline simulator.
 
 Behaviour
 ---------
-- Disabled (the start) or before the first sample: only zero commands.
+- Disabled (the start) or before the first sample: only zero commands.  The law's
+  filter starts at the first accepted sample (and again at the first fresh sample
+  after a ``sensor_timeout`` clears), not at 0 N: a controller started with the tool
+  already pressing reads the force it has, not a step from 0 N it would push against.
 - Stale sensor: no sample *fed the watchdog* for ``safety.wrench_timeout``
   (receive time; checked by :meth:`Supervisor.on_tick` and by every sample that
   does not feed it) -> fault ``sensor_timeout``, zero command; cleared by the next
@@ -1185,17 +1188,23 @@ class Supervisor:
             self._unfed[2] += 1
             self._check_stale(receive_time)
         raw = float(force)
+        first = self._last_raw is None
         self._last_raw = raw
         if self._tare_target:
             self._tare_feed(raw)
         force = raw - self._bias
+        if first:
+            # The filter starts at the first sample, not at 0 N: a controller that starts (or
+            # is enabled) with the tool already pressing would otherwise see a step from 0 N
+            # and answer it (50 N at start: a dip to 25.5 N offline, 106 N over DDS).
+            law.reset(filtered_force=force)
         # Commanded travel of the previous command over dt (approach bound, retract: signed);
         # _account counted it on the receive clock.
         self._travel += self._normal * dt
         if self._fault == 'sensor_timeout' and not s.latch_sensor_timeout and feeds:
             self._fault = ''
             self._fault_time = None
-            law.reset(filtered_force=law.filtered_force)
+            law.reset(filtered_force=force)   # from the fresh sample, not the stale filter
             self._detector.reset()
             self._clear_contact_timers()
             self._go(self._idle_state(), 'fresh force samples again', receive_time)

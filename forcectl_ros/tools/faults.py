@@ -1030,8 +1030,14 @@ def scenario_parameters(quick=False):
 
 
 def scenario_oscillation(quick=False):
-    """Gains scaled to 4x in the running loop: fault oscillation before |f - f_d| > limit."""
-    with Loop({'safety.allow_low_margin': True, 'diagnostics.rate': 50.0, **_LENIENT}) as loop:
+    """
+    Gains scaled to 4x in the running loop: fault oscillation before |f - f_d| > limit.
+
+    The sensor has 0.2 N of noise, as a real one: the loop starts at rest in contact, and an
+    unstable loop at an exact equilibrium with a noise-free sensor has nothing to grow from.
+    """
+    with Loop({'safety.allow_low_margin': True, 'diagnostics.rate': 50.0,
+               'sensor.noise_std': 0.2, **_LENIENT}) as loop:
         p = loop.params
         loop.run(0.2)
         loop.set_parameters({'pid.kp': 4 * p['pid.kp'], 'pid.kd': 4 * p['pid.kd'],
