@@ -118,6 +118,29 @@ def test_faults_from_statuses_count_what_cleared_between_two_of_them():
                          'message': 'real time: no command, holding still'}]
 
 
+@pytest.mark.parametrize(('late', 'at', 'attributed'), [
+    (0.337, 3.861, True),     # the plant's own timer held longer than the watchdog, then
+    (0.120, 3.861, False),    # shorter than the watchdog: not the cause
+    (0.337, 9.0, False),      # elsewhere in the run
+])
+def test_a_sensor_timeout_while_sim_plant_was_held_says_so(late, at, attributed):
+    from types import SimpleNamespace
+
+    from forcectl_ros.base.params import resolve
+    from forcectl_ros.tools.demo import _fault_rows
+
+    plant = {'node': '/sim_plant', 'name': 'sim_plant: simulation', 'level': 0,
+             'message': 'real time', 'sim_time': 5.0,
+             'values': {'largest_catch_up': f'{late:.6f}', 'largest_catch_up_at': f'{at:.6f}'}}
+    statuses = [_status(0, 1.0, 0), _status(2, 3.6, 1, 'sensor_timeout',
+                                            'no fresh force sample for 0.250 s'), plant]
+    recording = SimpleNamespace(diagnostics=statuses, params=resolve({}))
+    (row,) = _fault_rows(recording)
+    assert row.measured == 1.0 and row.verdict == 'FAIL'    # still a fault of the scenario
+    assert ("sim_plant's own timer ran 0.337 s late" in row.note) is attributed
+    assert 'sensor_timeout on /force_controller' in row.note
+
+
 @pytest.mark.ros
 def test_a_sensor_timeout_that_cleared_is_reported_from_diagnostics():
     from forcectl_ros.nodes.force_controller import ForceControllerNode

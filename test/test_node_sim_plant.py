@@ -131,3 +131,32 @@ def test_a_surface_switch_over_the_parameter_service_makes_no_force_step(ros):
     # 10 um per sample along surfaces of slope <= 2.52: at most 0.076 N per sample.
     assert max(steps) < 0.08, max(steps)
     assert node.plant.surface_offset == pytest.approx(before, abs=2e-4)
+
+
+def test_a_held_process_is_reported_as_its_timer_lateness(ros):
+    # The process held (a stall of the machine) for 0.3 s: the next tick catches up 300
+    # steps at once and publishes only the last few; /diagnostics says how late the timer ran.
+    import time
+
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    node, _ = _plant(ros, **{'diagnostics.rate': 20.0})
+    records = []
+    ros.client_node.create_subscription(DiagnosticArray, '/diagnostics', records.append, 10)
+    ros.spin_until(lambda: node.steps > 100, 10.0, '100 steps')
+    time.sleep(0.3)                      # nobody spins: the plant's process is held
+    ros.spin_until(lambda: node.steps > 500, 10.0, 'the catch-up')
+
+    def values():
+        for msg in reversed(records):
+            for status in msg.status:
+                pairs = {kv.key: kv.value for kv in status.values}
+                if 'largest_catch_up' in pairs:
+                    return pairs
+        return None
+
+    ros.spin_until(lambda: values() is not None
+                   and float(values()['largest_catch_up']) >= 0.29, 10.0, 'the lateness')
+    late, at = float(values()['largest_catch_up']), float(values()['largest_catch_up_at'])
+    assert 0.29 <= late < 1.0
+    assert late < at <= node.steps * 0.001 + 1e-9

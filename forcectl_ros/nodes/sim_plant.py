@@ -12,10 +12,12 @@ Clock
 -----
 Real time (default): a timer at ``sensor.rate`` advances the plant in fixed
 steps of ``1/sensor.rate`` until it has caught up with the steady clock and
-publishes each new sample (the last :data:`PUBLISH_BURST` of a late tick),
-stamped ``t0 + n/sensor.rate`` (ROS time of the start plus the simulated
-time).  A command older than ``command.timeout`` (receive time) counts as zero
-velocity, so a dead controller leaves the plant holding still.
+publishes each new sample (the last :data:`PUBLISH_BURST` of a late tick; the
+worst lateness is in ``/diagnostics``: ``largest_catch_up`` [s] ending at the
+simulated time ``largest_catch_up_at`` [s]), stamped ``t0 + n/sensor.rate`` (ROS
+time of the start plus the simulated time).  A command older than ``command.timeout``
+(receive time) counts as zero velocity, so a dead controller leaves the plant holding
+still.
 
 Surface
 -------
@@ -125,6 +127,8 @@ class SimPlantNode(Node):
         self._started = False
         self._last_publish_mono = 0.0
         self._rebases = 0
+        self._largest_catch_up = 0         # most steps one late tick had to take ...
+        self._largest_catch_up_step = 0    # ... and the step it ended at
         if self.lockstep:
             self._timer = self.create_timer(0.02, self._on_lockstep_timer)
         else:
@@ -203,6 +207,9 @@ class SimPlantNode(Node):
             v_normal = v_tangential = 0.0
         else:
             v_normal, v_tangential = self._v_normal, self._v_tangential
+        if behind > self._largest_catch_up:
+            self._largest_catch_up = behind
+            self._largest_catch_up_step = self.steps + behind
         step = self.plant.step
         for remaining in range(behind - 1, -1, -1):
             step(v_normal, v_tangential)
@@ -263,6 +270,10 @@ class SimPlantNode(Node):
             ('surface_x', f'{plant.surface_x:.9f}'),
             ('surface_offset', f'{plant.surface_offset:.9f}'),
             ('clock_rebases', str(self._rebases)),
+            # The timer's worst lateness: a tick that had to take n steps at once published
+            # only the last PUBLISH_BURST of them (the process was held, not the loop).
+            ('largest_catch_up', f'{self._largest_catch_up * self._dt_ns * 1e-9:.6f}'),
+            ('largest_catch_up_at', f'{self._largest_catch_up_step * self._dt_ns * 1e-9:.6f}'),
         ]
         status.values = [KeyValue(key=key, value=value) for key, value in values]
         msg = DiagnosticArray()

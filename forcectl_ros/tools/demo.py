@@ -879,10 +879,38 @@ def _split_faults(recording, phases=()):
     return [fault for fault in faults if fault not in expected], expected
 
 
+def _plant_stall(recording):
+    """``(seconds, simulated time)`` of sim_plant's most late tick (its /diagnostics), or None."""
+    for status in reversed(recording.diagnostics):
+        values = status['values']
+        if status['node'].endswith('sim_plant') and 'largest_catch_up' in values:
+            try:
+                return float(values['largest_catch_up']), float(values['largest_catch_up_at'])
+            except ValueError:
+                return None
+    return None
+
+
+def _stall_text(recording, faults):
+    # A sensor timeout while sim_plant's own timer was held that long: the machine stopped the
+    # simulated sensor (no sample published meanwhile), the controller reacted as it must.
+    stall = _plant_stall(recording)
+    timeout = max(_DEMO_WATCHDOG, float(recording.params['safety.wrench_timeout']))
+    if stall is None or stall[0] < timeout:
+        return ''
+    late, at = stall
+    if not any(fault['fault'] == 'sensor_timeout' and abs(fault['sim_time'] - at) <= 1.0
+               for fault in faults):
+        return ''
+    return (f"; sim_plant's own timer ran {late:.3f} s late (the tick ending at {at:.3f} s of "
+            'simulated time caught up at once and published only its last few steps): this '
+            'machine held the simulated sensor, the controller reacted as it must')
+
+
 def _fault_rows(recording, phases=()):
     faults, expected = _split_faults(recording, phases)
     heard = len(recording.diagnostics)
-    listing = '; '.join(_fault_text(fault) for fault in faults)
+    listing = '; '.join(_fault_text(fault) for fault in faults) + _stall_text(recording, faults)
     if expected:
         listing += ('; ' if listing else '') + 'expected (a phase trips on purpose): ' + \
             '; '.join(_fault_text(fault) for fault in expected)
