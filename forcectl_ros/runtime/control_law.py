@@ -19,7 +19,8 @@ continuous filter's at every sample one period later, and its gain is 1 at
 any ``dt``.  (The zero-order-hold form that uses ``f[k-1]`` adds a sample of
 lag: at 1 kHz it lowers the PD gain margin of the sampled loop from 3.18 to
 2.88; the paper's continuous value is 3.58.)  The filter starts at 0 like the
-paper's Simulink model (``reset(filtered_force)`` starts it elsewhere).
+paper's Simulink model (``reset(filtered_force)`` starts it elsewhere; the
+supervisor, and so the node, starts it at the first force sample).
 
 PID on ``e = f_d - f_filtered`` (control_toolbox vocabulary)::
 
