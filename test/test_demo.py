@@ -168,7 +168,8 @@ def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
         # sample for sample, is test_bag_recorder's; a loaded machine may drop some here)
         assert math.isfinite(rows[('identify', 'K from the MCAP bag offline')]['measured'])
     else:                                  # it says why, in the output and the document
-        assert 'demo: ~/identify did not succeed' in result.stdout
+        assert re.search(r'^demo \[ *[0-9.]+ s\]: ~/identify did not succeed: ', result.stdout,
+                         re.MULTILINE), result.stdout
         assert identify['attempts'][-1]['reason']
     assert (out / 'bag' / 'metadata.yaml').exists() and list((out / 'bag').glob('*.mcap'))
 
