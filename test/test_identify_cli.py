@@ -144,6 +144,45 @@ def test_no_contact_is_exit_1(capsys, tmp_path):
     assert status == 1 and err.startswith('forcectl: error: identify: no contact')
 
 
+@pytest.fixture(scope='module')
+def session_csv(record, tmp_path_factory):
+    """Return a session: the same experiment on a 1 500 N/m part first, then the 3 000 one."""
+    params = load_parameters(None, ['sensor.noise_std=0.2', 'surface.profile=flat',
+                                    'plant.stiffness=1500'])
+    _, before = run_experiment(params)
+    shift = before.t[-1] + 0.001 - record.t[0]
+    rows = np.vstack([np.column_stack([before.t, before.command, before.force]),
+                      np.column_stack([record.t + shift, record.command, record.force])])
+    path = tmp_path_factory.mktemp('session') / 'session.csv'
+    np.savetxt(path, rows, delimiter=',', header='t,cmd_velocity,force', comments='',
+               fmt='%.17g')
+    return str(path), float(record.t[0] + shift), float(record.t[-1] + shift)
+
+
+def test_a_window_fits_the_experiment_of_a_longer_record(capsys, session_csv):
+    path, start, end = session_csv
+    status, out, _ = _run(capsys, 'identify', '--json', *SIM, '--csv', path)
+    whole = json.loads(out)      # two parts: refused, or a stiffness of neither
+    assert status == 1 or not whole['plant.stiffness'] == pytest.approx(3000.0, rel=0.03)
+    doc = _doc(capsys, '--csv', path, '--start', f'{start:.6f}', '--end', f'{end:.6f}')
+    assert doc['plant.stiffness'] == pytest.approx(3000.0, rel=0.03)
+    assert doc['plant.delay'] == pytest.approx(0.008, abs=0.0005)
+    assert doc['source']['window'] == pytest.approx([start, end], abs=1.5e-3)   # a sample
+    early = _doc(capsys, '--csv', path, '--end', f'{start - 0.01:.6f}')
+    assert early['plant.stiffness'] == pytest.approx(1500.0, rel=0.03)
+
+
+@pytest.mark.parametrize('window, message', [
+    (['--start', '30', '--end', '20'], '--end: must be after --start 30 s (got 20 s)'),
+    (['--start', '1e9'], '--start: the window holds 0 samples of the record (it spans 0.3'),
+    (['--end', 'nan'], '--end: must be a finite number of seconds (got nan)'),
+])
+def test_a_bad_window_is_exit_2_with_one_line(capsys, csv_file, window, message):
+    status, out, err = _run(capsys, 'identify', '--csv', csv_file, *window)
+    assert status == 2 and out == ''
+    assert err.startswith(f'forcectl: error: {message}') and err.count('\n') == 1
+
+
 @pytest.mark.parametrize('content, message', [
     (None, 'file not found'),
     ('time,v,f\n0,0,1\n', 'the header must name t,cmd_velocity,force (missing t, cmd_velocity'),

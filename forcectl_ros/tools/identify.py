@@ -21,9 +21,10 @@ import sys
 
 import numpy as np
 
-from ..base.errors import InfeasibleDesignError, RecordingError
+from ..base.errors import InfeasibleDesignError, ParameterError, RecordingError
 
-__all__ = ['add_arguments', 'run', 'read_csv', 'write_params_file', 'identify_record']
+__all__ = ['add_arguments', 'run', 'read_csv', 'select_window', 'write_params_file',
+           'identify_record']
 
 CSV_COLUMNS = ('t', 'cmd_velocity', 'force')
 
@@ -45,6 +46,12 @@ def add_arguments(parser):
                              'force_sign, identify.*, the gains judged on the identified plant')
     parser.add_argument('--set', metavar='KEY=VALUE', action='append', default=[],
                         help='override one parameter (repeatable; wins over --params)')
+    parser.add_argument('--start', metavar='SECONDS', type=float, default=None,
+                        help='fit only from this time of the record on [s] (the time axis of '
+                             'the record: the CSV t column, the bag from its first wrench '
+                             'sample; a bag of a whole session holds more than the experiment)')
+    parser.add_argument('--end', metavar='SECONDS', type=float, default=None,
+                        help='fit only up to this time of the record [s]')
     parser.add_argument('--relay', action='store_true',
                         help='also analyse the record as a relay experiment (default: when '
                              'identify.method is relay)')
@@ -56,6 +63,35 @@ def add_arguments(parser):
     parser.add_argument('--plot', metavar='FILE.png', default=None,
                         help='save measured vs fitted force')
     parser.add_argument('--json', action='store_true', help='print one JSON document on stdout')
+
+
+def select_window(t, command, force, start=None, end=None):
+    """
+    Keep the rows with ``start <= t <= end`` (``None``: no bound); return ``(t, command, force)``.
+
+    Raises
+    ------
+    ParameterError
+        For a non-finite bound, ``end <= start``, or a window that holds fewer than 10
+        samples of the record (naming ``--start`` / ``--end`` and the record's span).
+    """
+    for key, value in (('--start', start), ('--end', end)):
+        if value is not None and not math.isfinite(value):
+            raise ParameterError(key, f'must be a finite number of seconds (got {value!r})')
+    if start is not None and end is not None and not end > start:
+        raise ParameterError('--end', f'must be after --start {start:g} s (got {end:g} s)')
+    t = np.asarray(t, dtype=float)
+    keep = np.ones(t.shape, dtype=bool)
+    if start is not None:
+        keep &= t >= start
+    if end is not None:
+        keep &= t <= end
+    if np.count_nonzero(keep) < 10:
+        span = f'{t[0]:g} to {t[-1]:g} s' if t.size else 'empty'
+        key = '--start' if start is not None else '--end'
+        raise ParameterError(key, f'the window holds {np.count_nonzero(keep)} samples of the '
+                                  f'record (it spans {span})')
+    return t[keep], np.asarray(command)[keep], np.asarray(force)[keep]
 
 
 def read_csv(path):
@@ -315,6 +351,9 @@ def run(args):
     else:
         t, command, force = read_csv(args.csv)
         source = {'kind': 'csv', 'csv': os.path.abspath(args.csv), 'rows': int(len(t))}
+    if args.start is not None or args.end is not None:
+        t, command, force = select_window(t, command, force, args.start, args.end)
+        source['window'] = [float(t[0]), float(t[-1])]
     result, document = identify_record(t, command, force, params,
                                        relay=True if args.relay else None, source=source)
     status = 0
