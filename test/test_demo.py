@@ -4,6 +4,7 @@ import json
 import math
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -166,7 +167,16 @@ def test_demo_runs_the_scenario_and_every_row_passes(quick_demo):
         assert identify['design']['plant_from']['parameters']['plant.stiffness'] == found
         # read back from the bag offline (its agreement with what the nodes published,
         # sample for sample, is test_bag_recorder's; a loaded machine may drop some here)
-        assert math.isfinite(rows[('identify', 'K from the MCAP bag offline')]['measured'])
+        bag_row = rows[('identify', 'K from the MCAP bag offline')]
+        assert math.isfinite(bag_row['measured'])
+        # The row says how to make the same fit from the shell, and that command does.
+        shell = shlex.split(bag_row['note'].split('the same fit from the shell: ')[1])
+        assert shell[:3] == ['forcectl', 'identify', '--bag']
+        done = subprocess.run(_command(*shell[1:], '--json'), cwd=ROOT, capture_output=True,
+                              text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        assert json.loads(done.stdout)['plant.stiffness'] == pytest.approx(
+            bag_row['measured'], rel=1e-9)
     else:                                  # it says why, in the output and the document
         assert re.search(r'^demo \[ *[0-9.]+ s\]: ~/identify did not succeed: ', result.stdout,
                          re.MULTILINE), result.stdout

@@ -134,6 +134,13 @@ def _run(ctx):
     ctx.say("demo: stiffness adaptation: Table 1's PD over a "
             f'{k0:g} -> {HARD_STIFFNESS:g} -> {k0:g} N/m part, adapt.mode off, monitor, '
             'schedule')
+    statuses = _controller_status(recorder)
+    if statuses and statuses[-1]['values'].get('state') == 'fault':
+        # A fault an earlier phase left (it is in the faults row): the crossing needs the
+        # tool pressing, so clear it first instead of waiting for a tool that cannot move.
+        ctx.say(f"demo: the controller is in fault {statuses[-1]['values'].get('fault')} from "
+                'an earlier phase: reset, enable and press again first')
+        _recover(recorder)
     recorder.set_parameters(recorder.controller_params, {
         'pid.kp': float(params['pid.kp']), 'pid.kd': float(params['pid.kd']),
         'pid.ki': float(params['pid.ki']), 'adapt.mode': 'off',

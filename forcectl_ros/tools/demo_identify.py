@@ -167,19 +167,26 @@ def _bag_fit(recording, document):
     bag = recording.facts.get('bag')
     excitation = (document or {}).get('excitation') or {}
     if not bag or excitation.get('stamp_start') is None:
-        return None, 'no bag or no experiment window'
+        return None, 'no bag or no experiment window', ''
     params = recording.params.replace(**{'identify.robot_model': 'euler'})
     try:
         series = read_series(bag, cmd_topic='/force_controller/state',
                              axis=params['axis.normal'], force_sign=params['force_sign'])
     except Exception as error:  # noqa: BLE001 - a row, not a crash
-        return None, f'{bag}: {error}'
+        return None, f'{bag}: {error}', ''
     stamps = series.t + series.info['time_origin']
     window = ((stamps >= excitation['stamp_start'] - 1e-4)
               & (stamps <= excitation['stamp_end'] + 1e-4))
+    if int(window.sum()) < 10:
+        return None, 'the experiment window holds no samples of the bag', ''
     loop = identify_loop(series.t[window], series.command[window], series.force[window],
                          params)
-    return loop.fit, '' if loop.excited else loop.fit.reason
+    # The same fit from the shell: the window on the bag's own time axis, widened to 0.1 ms.
+    start = math.floor(series.t[window][0] * 1e4) / 1e4
+    end = math.ceil(series.t[window][-1] * 1e4) / 1e4
+    command = (f'forcectl identify --bag {bag} --cmd-topic /force_controller/state --set '
+               f'identify.robot_model=euler --start {start:.4f} --end {end:.4f}')
+    return loop.fit, '' if loop.excited else loop.fit.reason, command
 
 
 def _rows(recording):
@@ -225,10 +232,11 @@ def _rows(recording):
                         relative_tolerance(exact, tol['margin']),
                         reference_kind="the exact sampled loop on sim_plant's plant",
                         note='' if facts.get('lockstep') else _REAL_TIME_NOTE))
+    command = ''
     if not recording.facts.get('bag'):
         fit = None   # no bag (lockstep): no rows for it
     else:
-        fit, reason = _bag_fit(recording, document)
+        fit, reason, command = _bag_fit(recording, document)
     for key, attribute, label, unit, scale, tolerance in (
             ('plant.stiffness', 'stiffness', 'K from the MCAP bag offline', 'N/m', 1.0,
              relative_tolerance(truth['plant.stiffness'], tol['stiffness'])),
@@ -237,10 +245,13 @@ def _rows(recording):
             break
         value = getattr(fit, attribute) if fit is not None and fit.excited else None
         live = _identified(document, key)
+        note = reason or ('' if facts.get('lockstep') else _REAL_TIME_NOTE)
+        if command:
+            note += ('; ' if note else '') + f'the same fit from the shell: {command}'
         rows.append(Row('identify', label, unit, None if value is None else scale * value,
                         scale * truth[key], tolerance, reference_kind=_TRUTH,
                         others=() if live is None else (('~/identify', scale * live),),
-                        note=reason or ('' if facts.get('lockstep') else _REAL_TIME_NOTE)))
+                        note=note))
     design = facts.get('design')
     if design is not None and 'v_max' in design:
         from ..design.documents import design_summary
