@@ -198,7 +198,6 @@ def check_gain_margin(params, changed, reference=None):
                 f'design.min_gain_margin {limit:g} (set safety.allow_low_margin to accept it)')
 
 
-
 _SCHEDULE_KEYS = ('adapt.mode', 'adapt.reference_stiffness', 'adapt.max_scale',
                   'adapt.min_scale', 'adapt.min_stiffness', 'adapt.max_stiffness', *_MARGIN_KEYS)
 
@@ -253,8 +252,7 @@ def check_schedule_margin(params, changed, reference=None, adaptation=None):
         by_reference = k_ref / stiffness
         factor = max(params['adapt.max_scale'], by_reference)
         if factor > 1.0:
-            base = gains_from_params(params)
-            gains = type(base)(base.kp * factor, base.kd * factor, base.ki * factor)
+            gains = gains_from_params(params).scaled(factor)
             margin = stability_margins(plant_from_params(params), gains).gain_margin
             if not margin >= limit:
                 if by_reference >= params['adapt.max_scale']:
@@ -284,6 +282,7 @@ def check_schedule_margin(params, changed, reference=None, adaptation=None):
         f'the running gains would have a live gain margin {live:.3g} at the stiffness '
         f'estimate {estimate:.0f} N/m (gain scale {scale:.3g}), below design.min_gain_margin '
         f'{limit:g} (set safety.allow_low_margin to accept it)'))
+
 
 ENVELOPE = ('command.max_velocity', 'command.max_acceleration', 'safety.approach_velocity',
             'safety.wrench_timeout', 'safety.max_bad_samples', 'safety.sensor_range',

@@ -1302,7 +1302,7 @@ class Supervisor:
                        f'safety.pull_force_limit {s.pull_force_limit:g} N while pressing: '
                        'is force_sign or axis.normal wrong?', receive_time)
             return
-        confirmed = self._confirmed = False
+        self._confirmed = False
         if state == 'approach':
             enter = s.contact_threshold + s.contact_hysteresis
             if filtered > enter and force > enter:
@@ -1316,7 +1316,7 @@ class Supervisor:
         elif state == 'contact':
             if force >= s.contact_threshold:
                 self._restart_travel()        # contact confirmed by the force
-                confirmed = self._confirmed = True
+                self._confirmed = True
             self._contact_loss(force, filtered, now, receive_time)
             if excitation is not None or now < self._detector_hold_until:
                 # The excitation oscillates on purpose within its own, tighter force
@@ -1334,7 +1334,7 @@ class Supervisor:
                 if self._detector.feed(self._law.error, now, saturated):
                     self._trip('oscillation', self._detector.cause, receive_time)
                     return
-        if not confirmed and self.approach_travel > s.approach_limit:
+        if not self._confirmed and self.approach_travel > s.approach_limit:
             self._trip('no_contact', self._travel_text(force), receive_time)
 
     def _travel_text(self, force=None):

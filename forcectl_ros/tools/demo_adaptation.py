@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 
+from ..design.identified import IDENTIFIED_KEYS
 from .demo_identify import plant_of_sim
 from .demo_phase import DemoError, Phase, Row, relative_tolerance
 
@@ -40,7 +41,6 @@ _LEAD = 0.5          # the part starts this long ahead of the tool [s of travel]
 _HARD = 3.0          # length of the hard section [s of travel]
 _AFTER = 1.2         # run on this long after the part [s of travel]
 _DITHER = 0.02       # adapt.dither_amplitude in the schedule crossing [m/s]
-_PLANT_KEYS = ('plant.stiffness', 'plant.delay', 'plant.robot_time_constant')
 _RECOVERY_ROUNDS = 4  # reset + enable rounds after a trip of the crossing
 _RESET_TRIES = 20     # ~/reset tries 0.5 s (simulated) apart after a trip: 10 s
 
@@ -147,7 +147,7 @@ def _run(ctx):
         'force_setpoint': float(params['force_setpoint']), 'diagnostics.rate': _DIAGNOSTICS,
         # the configured plant, as offline: an earlier identify phase may have applied the
         # measured one (a delay 0.3 ms off biases the estimate by several per cent)
-        **{key: float(params[key]) for key in _PLANT_KEYS}})
+        **{key: float(params[key]) for key in IDENTIFIED_KEYS}})
     if 'ramp' not in ctx.all_facts:   # run on its own: the ramp under the tool, as offline
         recorder.set_parameters(recorder.plant_params, {
             'surface.slope': float(params['surface.slope']),

@@ -24,6 +24,7 @@ import json
 import math
 import time
 
+from ..design.identified import IDENTIFIED_KEYS
 from .demo_phase import Phase, Row, relative_tolerance
 
 __all__ = ['IDENTIFY', 'CONTROLLER_OVERRIDES', 'DESIGN_OVERRIDES', 'SENSOR_NOISE', 'TOLERANCES',
@@ -46,7 +47,6 @@ SENSOR_NOISE = 0.2
 """``sensor.noise_std`` the phase gives ``sim_plant`` first [N]: the condition the accuracy of
 identification is specified for; the fit compares its residual with the sensor noise."""
 
-_PLANT_KEYS = ('plant.stiffness', 'plant.delay', 'plant.robot_time_constant')
 _TRUTH = "sim_plant's own plant.* (read from it)"
 
 TOLERANCES = {'lockstep': {'stiffness': 0.03, 'delay_ms': 0.5, 'tau': 0.10, 'margin': 0.03},
@@ -77,9 +77,10 @@ def plant_of_sim(recorder):
     from rcl_interfaces.srv import GetParameters
 
     client = _client(recorder, GetParameters, '/sim_plant/get_parameters')
-    reply = recorder.call(client, GetParameters.Request(names=[*_PLANT_KEYS, 'lockstep']), 5.0,
-                          '/sim_plant/get_parameters')
-    values = {key: float(value.double_value) for key, value in zip(_PLANT_KEYS, reply.values)}
+    request = GetParameters.Request(names=[*IDENTIFIED_KEYS, 'lockstep'])
+    reply = recorder.call(client, request, 5.0, '/sim_plant/get_parameters')
+    values = {key: float(value.double_value)
+              for key, value in zip(IDENTIFIED_KEYS, reply.values)}
     return values, bool(reply.values[-1].bool_value)
 
 
@@ -163,6 +164,7 @@ def _bag_fit(recording, document):
     """Identify the experiment's window of the demo's bag (``~/state``: exact pairing)."""
     from ..analysis.identification import identify_loop
     from .bags import read_series
+    from .identify import select_window
 
     bag = recording.facts.get('bag')
     excitation = (document or {}).get('excitation') or {}
@@ -179,11 +181,12 @@ def _bag_fit(recording, document):
               & (stamps <= excitation['stamp_end'] + 1e-4))
     if int(window.sum()) < 10:
         return None, 'the experiment window holds no samples of the bag', ''
-    loop = identify_loop(series.t[window], series.command[window], series.force[window],
-                         params)
-    # The same fit from the shell: the window on the bag's own time axis, widened to 0.1 ms.
+    # The window on the bag's own time axis, widened to 0.1 ms, selected as forcectl identify
+    # --start/--end selects it: the command in the row makes the same fit from the shell.
     start = math.floor(series.t[window][0] * 1e4) / 1e4
     end = math.ceil(series.t[window][-1] * 1e4) / 1e4
+    loop = identify_loop(*select_window(series.t, series.command, series.force, start, end),
+                         params)
     command = (f'forcectl identify --bag {bag} --cmd-topic /force_controller/state --set '
                f'identify.robot_model=euler --start {start:.4f} --end {end:.4f}')
     return loop.fit, '' if loop.excited else loop.fit.reason, command
@@ -256,7 +259,7 @@ def _rows(recording):
     if design is not None and 'v_max' in design:
         from ..design.documents import design_summary
 
-        identified = {key: document[key] for key in _PLANT_KEYS}
+        identified = {key: document[key] for key in IDENTIFIED_KEYS}
         reference = design_summary(params.replace(**identified))
         used = (design.get('plant_from') or {}).get('parameters', {})
         rows.append(Row('identify', 'plant.stiffness force_design designed on', 'N/m',
