@@ -174,6 +174,88 @@ def test_scale_changes_are_bumpless_and_slew_limited():
     assert np.max(np.abs(np.diff(result.command))) <= 50.0 * 0.001 + 1e-12
 
 
+# ------------------------------------------------------------------ scale_speed
+@pytest.mark.parametrize('stiffness, dither', [(9000.0, 0.02), (15000.0, 0.0), (30000.0, 0.0)])
+def test_scale_speed_keeps_the_designed_ramp_error_on_a_harder_part(stiffness, dither):
+    # Keeping K_hat s constant keeps the margins, not the error: the PD's ramp error
+    # slope v / (kp s) grows with K.  With adapt.scale_speed the tool slows down with the
+    # scale and the error is the designed M / Kp again (analysis.speed, the paper's Eq.).
+    # 9 000 N/m leaves the loop stable (no ringing to see): the dither measures it.
+    from forcectl_ros.analysis.disturbance import ramp_steady_state_error
+    from forcectl_ros.analysis.speed import ramp_rate
+
+    part = ['surface.stiffness_positions=[0.02]', f'surface.stiffness_values=[{stiffness:g}]']
+    # M / Kp; the ramp rises toward the robot, so f_d - F is negative (forcectl analyze)
+    designed = -ramp_steady_state_error(PidGains(0.004211, 0.001111), ramp_rate(0.314, 0.01))
+    assert designed == pytest.approx(-0.7457, abs=1e-4)
+    fixed = _run('schedule', f'adapt.dither_amplitude={dither:g}', part=part, duration=8.0)
+    slowed = _run('schedule', f'adapt.dither_amplitude={dither:g}', 'adapt.scale_speed=true',
+                  part=part, duration=8.0)
+    for result in (fixed, slowed):
+        assert _first_fault(result) is None
+        assert result.true_stiffness[-1] == stiffness      # the tool is on the hard part
+        assert result.gain_scale[-1] == pytest.approx(3000.0 / stiffness, rel=0.06)
+    ratio = stiffness / 3000.0
+    last = slice(-1000, None)
+    assert np.mean(fixed.error[last]) == pytest.approx(designed * ratio, rel=0.1)
+    assert np.mean(slowed.error[last]) == pytest.approx(designed, rel=0.1)
+    assert np.all(fixed.tangential_command[last] == 0.01)
+    assert slowed.tangential_command[-1] == pytest.approx(0.01 * slowed.gain_scale[-1],
+                                                          rel=0.01)
+
+
+@pytest.mark.parametrize('degree', [1, 3])
+def test_the_information_bound_is_the_spread_of_the_efficient_estimate(degree):
+    # Second method: for this linear Gaussian model, least squares with the surface
+    # polynomial as a nuisance is efficient; its spread over 4000 noise draws is the bound.
+    from forcectl_ros.tools.adaptcases import stiffness_information_bound
+
+    rng = np.random.default_rng(5)
+    t = np.arange(300) * 1e-3
+    ringing = 2e-6 * np.exp(t / 0.08) * np.sin(2.0 * np.pi * 9.0 * t)
+    x = ringing + 3e-3 * t                               # a loop ringing up on a ramp
+    stiffness, noise = 15000.0, 0.2
+    bound = stiffness_information_bound(x, stiffness, noise, degree=degree)
+    basis = np.column_stack([x, np.vander(np.linspace(-1.0, 1.0, t.size), degree + 1)])
+    surface = 40.0 + 2e3 * t + (5e3 * t ** 3 if degree == 3 else 0.0)
+    forces = (stiffness * x + surface)[:, None] + noise * rng.standard_normal((t.size, 4000))
+    estimates = np.linalg.lstsq(basis, forces, rcond=None)[0][0]
+    assert np.mean(estimates) == pytest.approx(stiffness, rel=0.01)
+    assert np.std(estimates) / stiffness == pytest.approx(bound, rel=0.05)
+    assert 0.005 < bound < 0.5                           # a bound that says something
+    assert stiffness_information_bound(np.zeros(10), stiffness, noise) == math.inf
+
+
+def test_scale_speed_moves_the_tool_only_in_schedule():
+    part = ['surface.stiffness_positions=[0.02]', 'surface.stiffness_values=[15000]']
+    monitor = _run('monitor', 'adapt.scale_speed=true', part=part, duration=4.0)
+    assert np.max(monitor.tangential_command) == 0.01
+    assert monitor.adaptation.speed_factor == 1.0
+    assert monitor.stiffness_estimate[-1] == pytest.approx(15000.0, rel=0.1)
+    # leaving schedule on a running controller gives the task speed back (rate-limited)
+    params = resolve({'adapt.mode': 'schedule', 'adapt.scale_speed': True})
+    law = ForceControlLaw(ControlLawSettings.from_params(params))
+    supervisor = Supervisor(law, SafetySettings.from_params(params))
+    adaptation = attach(supervisor, AdaptSettings.from_params(params))
+    adaptation._estimator.value = 12000.0            # as if it had seen a 4x stiffer part
+    supervisor.enable(True)
+    for k in range(5000):        # the speed follows the scale with a 0.5 s time constant
+        command = supervisor.on_sample(50.0, k * 0.001, k * 0.001)
+    assert command.state == 'contact'
+    assert adaptation.speed_factor == pytest.approx(0.25, rel=1e-3)
+    assert command.tangential == pytest.approx(0.0025, rel=1e-3)
+    # switched off: back to the task speed along the same first order, not in one step
+    attach(supervisor, AdaptSettings.from_params(params.replace(**{'adapt.scale_speed': False})))
+    for k in range(5000, 5500):
+        command = supervisor.on_sample(50.0, k * 0.001, k * 0.001)
+    assert command.tangential == pytest.approx(0.01 - 0.0075 * math.exp(-1.0), rel=1e-3)
+    # leaving schedule: the task speed (and the configured gains) at once
+    attach(supervisor, AdaptSettings.from_params(params.replace(**{'adapt.mode': 'monitor'})))
+    for k in range(5500, 5510):
+        command = supervisor.on_sample(50.0, k * 0.001, k * 0.001)
+    assert command.tangential == 0.01
+
+
 def test_attach_and_detach_give_the_configured_gains_back():
     params = resolve({'adapt.mode': 'schedule'})
     law = ForceControlLaw(ControlLawSettings.from_params(params))
@@ -207,6 +289,16 @@ def test_attach_and_detach_give_the_configured_gains_back():
 def test_bad_adapt_values_are_refused_with_one_line_naming_the_key(values, key, rule):
     with pytest.raises(ParameterError, match=rf'^{key}: .*{rule}'):
         resolve(values)
+
+
+@pytest.mark.parametrize('value', [2, 'maybe', 1.0])
+def test_scale_speed_takes_a_boolean_only(value):
+    from forcectl_ros.base.errors import ParameterTypeError
+
+    with pytest.raises(ParameterTypeError, match=r'^adapt.scale_speed: must be true or false'):
+        resolve({'adapt.scale_speed': value})
+    with pytest.raises(ParameterError, match=r'^adapt.scale_speed: must be true or false'):
+        AdaptSettings(mode='schedule', scale_speed=value)
 
 
 @pytest.mark.parametrize('fields, key', [

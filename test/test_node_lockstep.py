@@ -76,8 +76,10 @@ class Recorder:
         self.adaptation[int(round((stamp - self.adapt_epoch) * 1000.0))] = tuple(msg.data)
 
 
-ADAPTIVE = {  # the paper's PD meets a 15 000 N/m region 5 mm after contact, noise 0.2 N
+ADAPTIVE = {  # the paper's PD meets a 15 000 N/m region 5 mm after contact, noise 0.2 N;
+    # the tool slows down with the gain scale (its y over DDS is the offline one)
     'adapt.mode': 'schedule', 'adapt.dither_amplitude': 0.02, 'sensor.noise_std': 0.2,
+    'adapt.scale_speed': True,
     'sensor.seed': 3, 'surface.stiffness_positions': [0.005],
     'surface.stiffness_values': [15000.0]}
 
@@ -136,6 +138,7 @@ def test_lockstep_force_trace_equals_simulate(changes):
         assert offline.true_stiffness[-1] == 15000.0
         assert offline.stiffness_estimate[-1] == pytest.approx(15000.0, rel=0.05)
         assert offline.gain_scale[-1] < 0.25 and not any(offline.fault)
+        assert offline.tangential_command[-1] < 0.6 * 0.01   # slowed down on the hard part
         return
     # A real run, not a trivial one: a gentle approach, then contact and the force at f_d.
     assert offline.state[0] == 'approach' and offline.state[-1] == 'contact'

@@ -107,11 +107,19 @@ def test_step_matches_python_control_on_a_high_order_pade_model(name):
     gains = TABLE1[name]
     t, measured = closed_loop_step(PAPER, gains, 50.0, 2.0, signal='measured')
     _, true = closed_loop_step(PAPER, gains, 50.0, 2.0, signal='true')
-    loop = loop_transfer_function(PAPER, gains, pade_order=8)
+    # The reference is built in state space, factor by factor: the product of the order-8
+    # Pade polynomial with the loop's as one transfer function is ill-conditioned (its step
+    # response depends on the machine's floating point to 0.1 N for the PID).
     num, den = control.pade(0.008, 8)
-    feedback_path = control.tf([1.0], [0.05, 1.0]) * control.tf(num, den)
-    forward = control.tf(3000.0 * np.array([gains.kd, gains.kp, gains.ki]),
-                         [0.05, 1.0, 0.0, 0.0])             # K Gc G
+    feedback_path = control.ss(control.tf([1.0], [0.05, 1.0])) * control.ss(
+        control.tf(num, den))
+    forward = control.ss(control.tf(3000.0 * np.array([gains.kd, gains.kp, gains.ki]),
+                                    [0.05, 1.0, 0.0, 0.0]))   # K Gc G
+    loop = forward * feedback_path
+    # the package's transfer function is that loop (its frequency response is well posed)
+    omega = np.array([1.0, 10.0, 30.0, 66.0])
+    package = loop_transfer_function(PAPER, gains, pade_order=8)
+    assert_allclose(package(1j * omega), loop(1j * omega).ravel(), rtol=1e-8)
     t_ref = t[::10]
     ref_measured = control.forced_response(control.feedback(loop, 1), t_ref,
                                            50.0 * np.ones_like(t_ref)).outputs

@@ -151,16 +151,19 @@ def _pade_metrics(gains, settling_time, order=6):
     """
     Overshoot [%] and 2 % settling time [s] of the measured-force step, independently.
 
-    python-control: L = K Gc G G_LP with an order-6 Pade delay (8 is ill-conditioned here), the
-    closed loop L/(1 + L), its step response on a 0.2 ms grid; metrics computed here.
+    python-control: L = K Gc G G_LP with an order-6 Pade delay, the closed loop L/(1 + L), its
+    step response on a 0.2 ms grid; metrics computed here.  The loop is a product of state-space
+    factors: as one transfer function the Pade polynomial times the loop's is ill-conditioned
+    (its settling time moved by 5 ms between machines; in state space orders 4, 6 and 8 agree).
     """
     import control
 
     s = control.tf('s')
     num, den = control.pade(PAPER.delay, order)
-    loop = (PAPER.stiffness * (gains.kd * s ** 2 + gains.kp * s + gains.ki)
-            / (s ** 2 * (PAPER.robot_time_constant * s + 1.0)
-               * (PAPER.filter_time_constant * s + 1.0)) * control.tf(num, den))
+    loop = control.ss(PAPER.stiffness * (gains.kd * s ** 2 + gains.kp * s + gains.ki)
+                      / (s ** 2 * (PAPER.robot_time_constant * s + 1.0)
+                         * (PAPER.filter_time_constant * s + 1.0))) * control.ss(
+        control.tf(num, den))
     t = np.arange(0.0, 3.0 * settling_time + 1.0, 2e-4)
     _, y = control.step_response(control.feedback(loop, 1), t)
     outside = np.nonzero(np.abs(y - 1.0) > 0.02)[0]

@@ -293,6 +293,10 @@ _SPECS = [
     _p('adapt.dither_ripple', float, 0.007,
        'Force ripple the dither amplitude is regulated to, as a fraction of force_setpoint '
        '[-].', gt=0.0, le=0.01, scopes=_CA),
+    _p('adapt.scale_speed', bool, False,
+       'In schedule, move along the surface at task.tangential_velocity times the gain scale '
+       '(at most 1): on a part k times stiffer the tool goes k times slower and the force '
+       'error the surface causes stays the designed one.', scopes=_CA),
     _p('adapt.observer_threshold', float, 1.5,
        'Force amplitude at the phase-crossover frequency that counts as incipient '
        'oscillation [N].', gt=0.0, scopes=_CA),

@@ -249,6 +249,7 @@ def _adaptation_document(result):
             'uncertainty': status.uncertainty,
             'gain_margin_live': status.gain_margin_live,
             'phase_margin_live': status.phase_margin_live,
+            'speed_factor': status.speed_factor,
             'observer_firings': status.observer_firings,
             'updates': status.updates,
             'warning': status.warning,

@@ -753,6 +753,7 @@ class ForceControllerNode(Node):
                 ('stiffness_trusted', str(adaptation.trusted).lower()),
                 ('stiffness_uncertainty', f'{adaptation.uncertainty:.6g}'),
                 ('gain_scale', f'{adaptation.gain_scale:.6g}'),
+                ('speed_factor', f'{adaptation.speed_factor:.6g}'),
                 ('gain_margin_live', f'{adaptation.gain_margin_live:.6g}'),
                 ('phase_margin_live', f'{adaptation.phase_margin_live:.6g}'),
                 ('observer_amplitude', f'{adaptation.observer_amplitude:.6g}'),

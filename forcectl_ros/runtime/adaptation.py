@@ -69,6 +69,7 @@ from .control_law import _finite
 from .stiffness import StiffnessEstimator
 
 __all__ = [
+    'SPEED_TIME_CONSTANT',
     'MODES',
     'AdaptSettings',
     'LoopTables',
@@ -96,6 +97,11 @@ _REGULATE_EVERY = 8              # samples between two corrections of the dither
 _CAP = 1.25                      # dither at most this times the model's amplitude
 _RELAX = 0.25                    # back-off relaxes at this times adapt.scale_rate_up
 _TABLE_POINTS = 161
+
+SPEED_TIME_CONSTANT = 0.5
+"""Time constant of the speed factor's approach to the gain scale (``adapt.scale_speed``) [s]:
+a step of the tool's speed on a ramp or a wave is a step of the surface's normal velocity,
+which the band-passed estimate would see as motion of its own."""
 
 
 def _check(key, value, rule, ok):
@@ -132,6 +138,8 @@ class AdaptSettings:
         Stability observer threshold [N].
     backoff_factor : float
         Observer back-off factor [-].
+    scale_speed : bool
+        In ``schedule``, the tangential velocity follows the gain scale (at most 1).
     robot_time_constant, delay, stiffness, filter_time_constant : float
         The configured plant (``plant.*``, ``filter.time_constant``) [s], [s], [N/m], [s].
     kp, kd, ki : float
@@ -163,6 +171,7 @@ class AdaptSettings:
     dither_ripple: float = 0.007
     observer_threshold: float = 1.5
     backoff_factor: float = 0.5
+    scale_speed: bool = False
     robot_time_constant: float = 0.05
     delay: float = 0.008
     stiffness: float = 3000.0
@@ -239,6 +248,9 @@ class AdaptSettings:
                                  f'(got {self.dither_amplitude!r})')
         if self.kp == 0.0 and self.kd == 0.0 and self.ki == 0.0:
             raise ParameterError('pid.kp', 'pid.kp, pid.kd and pid.ki must not all be 0')
+        if not isinstance(self.scale_speed, bool):
+            raise ParameterError('adapt.scale_speed',
+                                 f'must be true or false (got {self.scale_speed!r})')
 
     @classmethod
     def from_params(cls, params, **overrides):
@@ -273,6 +285,8 @@ class AdaptSettings:
             key = f'adapt.{name}'
             if key in params:
                 values[name] = float(params[key])
+        if 'adapt.scale_speed' in params:
+            values['scale_speed'] = params['adapt.scale_speed']
         values.update(overrides)
         return cls(**values)
 
@@ -475,6 +489,9 @@ class AdaptationStatus:
         The least-squares value [N/m] (``nan`` without data).
     gain_scale : float
         Scale on all gains [-] (1 in ``monitor``).
+    speed_factor : float
+        Factor on ``task.tangential_velocity`` [-] (the gain scale, at most 1, with
+        ``adapt.scale_speed`` in ``schedule``; else 1).
     backoff : float
         Observer back-off factor in the scale [-].
     gain_margin_live, phase_margin_live : float
@@ -495,6 +512,7 @@ class AdaptationStatus:
     uncertainty: float
     raw_estimate: float
     gain_scale: float
+    speed_factor: float
     backoff: float
     gain_margin_live: float
     phase_margin_live: float
@@ -588,6 +606,7 @@ class Adaptation:
         self._s = None
         self.dither = 0.0
         self._scale = 1.0
+        self._speed = 1.0
         self._backoff = 1.0
         self._applied = None
         self._law_settings = None
@@ -647,6 +666,7 @@ class Adaptation:
         self._down = math.exp(-settings.scale_rate_down * period)
         self._up = math.exp(settings.scale_rate_up * period)
         self._relax = math.exp(_RELAX * settings.scale_rate_up * period)
+        self._speed_gain = 1.0 - math.exp(-period / SPEED_TIME_CONSTANT)
         self._k_warn = settings.stiffness * tables.gain_margin / settings.min_gain_margin
         self._dither_on = settings.dither_amplitude > 0.0 and settings.force_setpoint > 0.0
         self._ripple_target = settings.dither_ripple * settings.force_setpoint
@@ -690,6 +710,19 @@ class Adaptation:
     def gain_scale(self):
         """Scale applied to all gains [-] (1 unless scheduling)."""
         return self._scale if self._s.mode == 'schedule' else 1.0
+
+    @property
+    def speed_factor(self):
+        """
+        Factor on ``task.tangential_velocity`` [-].
+
+        With ``adapt.scale_speed`` in ``schedule`` it follows the gain scale, at most 1
+        (first order, :data:`SPEED_TIME_CONSTANT`): the ramp's error ``slope v / (kp s)``
+        and the slow sine's ``A w / (kp s)`` stay those of the designed loop on any
+        stiffness the schedule follows.  With ``adapt.scale_speed`` switched off it returns
+        to 1 along the same first order; outside ``schedule`` it is 1.
+        """
+        return self._speed if self._s.mode == 'schedule' else 1.0
 
     @property
     def warning(self):
@@ -799,6 +832,13 @@ class Adaptation:
         schedule = s.mode == 'schedule'
         if schedule:
             self._schedule(law)
+            # with adapt.scale_speed the speed follows the scale; switched off, it returns
+            # to the task speed along the same first order (no step of the surface's rate)
+            target = (self._scale if self._scale < 1.0 else 1.0) if s.scale_speed else 1.0
+            if target != self._speed:
+                self._speed += self._speed_gain * (target - self._speed)
+                if abs(target - self._speed) < 1e-9:
+                    self._speed = target
         self._check_margin(time, schedule)
 
     def _dither_target(self):
@@ -930,6 +970,7 @@ class Adaptation:
         self._applied = None
         self._law_settings = None
         self._scale = 1.0
+        self._speed = 1.0
         self._backoff = 1.0
 
     # --------------------------------------------------------------- status
@@ -939,7 +980,8 @@ class Adaptation:
         return AdaptationStatus(
             mode=self._s.mode, stiffness_estimate=est.value, trusted=est.trusted,
             uncertainty=est.uncertainty, raw_estimate=est.raw, gain_scale=self.gain_scale,
-            backoff=self._backoff, gain_margin_live=self.gain_margin_live(),
+            speed_factor=self.speed_factor, backoff=self._backoff,
+            gain_margin_live=self.gain_margin_live(),
             phase_margin_live=self.phase_margin_live(),
             observer_amplitude=self._observer.amplitude, dither_amplitude=self.dither_amplitude,
             dither_ripple=self._ripple.amplitude, warning=self.warning,

@@ -1243,6 +1243,8 @@ class Supervisor:
         if state == 'contact':
             normal = u
             target = s.tangential_velocity
+            if adapt is not None:
+                target *= adapt.speed_factor    # adapt.scale_speed: slower on a harder part
             if excitation is not None and excitation.active and \
                     excitation.settings.hold_tangential:
                 target = 0.0

@@ -392,6 +392,7 @@ def _simulation_rows(doc):
                  ('  gain scale', doc['gain_scale'], ''),
                  ('  live gain margin', adaptation['gain_margin_live'], ''),
                  ('  live phase margin', adaptation['phase_margin_live'], 'deg'),
+                 ('  speed factor', adaptation['speed_factor'], ''),
                  ('  warnings', len(adaptation['events']) or 'none', '')]
         rows += [(f"  {event['kind']} at {_fmt(event['time'])} s", event['message'], '')
                  for event in adaptation['events'][:20]]

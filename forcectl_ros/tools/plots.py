@@ -667,6 +667,11 @@ def adaptation_figure(runs, *, title=None, window=None):
         scale = run.get('scale')
         if scale is not None:
             ax_s.plot(t, scale, color='tab:purple', linewidth=1.2, label='gain scale')
+        speed = run.get('speed')
+        if speed is not None:
+            ax_s.plot(t, speed, color='tab:green', linewidth=1.0, linestyle='--',
+                      label='speed / task speed')
+            ax_s.legend(fontsize='x-small', loc='lower right')
         ax_s.set_ylim(0.0, 1.1 * max(1.0, float(np.nanmax(scale)) if scale is not None
                                      and len(scale) else 1.0))
         for time, text in run.get('marks', ()):
@@ -702,7 +707,8 @@ def adaptation_runs(results):
     Turn ``{mode: SimulationResult}`` into the ``runs`` of :func:`adaptation_figure`.
 
     The marks are the first supervisor fault and the first ``low_margin`` or observer
-    warning of the adaptation.
+    warning of the adaptation.  A run whose tool slowed down (``adapt.scale_speed``) also
+    gets its tangential speed over the task speed (the run's highest).
     """
     runs = []
     for mode, result in results.items():
@@ -715,9 +721,15 @@ def adaptation_runs(results):
         if warnings:
             marks.append((warnings[0].time, 'WARN ' + ('low margin' if warnings[0].kind ==
                                                        'low_margin' else 'ringing')))
+        tangential = np.asarray(result.tangential_command, dtype=float)
+        task = float(np.max(tangential)) if tangential.size else 0.0
+        speed = None
+        if task > 0.0 and result.adaptation is not None and \
+                result.adaptation.speed_factor < 1.0 - 1e-9:
+            speed = tangential / task
         runs.append({'label': f'adapt.mode: {mode}', 't': result.t,
                      'force': result.true_force, 'setpoint': float(result.setpoint[-1]),
                      'true_stiffness': result.true_stiffness,
                      'estimate': result.stiffness_estimate, 'scale': result.gain_scale,
-                     'marks': marks})
+                     'speed': speed, 'marks': marks})
     return runs

@@ -46,6 +46,11 @@ FIGURES = (
                             'monitor warns before the trip, schedule rides through (its PD ramp '
                             'error grows with the stiffness, docs/adaptation.md); true force, '
                             'true and estimated stiffness, gain scale.'),
+    ('adaptation_speed.png', 'adapt.scale_speed (docs/adaptation.md): the same part and PD, '
+                             'schedule with the dither, at the task speed (the ramp error grows '
+                             'fivefold on the hard section) and with the tool slowing down with '
+                             'the gain scale (the designed 0.75 N error on the hard section '
+                             'too, at a fifth of the speed until the estimate comes back).'),
     ('identification_fit.png', 'Identification: the force measured during the ~/identify '
                                'experiment on the simulated loop (sensor noise 0.2 N, 5 s '
                                'PRBS) against the fitted model, and the residual.'),
@@ -497,6 +502,17 @@ def _adaptation_figure(ctx, name):
         plots.adaptation_runs(runs), window=(2.0, 9.0),
         title="The paper's PD crossing a 3 000 -> 15 000 -> 3 000 N/m part (ramp, 0.01 m/s, "
               'noise 0.2 N, dither 0.7 % of f_d)')
+
+
+@_builds('adaptation_speed.png')
+def _adaptation_speed_figure(ctx, name):
+    from . import plots
+    from .adaptcases import speed_runs
+
+    return plots.adaptation_figure(
+        plots.adaptation_runs(speed_runs('PD', 'ramp', seed=1)), window=(2.0, 20.0),
+        title="The paper's PD, schedule with the dither, on the 3 000 -> 15 000 -> 3 000 N/m "
+              'part (ramp): task speed, and adapt.scale_speed')
 
 
 @_builds('identification_fit.png')
