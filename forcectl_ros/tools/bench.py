@@ -328,7 +328,8 @@ def _aligned(truth):
     keys = sorted(truth)
     start = next((k for k in keys if truth[k][1] > 0.0), None)
     if start is None:
-        raise RuntimeError('fidelity: the plant never moved (no command arrived)')
+        raise RuntimeError(f'fidelity: the plant never moved in the {len(keys)} samples '
+                           'recorded (no command arrived)')
     return {k - start: truth[k][0] for k in keys if k >= start}
 
 
@@ -470,7 +471,7 @@ def _ros_value(value):
 
 
 def two_hosts_loop(cell, duration, *, plant_values=None, controller_values=None, actions=(),
-                   state=False, robot_transport='default', env=None):
+                   state=False, robot_transport='default', env=None, from_motion=True):
     """
     Run the loop with sim_plant on the robot host and the controller on the other.
 
@@ -485,16 +486,23 @@ def two_hosts_loop(cell, duration, *, plant_values=None, controller_values=None,
     cell : forcectl_ros.tools.netns.Cell
         The two hosts.
     duration : float
-        Recording time after the enable [s].
+        Recording time after the enable [s] (with ``from_motion``: after the tool first moved).
     plant_values, controller_values : dict, optional
         ``sim_plant`` and ``force_controller`` parameters (e.g. ``{'plant.delay': 0.012}``).
     actions : sequence of tuple
-        ``(seconds after enable, {parameter: value})`` set on the controller during the run.
+        ``(seconds after enable, {parameter: value})`` set on the controller during the run
+        (with ``from_motion``: seconds after the tool first moved).
     state : bool
         Also record the controller's ``~/state`` and the plant's ``wrench`` (the command
         and the force per sample stamp, for identification).
     env : dict, optional
         Base environment (``ROS_DOMAIN_ID``).
+    from_motion : bool
+        Count ``duration`` and ``actions`` from the first truth sample in which the tool
+        moved (the recorder's ``--from-motion``): across the link the controller can answer
+        ``~/enable`` before its commands reach the plant, and a recording timed from the
+        enable held a plant that had not moved yet (a ``make test`` run: "the plant never
+        moved").
 
     Returns
     -------
@@ -522,6 +530,8 @@ def two_hosts_loop(cell, duration, *, plant_values=None, controller_values=None,
                                     *assignments({'surface.profile': 'flat',
                                                   **(plant_values or {})})], robot_env)
     options = ['--state', '--wrench'] if state else []
+    if from_motion:
+        options.append('--from-motion')
     for at, values in actions:
         options += ['--set-at', str(at), *[f'{k}={_ros_value(v)}' for k, v in values.items()]]
     try:
@@ -792,9 +802,9 @@ def two_hosts_added_delay(cell, *, extra_delay=ADDED_DELAY, transport_delay_ms=0
         keys = sorted(truth)
         t = np.array([truth[k][0] for k in keys])
         deviation = f_d + _SETPOINT_STEP - np.array([truth[k][1] for k in keys])
-        # The set-point step reached the controller about ``step`` s after the enable,
-        # when the recording began; the fit starts 0.1 s later.
-        begin = t[0] + step + 0.1
+        # The set-point step reached the controller about ``step`` s after the tool first
+        # moved (the recorder times the actions from there); the fit starts 0.1 s later.
+        begin = truth[_first_moving(truth)][0] + step + 0.1
         runs.append({'factor': factor, 'gain_scale': scale,
                      'growth_rate': _growth_rate(t, deviation, begin),
                      'offline_growth_rate': _offline_margin_run(loop, scale, gains, 2.0)})

@@ -639,7 +639,8 @@ def _recorder(options, ros_args):
         actions.append((float(at), values))
     result = record_truth(options.namespace, options.duration, enable=not options.no_enable,
                           samples=options.samples, state=options.state, wrench=options.wrench,
-                          actions=actions, timeout=options.timeout, args=ros_args)
+                          actions=actions, timeout=options.timeout, args=ros_args,
+                          from_motion=options.from_motion)
     return _emit(result)
 
 
@@ -692,6 +693,9 @@ def _parser():
                           metavar=('SECONDS', 'NAME=VALUE'),
                           help='set controller parameters this long after enable')
     recorder.add_argument('--no-enable', action='store_true', help='do not call ~/enable')
+    recorder.add_argument('--from-motion', action='store_true',
+                          help='count --duration and --set-at from the first sample in which '
+                               'the tool moved (DDS matching can delay the first command)')
     recorder.add_argument('--timeout', type=float, default=30.0, help='[s]')
     driver = sub.add_parser('driver', help='fixed-rate source and round-trip timer')
     driver.add_argument('--target', nargs=4, action='append', required=True,
