@@ -1437,30 +1437,56 @@ def _kill(proc):
     proc.wait(timeout=10)
 
 
+_PLANT_DEATH_ATTEMPTS = 3
+"""Runs of :func:`scenario_plant_death` whose loop faulted before the kill (a machine that
+held the plant process longer than the watchdog trips sensor_timeout first) are repeated."""
+
+
 def scenario_plant_death(quick=False):
-    """sim_plant (a process) is killed: the in-process controller goes to sensor_timeout."""
-    with Loop(controller=True, plant=False) as loop:
-        bound = _bound(loop, loop.params['safety.wrench_timeout'])
-        proc = _start_process('sim_plant', loop.namespace, ('surface.profile', 'flat'),
-                              ('plant.initial_penetration', 50.0 / 3000.0))
-        try:
-            started = loop.spin_until(lambda: len(loop.injector.commands) > 200, 20.0)
-            _kill(proc)
-            killed_t = time.monotonic()
+    """
+    sim_plant (a process) is killed: the in-process controller goes to sensor_timeout.
 
-            def timed_out():
-                return _first(loop.injector.commands, killed_t - 0.05,
-                              lambda c: c['fault'] == 'sensor_timeout' and c['normal'] == 0.0)
+    The kill comes after 200 commands of a loop in contact without a fault; a loop that
+    faulted before (its sensor_timeout latched then, not by the kill) is started again, at
+    most :data:`_PLANT_DEATH_ATTEMPTS` times, and the details say which faults came first.
+    """
+    early = []
+    for attempt in range(_PLANT_DEATH_ATTEMPTS):
+        with Loop(controller=True, plant=False) as loop:
+            bound = _bound(loop, loop.params['safety.wrench_timeout'])
+            proc = _start_process('sim_plant', loop.namespace, ('surface.profile', 'flat'),
+                                  ('plant.initial_penetration', 50.0 / 3000.0))
+            supervisor = loop.controller.supervisor
+            try:
+                started = loop.spin_until(
+                    lambda: len(loop.injector.commands) > 200 or supervisor.fault_name, 20.0)
+                fault_before = supervisor.fault_name
+                if fault_before and attempt + 1 < _PLANT_DEATH_ATTEMPTS:
+                    early.append(f'{fault_before}: {supervisor.status().reason}')
+                    continue
+                _kill(proc)
+                killed_t = time.monotonic()
 
-            loop.spin_until(timed_out, 1.0)
-            last = max((t for t in loop.injector.wrench_times if t <= killed_t), default=None)
-            rec = timed_out()
-            reactions = [rec['t'] - last] if rec and last else []
-            checks = {'loop_ran': started, 'sensor_timeout': bool(rec)}
-            return _result('plant_death', loop, 1, reactions, bound, checks,
-                           {'commands_before_kill': len(loop.injector.commands)})
-        finally:
-            _kill(proc)
+                def timed_out():
+                    return _first(loop.injector.commands, killed_t - 0.05,
+                                  lambda c: c['fault'] == 'sensor_timeout'
+                                  and c['normal'] == 0.0)
+
+                loop.spin_until(timed_out, 1.0)
+                last = max((t for t in loop.injector.wrench_times if t <= killed_t),
+                           default=None)
+                rec = timed_out()
+                reactions = [rec['t'] - last] if rec and last else []
+                checks = {'loop_ran': started and not fault_before, 'sensor_timeout': bool(rec)}
+                details = {'commands_before_kill': len(loop.injector.commands),
+                           'state_after': supervisor.state, 'fault_after': supervisor.fault_name}
+                if fault_before:
+                    details['fault_before_kill'] = fault_before
+                if early:
+                    details['faulted_before_the_kill_in_earlier_attempts'] = early
+                return _result('plant_death', loop, 1, reactions, bound, checks, details)
+            finally:
+                _kill(proc)
 
 
 def scenario_controller_death(quick=False):
