@@ -239,19 +239,24 @@ def test_scale_speed_moves_the_tool_only_in_schedule():
     adaptation = attach(supervisor, AdaptSettings.from_params(params))
     adaptation._estimator.value = 12000.0            # as if it had seen a 4x stiffer part
     supervisor.enable(True)
-    for k in range(5000):        # the speed follows the scale with a 0.5 s time constant
+    for k in range(5000):        # the speed follows the scale through two 0.15 s stages
         command = supervisor.on_sample(50.0, k * 0.001, k * 0.001)
     assert command.state == 'contact'
     assert adaptation.speed_factor == pytest.approx(0.25, rel=1e-3)
     assert command.tangential == pytest.approx(0.0025, rel=1e-3)
-    # switched off: back to the task speed along the same first order, not in one step
+    # switched off: back to the task speed along the same two stages, not in one step:
+    # 1 - (1 + t / tau) exp(-t / tau) of the way after t (critically damped)
     attach(supervisor, AdaptSettings.from_params(params.replace(**{'adapt.scale_speed': False})))
-    for k in range(5000, 5500):
+    for k in range(5000, 5010):
         command = supervisor.on_sample(50.0, k * 0.001, k * 0.001)
-    assert command.tangential == pytest.approx(0.01 - 0.0075 * math.exp(-1.0), rel=1e-3)
+    assert command.tangential < 0.0025 + 0.0075 * 0.005       # 10 ms: under 0.5 % of the way
+    for k in range(5010, 5300):
+        command = supervisor.on_sample(50.0, k * 0.001, k * 0.001)
+    assert command.tangential == pytest.approx(0.0025 + 0.0075 * (1.0 - 3.0 * math.exp(-2.0)),
+                                               rel=0.01)
     # leaving schedule: the task speed (and the configured gains) at once
     attach(supervisor, AdaptSettings.from_params(params.replace(**{'adapt.mode': 'monitor'})))
-    for k in range(5500, 5510):
+    for k in range(5300, 5310):
         command = supervisor.on_sample(50.0, k * 0.001, k * 0.001)
     assert command.tangential == 0.01
 

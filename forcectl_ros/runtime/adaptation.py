@@ -98,10 +98,11 @@ _CAP = 1.25                      # dither at most this times the model's amplitu
 _RELAX = 0.25                    # back-off relaxes at this times adapt.scale_rate_up
 _TABLE_POINTS = 161
 
-SPEED_TIME_CONSTANT = 0.5
-"""Time constant of the speed factor's approach to the gain scale (``adapt.scale_speed``) [s]:
-a step of the tool's speed on a ramp or a wave is a step of the surface's normal velocity,
-which the band-passed estimate would see as motion of its own."""
+SPEED_TIME_CONSTANT = 0.15
+"""Time constant of each of the two first-order stages through which the speed factor follows
+the gain scale (``adapt.scale_speed``) [s]: critically damped, so the tool's acceleration
+starts from zero.  A step of the tool's speed on a ramp or a wave is a step of the surface's
+normal velocity, which the band-passed estimate would see as motion of its own."""
 
 
 def _check(key, value, rule, ok):
@@ -606,7 +607,7 @@ class Adaptation:
         self._s = None
         self.dither = 0.0
         self._scale = 1.0
-        self._speed = 1.0
+        self._speed = self._speed_mid = 1.0
         self._backoff = 1.0
         self._applied = None
         self._law_settings = None
@@ -717,10 +718,10 @@ class Adaptation:
         Factor on ``task.tangential_velocity`` [-].
 
         With ``adapt.scale_speed`` in ``schedule`` it follows the gain scale, at most 1
-        (first order, :data:`SPEED_TIME_CONSTANT`): the ramp's error ``slope v / (kp s)``
-        and the slow sine's ``A w / (kp s)`` stay those of the designed loop on any
-        stiffness the schedule follows.  With ``adapt.scale_speed`` switched off it returns
-        to 1 along the same first order; outside ``schedule`` it is 1.
+        (two first-order stages, :data:`SPEED_TIME_CONSTANT`): the ramp's error
+        ``slope v / (kp s)`` and the slow sine's ``A w / (kp s)`` stay those of the designed
+        loop on any stiffness the schedule follows.  With ``adapt.scale_speed`` switched off
+        it returns to 1 the same way; outside ``schedule`` it is 1.
         """
         return self._speed if self._s.mode == 'schedule' else 1.0
 
@@ -832,13 +833,16 @@ class Adaptation:
         schedule = s.mode == 'schedule'
         if schedule:
             self._schedule(law)
-            # with adapt.scale_speed the speed follows the scale; switched off, it returns
-            # to the task speed along the same first order (no step of the surface's rate)
+            # with adapt.scale_speed the speed follows the scale through two first-order
+            # stages; switched off, it returns to the task speed the same way (no step of
+            # the surface's rate)
             target = (self._scale if self._scale < 1.0 else 1.0) if s.scale_speed else 1.0
-            if target != self._speed:
-                self._speed += self._speed_gain * (target - self._speed)
-                if abs(target - self._speed) < 1e-9:
-                    self._speed = target
+            if target != self._speed or self._speed_mid != target:
+                g = self._speed_gain
+                self._speed_mid += g * (target - self._speed_mid)
+                self._speed += g * (self._speed_mid - self._speed)
+                if abs(target - self._speed) < 1e-9 and abs(target - self._speed_mid) < 1e-9:
+                    self._speed = self._speed_mid = target
         self._check_margin(time, schedule)
 
     def _dither_target(self):
@@ -970,7 +974,7 @@ class Adaptation:
         self._applied = None
         self._law_settings = None
         self._scale = 1.0
-        self._speed = 1.0
+        self._speed = self._speed_mid = 1.0
         self._backoff = 1.0
 
     # --------------------------------------------------------------- status

@@ -1452,41 +1452,49 @@ def scenario_plant_death(quick=False):
     """
     early = []
     for attempt in range(_PLANT_DEATH_ATTEMPTS):
-        with Loop(controller=True, plant=False) as loop:
-            bound = _bound(loop, loop.params['safety.wrench_timeout'])
-            proc = _start_process('sim_plant', loop.namespace, ('surface.profile', 'flat'),
-                                  ('plant.initial_penetration', 50.0 / 3000.0))
-            supervisor = loop.controller.supervisor
-            try:
-                started = loop.spin_until(
-                    lambda: len(loop.injector.commands) > 200 or supervisor.fault_name, 20.0)
-                fault_before = supervisor.fault_name
-                if fault_before and attempt + 1 < _PLANT_DEATH_ATTEMPTS:
-                    early.append(f'{fault_before}: {supervisor.status().reason}')
-                    continue
-                _kill(proc)
-                killed_t = time.monotonic()
+        result = _plant_death_attempt(early, last=attempt + 1 == _PLANT_DEATH_ATTEMPTS)
+        if result is not None:
+            return result
+    raise AssertionError('unreachable: the last attempt always returns')
 
-                def timed_out():
-                    return _first(loop.injector.commands, killed_t - 0.05,
-                                  lambda c: c['fault'] == 'sensor_timeout'
-                                  and c['normal'] == 0.0)
 
-                loop.spin_until(timed_out, 1.0)
-                last = max((t for t in loop.injector.wrench_times if t <= killed_t),
-                           default=None)
-                rec = timed_out()
-                reactions = [rec['t'] - last] if rec and last else []
-                checks = {'loop_ran': started and not fault_before, 'sensor_timeout': bool(rec)}
-                details = {'commands_before_kill': len(loop.injector.commands),
-                           'state_after': supervisor.state, 'fault_after': supervisor.fault_name}
-                if fault_before:
-                    details['fault_before_kill'] = fault_before
-                if early:
-                    details['faulted_before_the_kill_in_earlier_attempts'] = early
-                return _result('plant_death', loop, 1, reactions, bound, checks, details)
-            finally:
-                _kill(proc)
+def _plant_death_attempt(early, last):
+    """One run of :func:`scenario_plant_death`; ``None`` if it faulted before the kill."""
+    with Loop(controller=True, plant=False) as loop:
+        bound = _bound(loop, loop.params['safety.wrench_timeout'])
+        proc = _start_process('sim_plant', loop.namespace, ('surface.profile', 'flat'),
+                              ('plant.initial_penetration', 50.0 / 3000.0))
+        supervisor = loop.controller.supervisor
+        try:
+            started = loop.spin_until(
+                lambda: len(loop.injector.commands) > 200 or supervisor.fault_name, 20.0)
+            fault_before = supervisor.fault_name
+            if fault_before and not last:
+                early.append(f'{fault_before}: {supervisor.status().reason}')
+                return None
+            _kill(proc)
+            killed_t = time.monotonic()
+
+            def timed_out():
+                return _first(loop.injector.commands, killed_t - 0.05,
+                              lambda c: c['fault'] == 'sensor_timeout' and c['normal'] == 0.0)
+
+            loop.spin_until(timed_out, 1.0)
+            last_sample = max((t for t in loop.injector.wrench_times if t <= killed_t),
+                              default=None)
+            rec = timed_out()
+            reactions = [rec['t'] - last_sample] if rec and last_sample else []
+            checks = {'loop_ran': bool(started) and not fault_before,
+                      'sensor_timeout': bool(rec)}
+            details = {'commands_before_kill': len(loop.injector.commands),
+                       'state_after': supervisor.state, 'fault_after': supervisor.fault_name}
+            if fault_before:
+                details['fault_before_kill'] = fault_before
+            if early:
+                details['faulted_before_the_kill_in_earlier_attempts'] = list(early)
+            return _result('plant_death', loop, 1, reactions, bound, checks, details)
+        finally:
+            _kill(proc)
 
 
 def scenario_controller_death(quick=False):
