@@ -254,7 +254,7 @@ def test_a_dead_node_is_named_with_its_last_lines(tmp_path):
         if process.poll() is None:
             process.kill()
             process.wait()
-    assert process.returncode == 1
+    assert process.returncode == 1, err[-3000:]
     assert 'Traceback' not in err.split('last lines of')[0]
     assert err.startswith('forcectl: error: demo: sim_plant exited with status -9; last lines '
                           f'of {tmp_path / "logs" / "sim_plant.log"}')

@@ -506,8 +506,13 @@ def _cmd_report(args):
 
 
 def _cmd_demo(args):
+    import faulthandler
+
     from .demo import run_demo
 
+    # The demo hosts rclpy in this process next to node processes it may lose: should the
+    # extension crash, the Python stacks of every thread go to stderr.
+    faulthandler.enable()
     return run_demo(args)
 
 

@@ -342,10 +342,13 @@ class _Recorder:
                         max(10.0, 6.0 * duration), what)
 
     def close(self):
-        if self.bag is not None:
-            self.bag.close()
+        # The spin thread first: the bag's close destroys its subscriptions, and destroying
+        # an entity while another thread waits on it in spin_once races in rclpy (the demo
+        # died with SIGSEGV in a full test run after a node process was killed under it).
         self._stop.set()
         self._thread.join(timeout=5.0)
+        if self.bag is not None:
+            self.bag.close()
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
 
