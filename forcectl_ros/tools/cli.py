@@ -511,8 +511,12 @@ def _cmd_demo(args):
     from .demo import run_demo
 
     # The demo hosts rclpy in this process next to node processes it may lose: should the
-    # extension crash, the Python stacks of every thread go to stderr.
-    faulthandler.enable()
+    # extension crash, the Python stacks of every thread go to stderr (when stderr is a
+    # file: not when a caller captures it in memory).
+    try:
+        faulthandler.enable()
+    except (OSError, ValueError):
+        pass
     return run_demo(args)
 
 
