@@ -64,6 +64,14 @@ def _machine_dependent(row, document):
     # watchdog is a sensor_timeout the demo reports (and fails on) as it should.
     if document['lockstep']:
         return False
+    # A sensor_timeout while sim_plant's own timer was held (the demo names it in the faults
+    # row and fails): the rows of the phase the machine held are the machine's too (a CI run:
+    # sim_plant held 0.34 s at the enable, the touch-down then peaked at 12.4 N, not 10 N).
+    stall = document.get('sensor_stall')
+    window = document['facts'].get(row['phase'], {})
+    if stall is not None and window.get('start', math.inf) - 1.0 <= stall['sim_time'] \
+            <= window.get('end', -math.inf) + 1.0:
+        return True
     if row['phase'] == 'identify':
         return row['quantity'] != 'plant.stiffness force_design designed on'
     # The same holds for the online estimate over DDS, which sees the loop as identification

@@ -127,7 +127,7 @@ def test_a_sensor_timeout_while_sim_plant_was_held_says_so(late, at, attributed)
     from types import SimpleNamespace
 
     from forcectl_ros.base.params import resolve
-    from forcectl_ros.tools.demo import _fault_rows
+    from forcectl_ros.tools.demo import _fault_rows, _sensor_stall
 
     plant = {'node': '/sim_plant', 'name': 'sim_plant: simulation', 'level': 0,
              'message': 'real time', 'sim_time': 5.0,
@@ -139,6 +139,10 @@ def test_a_sensor_timeout_while_sim_plant_was_held_says_so(late, at, attributed)
     assert row.measured == 1.0 and row.verdict == 'FAIL'    # still a fault of the scenario
     assert ("sim_plant's own timer ran 0.337 s late" in row.note) is attributed
     assert 'sensor_timeout on /force_controller' in row.note
+    # the same attribution, as demo.json's sensor_stall (test_demo reads it)
+    faults = [{'fault': 'sensor_timeout', 'sim_time': 3.6}]
+    assert _sensor_stall(recording, faults) == (
+        {'late_s': late, 'sim_time': at} if attributed else None)
 
 
 @pytest.mark.ros

@@ -894,20 +894,33 @@ def _plant_stall(recording):
     return None
 
 
-def _stall_text(recording, faults):
-    # A sensor timeout while sim_plant's own timer was held that long: the machine stopped the
-    # simulated sensor (no sample published meanwhile), the controller reacted as it must.
+def _sensor_stall(recording, faults):
+    """
+    ``{'late_s', 'sim_time'}`` when a sensor_timeout came while sim_plant's own timer was held.
+
+    A tick later than the watchdog, ending within 1 s of a sensor_timeout: the machine stopped
+    the simulated sensor (no sample published meanwhile), the controller reacted as it must.
+    ``None`` otherwise.
+    """
     stall = _plant_stall(recording)
     timeout = max(_DEMO_WATCHDOG, float(recording.params['safety.wrench_timeout']))
     if stall is None or stall[0] < timeout:
-        return ''
+        return None
     late, at = stall
     if not any(fault['fault'] == 'sensor_timeout' and abs(fault['sim_time'] - at) <= 1.0
                for fault in faults):
+        return None
+    return {'late_s': late, 'sim_time': at}
+
+
+def _stall_text(recording, faults):
+    stall = _sensor_stall(recording, faults)
+    if stall is None:
         return ''
-    return (f"; sim_plant's own timer ran {late:.3f} s late (the tick ending at {at:.3f} s of "
-            'simulated time caught up at once and published only its last few steps): this '
-            'machine held the simulated sensor, the controller reacted as it must')
+    return (f"; sim_plant's own timer ran {stall['late_s']:.3f} s late (the tick ending at "
+            f"{stall['sim_time']:.3f} s of simulated time caught up at once and published only "
+            'its last few steps): this machine held the simulated sensor, the controller '
+            'reacted as it must')
 
 
 def _fault_rows(recording, phases=()):
@@ -1204,6 +1217,7 @@ def run_demo(args):
                 'passed': not failed and failure is None,
                 'failed': [f'{row.phase}: {row.quantity}' for row in failed],
                 'faults': faults, 'expected_faults': expected_faults, 'warnings': warnings,
+                'sensor_stall': _sensor_stall(recording, faults),
                 'design': design,
                 'failure': str(failure) if failure is not None else None,
                 'samples': {'truth': int(len(truth)), 'state': int(len(state)),
