@@ -7,6 +7,7 @@ in test_node_lockstep.py (case PD-schedule).
 
 import re
 
+import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
@@ -127,6 +128,21 @@ def test_run_time_changes_are_judged_at_the_stiffness_estimate(mode, estimate, v
         check_schedule_margin(candidate, tuple(values), params, adaptation)
     check_schedule_margin(candidate.replace(**{'safety.allow_low_margin': True}),
                           tuple(values), params, adaptation)
+
+@pytest.mark.parametrize('mode', ['monitor', 'schedule'])
+def test_a_change_that_keeps_the_running_gains_is_never_refused(mode):
+    # "no lower than the live margin now" must hold for the same gains at any estimate: the
+    # two margins are computed in another order (a demo run was refused monitor -> off at
+    # 12 498 N/m on rounding; 16 of 2 000 estimates between 3 100 and 30 000 N/m were)
+    params = load_parameters(None, [f'adapt.mode={mode}'])
+    adaptation = Adaptation(AdaptSettings.from_params(params))
+    change = {'adapt.mode': 'off'} if mode == 'monitor' else {'adapt.max_scale': 1.0}
+    for estimate in np.linspace(3100.0, 30000.0, 2000):
+        adaptation._estimator.value = float(estimate)
+        if mode == 'schedule':
+            adaptation._scale = min(1.0, 3000.0 / float(estimate))
+        check_schedule_margin(params.replace(**change), tuple(change), params, adaptation)
+
 
 def test_sim_plant_refuses_a_bad_profile_at_run_time_and_applies_a_good_one(ros):
     node = ros.add(SimPlantNode(context=ros.context, parameter_overrides=[

@@ -275,7 +275,9 @@ def check_schedule_margin(params, changed, reference=None, adaptation=None):
         scale = min(max(settings.reference_stiffness / seen, settings.min_scale),
                     settings.max_scale)
     live = loop_tables(settings).gain_margin * stiffness / (estimate * scale)
-    if live >= limit or live >= adaptation.gain_margin_live():
+    # "no lower than now" up to rounding: the same gains computed in another order may come
+    # out an ulp lower (monitor -> off at 12 498 N/m was refused so in a demo run)
+    if live >= limit or live >= adaptation.gain_margin_live() * (1.0 - 1e-12):
         return
     key = relevant[0]
     raise ParameterError(key, (
