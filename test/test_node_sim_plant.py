@@ -6,6 +6,7 @@ PlantSimulator stepped offline with the same commands.
 """
 
 import math
+import time
 
 import pytest
 from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
@@ -85,11 +86,14 @@ def test_real_time_plant_holds_still_when_commands_stop(ros):
     ros.spin_until(lambda: node._command_sub.get_publisher_count() > 0, 10.0, 'matching')
     cmd = Twist()
     cmd.linear.x = 0.02
-    start = node.steps
-    while node.steps < start + 300:
+    # The robot follows the command (tau 50 ms: 0.015 m/s after about 0.1 s of it). Published
+    # every 5 ms until then: a process held longer than command.timeout on a loaded machine
+    # lets the plant zero the command meanwhile, so a fixed count of steps is no measure.
+    deadline = time.monotonic() + 10.0
+    while node.plant.normal_velocity <= 0.015 and time.monotonic() < deadline:
         pub.publish(cmd)
         ros.spin_for(0.005)
-    assert node.plant.normal_velocity > 0.01       # the robot follows the command
+    assert node.plant.normal_velocity > 0.015
     assert node.command_age() < 0.05
     # Silence: after command.timeout the plant treats the command as zero and stops.
     ros.spin_until(lambda: node.command_age() > 0.05 and node.plant.normal_velocity < 1e-6,
