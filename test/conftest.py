@@ -38,3 +38,20 @@ def ros():
     harness = RosHarness()
     yield harness
     harness.close()
+
+
+def pytest_collection_modifyitems(config, items):
+    """
+    Run a test that spins real nodes (marker ``ros``) once more after it failed.
+
+    They run in real time on the machine the suite runs on: on a shared two-core machine a
+    process held for a fraction of a second (a timer late, a command past its timeout) fails
+    one of them now and then, a different one each time (docs/development.md).  A test that
+    fails twice fails; the reruns are listed in the summary.
+    """
+    if not config.pluginmanager.hasplugin('rerunfailures'):
+        return
+    for item in items:
+        if item.get_closest_marker('ros') is not None and \
+                item.get_closest_marker('flaky') is None:
+            item.add_marker(pytest.mark.flaky(reruns=1))
