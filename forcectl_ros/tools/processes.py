@@ -88,6 +88,17 @@ def executable(name):
     return found
 
 
+def _die_with_parent():
+    """In the child before ``exec``: SIGTERM when the parent dies (Linux ``PR_SET_PDEATHSIG``)."""
+    try:
+        import ctypes
+
+        # PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
 @dataclass
 class NodeProcess:
     """
@@ -110,9 +121,12 @@ class NodeProcess:
     def start(self, env):
         """Start the process (new session: its own process group)."""
         self._log = open(self.log_path, 'w', encoding='utf-8')  # noqa: SIM115 - kept open
+        # Its own session (a Ctrl-C of the caller's terminal is the caller's to pass on), but
+        # it dies with the caller: a demo process that crashed left force_controller and
+        # design_service running for an hour, in its ROS domain, at 15 % of a core each.
         self.process = subprocess.Popen(self.command, stdout=self._log,
                                         stderr=subprocess.STDOUT, env=env,
-                                        start_new_session=True)
+                                        start_new_session=True, preexec_fn=_die_with_parent)
 
     def alive(self):
         """Return True while the process runs."""
