@@ -41,7 +41,6 @@ CONTROLLERS = {
 }
 """Table 1's PD (config/paper.yaml) and PID."""
 
-_ONSET_TO_PART = 2.0    # the part starts 2 s after the tangential motion reaches y = 0
 _BAND = 0.05            # |F_true - f_d| within 5 % of f_d
 _DURATION = 9.0
 _SLOW_DURATION = 12.0
@@ -111,7 +110,7 @@ class CaseResult:
 
 
 def case_parameters(controller='PD', surface='ramp', mode='schedule', *, dither=False,
-                    reference_stiffness=0.0, seed=1, noise=0.2, values=None, speed=None,
+                    reference_stiffness=0.0, seed=1, noise=0.2, values=None,
                     scale_speed=False, extra=()):
     """
     Return the parameter set of one case (config/paper.yaml plus the case's ``--set``).
@@ -134,9 +133,6 @@ def case_parameters(controller='PD', surface='ramp', mode='schedule', *, dither=
         ``sensor.noise_std`` [N].
     values : sequence of float, optional
         Stiffness values of the part instead of 15 000 and 3 000 [N/m].
-    speed : float, optional
-        ``task.tangential_velocity`` instead of the file's 0.01 m/s [m/s]; the part's
-        positions move with it so that the changes stay at :data:`CHANGES`.
     scale_speed : bool
         ``adapt.scale_speed`` (the tool slows down with the gain scale) on the shorter
         hard section :data:`SLOW_PART`.
@@ -151,11 +147,6 @@ def case_parameters(controller='PD', surface='ramp', mode='schedule', *, dither=
         part[0] = SLOW_PART[0]
     if values is not None:
         part[1] = 'surface.stiffness_values=[' + ', '.join(f'{v:g}' for v in values) + ']'
-    if speed is not None:
-        onset = CHANGES[0] - _ONSET_TO_PART
-        part[0] = ('surface.stiffness_positions=['
-                   + ', '.join(f'{speed * (time - onset):.9g}' for time in CHANGES) + ']')
-        part.append(f'task.tangential_velocity={speed:.9g}')
     assignments = [*part, *CONTROLLERS[controller], f'adapt.mode={mode}',
                    f'sensor.noise_std={noise:g}', f'sensor.seed={seed}',
                    f'adapt.dither_amplitude={0.02 if dither else 0.0:g}',
@@ -185,7 +176,7 @@ def change_times(result):
 
 
 def measure(controller='PD', surface='ramp', mode='schedule', *, dither=False,
-            reference_stiffness=0.0, seed=1, values=None, speed=None, scale_speed=False):
+            reference_stiffness=0.0, seed=1, values=None, scale_speed=False):
     """
     Run one case and return its :class:`CaseResult`.
 
@@ -196,7 +187,7 @@ def measure(controller='PD', surface='ramp', mode='schedule', *, dither=False,
     """
     params = case_parameters(controller, surface, mode, dither=dither,
                              reference_stiffness=reference_stiffness, seed=seed, values=values,
-                             speed=speed, scale_speed=scale_speed)
+                             scale_speed=scale_speed)
     from ..runtime.simulation import simulate
 
     result = simulate(params, surface, _SLOW_DURATION if scale_speed else _DURATION,
@@ -340,15 +331,10 @@ def speed_runs(controller='PD', surface='ramp', seed=1, duration=20.0):
     Both on :data:`PART` with the dither, long enough for the slowed tool to leave the
     hard section and the estimate to come back.
     """
-    runs = {}
-    for label, scale_speed in (('schedule, task speed', False),
-                               ('schedule, adapt.scale_speed', True)):
-        params = case_parameters(controller, surface, 'schedule', dither=True, seed=seed,
-                                 extra=(PART[0], f'adapt.scale_speed={str(scale_speed).lower()}'))
-        from ..runtime.simulation import simulate
-
-        runs[label] = simulate(params, surface, duration, supervised=True)
-    return runs
+    return {label: run_case(controller, surface, 'schedule', duration=duration, dither=True,
+                            seed=seed, scale_speed=scale_speed, extra=(PART[0],))
+            for label, scale_speed in (('schedule, task speed', False),
+                                       ('schedule, adapt.scale_speed', True))}
 
 
 def _span(values, digits=2, percent=False):
