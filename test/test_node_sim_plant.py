@@ -13,6 +13,7 @@ from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
 from node_harness import parameter
 from std_msgs.msg import Float64MultiArray
 
+from forcectl_ros.analysis.command_lag import command_lag
 from forcectl_ros.base.params import resolve
 from forcectl_ros.nodes.msgs import SENSOR_QOS, STATE_QOS
 from forcectl_ros.nodes.sim_plant import TRUTH_FIELDS, SimPlantNode
@@ -74,9 +75,18 @@ def test_lockstep_samples_equal_the_plant_stepped_offline(ros, axis, tangential,
         assert truth == {'time': k * 1_000_000 * 1e-9, 'true_force': offline.true_force,
                          'measured_force': offline.measured_force, 'x': offline.x,
                          'y': offline.y, 'surface_x': offline.surface_x,
-                         'stiffness': offline.active_stiffness}
+                         'stiffness': offline.active_stiffness,
+                         'stamp': msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
+                         # the command that made this sample: the answer to the one before
+                         'command_normal': velocity(k - 1)[0] if k else 0.0}
         offline.step(*velocity(k))
     assert truths[0].layout.dim[0].label == ','.join(TRUTH_FIELDS)
+    # Lockstep applies each command in the step after its sample: no lag; every step known but
+    # samples 0 and 1 (no command yet, and the zero answer to sample 0: zeros are left out).
+    stamps = [msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 for msg in wrenches[:300]]
+    lag = command_lag([t.data[7] for t in truths[:300]], [t.data[8] for t in truths[:300]],
+                      stamps, [velocity(k)[0] for k in range(300)], 1e-3)
+    assert (lag.mean, lag.largest, lag.matched, lag.steps) == (0.0, 0.0, 298, 300)
     assert truths[0].data[1] == pytest.approx(15.0)  # 0.005 m pressed in at 3000 N/m
 
 

@@ -12,12 +12,12 @@ Clock
 -----
 Real time (default): a timer at ``sensor.rate`` advances the plant in fixed
 steps of ``1/sensor.rate`` until it has caught up with the steady clock and
-publishes each new sample (the last :data:`PUBLISH_BURST` of a late tick; the
-worst lateness is in ``/diagnostics``: ``largest_catch_up`` [s] ending at the
-simulated time ``largest_catch_up_at`` [s]), stamped ``t0 + n/sensor.rate`` (ROS
-time of the start plus the simulated time).  A command older than ``command.timeout``
-(receive time) counts as zero velocity, so a dead controller leaves the plant holding
-still.
+publishes each new sample (the last :data:`PUBLISH_BURST` of a late tick on ``wrench``,
+the last :data:`TRUTH_BURST` on ``~/truth``; the worst lateness is in ``/diagnostics``:
+``largest_catch_up`` [s] ending at the simulated time ``largest_catch_up_at`` [s]),
+stamped ``t0 + n/sensor.rate`` (ROS time of the start plus the simulated time).  A
+command older than ``command.timeout`` (receive time) counts as zero velocity, so a dead
+controller leaves the plant holding still.
 
 Surface
 -------
@@ -49,16 +49,23 @@ from .ros_params import NodeParameters
 from .runner import run
 
 __all__ = ['SimPlantNode', 'main', 'NODE_NAME', 'TRUTH_FIELDS', 'READ_ONLY',
-           'LOCKSTEP_RESEND', 'MAX_CATCH_UP_STEPS', 'PUBLISH_BURST']
+           'LOCKSTEP_RESEND', 'MAX_CATCH_UP_STEPS', 'PUBLISH_BURST', 'TRUTH_BURST']
 
 NODE_NAME = 'sim_plant'
 
-TRUTH_FIELDS = ('time', 'true_force', 'measured_force', 'x', 'y', 'surface_x', 'stiffness')
+TRUTH_FIELDS = ('time', 'true_force', 'measured_force', 'x', 'y', 'surface_x', 'stiffness',
+                'stamp', 'command_normal')
 """Layout of ``~/truth`` ``data``: simulated time [s] since the start, true contact force [N],
 sensor force (delayed, biased, noisy, before ``force_sign``) [N], normal position x [m]
 (positive into the surface), tangential position y [m], surface unevenness x_d(y) [m]
 (positive toward the robot), contact stiffness under the tool [N/m]
-(``surface.stiffness_*``)."""
+(``surface.stiffness_*``), the header stamp of the ``wrench`` sample of this step [s]
+(``sec + 1e-9 nanosec``), and the normal velocity command the step applied [m/s] (before
+``force_sign``, positive into the surface; 0 when the command had timed out).  The last two
+tell when each command took effect: matched with the controller's ``~/state`` (the stamp of
+the sample each command answers, and the command), they measure the samples the transport
+and the scheduling add to ``plant.delay`` in real time
+(:func:`forcectl_ros.analysis.command_lag.command_lag`)."""
 
 READ_ONLY = ('sensor.rate', 'lockstep', 'command.stamped', 'axis.normal', 'axis.tangential',
              'force_sign', 'plant.delay', 'plant.initial_penetration', 'sensor.seed',
@@ -74,6 +81,10 @@ MAX_CATCH_UP_STEPS = 1000
 PUBLISH_BURST = 5
 """Real time: a late tick publishes the samples of its last this-many steps (a sensor
 delivers every sample; older ones of a long stall would only be stale)."""
+
+TRUTH_BURST = 100
+"""Real time: a late tick publishes ``~/truth`` for its last this-many steps (the record of
+what the plant did, including the steps whose samples a late tick did not send)."""
 
 
 class SimPlantNode(Node):
@@ -119,6 +130,7 @@ class SimPlantNode(Node):
         # State of the loop.
         self.steps = 0                     # plant steps taken (sample index)
         self.commands_received = 0
+        self._applied_normal = 0.0         # normal velocity the last step applied
         self._v_normal = 0.0
         self._v_tangential = 0.0
         self._last_command_ns = None       # steady clock
@@ -178,6 +190,7 @@ class SimPlantNode(Node):
         if self.lockstep and self._started:
             self.plant.step(self._v_normal, self._v_tangential)
             self.steps += 1
+            self._applied_normal = self._v_normal
             self._publish()
 
     def _on_lockstep_timer(self):
@@ -211,29 +224,37 @@ class SimPlantNode(Node):
             self._largest_catch_up = behind
             self._largest_catch_up_step = self.steps + behind
         step = self.plant.step
+        self._applied_normal = v_normal
         for remaining in range(behind - 1, -1, -1):
             step(v_normal, v_tangential)
             self.steps += 1
             if remaining < PUBLISH_BURST:
                 self._publish()
+            elif remaining < TRUTH_BURST:
+                self._publish_truth()
         self._started = True
 
     def _publish(self):
+        self._wrench_pub.publish(self._writer.fill(
+            self.plant.measured_force, self._t0_ros_ns + self.steps * self._dt_ns))
+        self._publish_truth()
+        self._last_publish_mono = time.monotonic()
+
+    def _publish_truth(self):
         plant = self.plant
         steps = self.steps
-        measured = plant.measured_force
-        self._wrench_pub.publish(
-            self._writer.fill(measured, self._t0_ros_ns + steps * self._dt_ns))
+        stamp_ns = self._t0_ros_ns + steps * self._dt_ns
         data = self._truth.data
         data[0] = steps * self._dt_ns * 1e-9
         data[1] = plant.true_force
-        data[2] = measured
+        data[2] = plant.measured_force
         data[3] = plant.x
         data[4] = plant.y
         data[5] = plant.surface_x
         data[6] = plant.active_stiffness
+        data[7] = stamp_ns // 1_000_000_000 + (stamp_ns % 1_000_000_000) * 1e-9
+        data[8] = self._applied_normal
         self._truth_pub.publish(self._truth)
-        self._last_publish_mono = time.monotonic()
 
     # ------------------------------------------------------------ diagnostics
     def command_age(self):

@@ -370,10 +370,10 @@ class BagRecorder:
 
     A guest on the caller's node: it creates one ``raw=True`` subscription per topic and
     writes each serialized message with the time it reached the process (rmw's
-    ``received_timestamp``, as ``ros2 bag record`` does; the node's clock if missing)
-    through rosbags' writer.  The subscription's reliability follows the publishers' (reliable
-    when every publisher is, best effort otherwise), so it matches sensor drivers and the
-    nodes alike.
+    ``received_timestamp``, as ``ros2 bag record`` does; the node's clock if missing, or
+    when ``arrival_stamps`` is false) through rosbags' writer.  The subscription's
+    reliability follows the publishers' (reliable when every publisher is, best effort
+    otherwise), so it matches sensor drivers and the nodes alike.
 
     Parameters
     ----------
@@ -386,9 +386,14 @@ class BagRecorder:
     storage : {'mcap', 'sqlite3'}
     depth : int
         Queue depth of the subscriptions.
+    arrival_stamps : bool
+        Stamp each message with rmw's ``received_timestamp`` (the callbacks take the message
+        info).  False: with the node's clock when the callback runs, for rclpy's
+        EventsExecutor, which in rclpy 7.1.6 cannot pass the message info to a raw
+        subscription (``SystemError: null argument to internal routine``).
     """
 
-    def __init__(self, node, path, topics, *, storage='mcap', depth=1000):
+    def __init__(self, node, path, topics, *, storage='mcap', depth=1000, arrival_stamps=True):
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         if storage not in STORAGES:
@@ -408,6 +413,7 @@ class BagRecorder:
         self.counts = {}
         self._subscriptions = []
         self._clock = node.get_clock()
+        self._arrival_stamps = bool(arrival_stamps)
         for topic, msgtype in topics.items():
             self.add(topic, msgtype, depth=depth)
 
@@ -435,20 +441,24 @@ class BagRecorder:
     def _writer_for(self, connection, name):
         clock = self._clock
 
-        def on_message(data, info):
-            # the time the message reached this process (rmw's received_timestamp, as
-            # ros2 bag records it): the order of arrival, not the order the executor ran the
-            # callbacks in (which mixes topics of a burst)
-            stamp = info.get('received_timestamp') if isinstance(info, dict) else None
-            if not stamp:
-                stamp = clock.now().nanoseconds
+        def write(data, stamp):
             with self._lock:
                 if self._closed:
                     return
                 self._writer.write(connection, int(stamp), data)
                 self.counts[name] += 1
 
-        return on_message
+        def on_message(data, info):
+            # the time the message reached this process (rmw's received_timestamp, as
+            # ros2 bag records it): the order of arrival, not the order the executor ran the
+            # callbacks in (which mixes topics of a burst)
+            stamp = info.get('received_timestamp') if isinstance(info, dict) else None
+            write(data, stamp or clock.now().nanoseconds)
+
+        def on_message_now(data):
+            write(data, clock.now().nanoseconds)
+
+        return on_message if self._arrival_stamps else on_message_now
 
     def close(self):
         """Stop recording and finish the bag (``metadata.yaml``); safe to call twice."""

@@ -125,17 +125,18 @@ class _Recorder:
         from geometry_msgs.msg import Vector3Stamped
         from rcl_interfaces.msg import ParameterEvent
         from rcl_interfaces.srv import SetParameters, SetParametersAtomically
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import qos_profile_parameter_events
         from std_msgs.msg import Float64MultiArray
         from std_srvs.srv import SetBool, Trigger
 
         from ..nodes.msgs import STATE_QOS
+        from ..nodes.runner import EXECUTOR_ENV
 
         self.processes = processes
         self.node = Node('forcectl_demo', context=context)
         self.truth = []     # (time, true_force, measured_force, x, y, surface_x, recv)
+        self.applied = []   # (stamp, command_normal) of ~/truth: when each command acted
         self.state = []     # (stamp, filtered_force, error, command, recv)
         self.diagnostics = []   # dicts: node, name, level, message, values, receive, sim_time
         self.parameter_events = []   # (receive, node, {name: value}) of changed parameters
@@ -154,16 +155,29 @@ class _Recorder:
         self.plant_params = self.node.create_client(SetParametersAtomically,
                                                     '/sim_plant/set_parameters_atomically')
         self.design = self.node.create_client(Trigger, '/force_design/design')
+        # rclpy's EventsExecutor, as the 1 kHz nodes spin (FORCECTL_EXECUTOR=single: the
+        # SingleThreadedExecutor): this recorder takes about 4 000 messages a second, and
+        # with the SingleThreadedExecutor it used 82-87 % of a core on the two-core machine,
+        # beside the nodes at about 45 % each: the loop then waited for a core, and the
+        # commands reached sim_plant 1.0-1.7 samples late on average. In lockstep the loop
+        # outruns this recorder (gaps in ~/truth), so the demo's rows are judged on the
+        # real-time run.
+        events = os.environ.get(EXECUTOR_ENV, 'events') == 'events'
         self.bag = None
         if bag is not None:   # the run as a rosbag2 (MCAP) bag
             from .bags import BagRecorder
 
-            self.bag = BagRecorder(self.node, bag, bag_topics)
-        # The SingleThreadedExecutor: rclpy 7.1.6's EventsExecutor fails on the bag's raw
-        # subscriptions (SystemError: null argument to internal routine in spin_once). In
-        # lockstep the loop outruns this recorder (gaps in ~/truth), so the demo's rows are
-        # judged on the real-time run.
-        self.executor = SingleThreadedExecutor(context=context)
+            # The EventsExecutor cannot pass a raw subscription its message info: the bag
+            # is stamped when each callback runs.
+            self.bag = BagRecorder(self.node, bag, bag_topics, arrival_stamps=not events)
+        if events:
+            from rclpy.experimental import EventsExecutor
+
+            self.executor = EventsExecutor(context=context)
+        else:
+            from rclpy.executors import SingleThreadedExecutor
+
+            self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -186,6 +200,8 @@ class _Recorder:
         data = msg.data
         self.truth.append((data[0], data[1], data[2], data[3], data[4], data[5],
                            time.monotonic()))
+        if len(data) > 8:
+            self.applied.append((data[7], data[8]))
 
     def _on_parameter_event(self, msg):
         from rclpy.parameter import parameter_value_to_python

@@ -24,6 +24,8 @@ import json
 import math
 import time
 
+import numpy as np
+
 from ..design.identified import IDENTIFIED_KEYS
 from .demo_phase import Phase, Row, relative_tolerance
 
@@ -61,6 +63,18 @@ accuracy is met in lockstep, offline and from bags (docs/identification.md)."""
 
 _REAL_TIME_NOTE = ('real time: the identified loop includes the DDS latency and the '
                    "scheduling of this machine, not only sim_plant's plant")
+
+_LOOP = ("sim_plant's plant.delay plus the mean lag of its commands (measured at the plant: "
+         '~/truth against ~/state)')
+
+
+def _lag_note(lag):
+    if not lag:
+        return _REAL_TIME_NOTE + ' (the command lag was not measured)'
+    return (f"{_REAL_TIME_NOTE}: the commands took effect {lag['mean_samples']:.2f} samples "
+            f"later on average than in the sampled loop, 90 % within {lag['p90_samples']:g}, "
+            f"at most {lag['largest_samples']:g} ({lag['matched']} of {lag['steps']} steps "
+            'recognised)')
 
 
 def _client(recorder, srv_type, name):
@@ -124,6 +138,8 @@ def _run(ctx):
                               'the set-point again', near=f_d)
     ctx.facts['attempts'] = attempts
     ctx.facts.update(identify=document, identify_success=bool(reply.success))
+    if not ctx.facts['lockstep']:
+        ctx.facts['command_lag'] = _command_lag(recorder, document, ctx.params)
     if not reply.success:
         ctx.say(f'demo: ~/identify did not succeed: {document.get("fit.reason")}')
         ctx.facts['end'] = recorder.sim_time()
@@ -153,6 +169,22 @@ def _restore_sensor(ctx):
     # of the configured cell.
     ctx.recorder.set_parameters(ctx.recorder.plant_params, {
         'sensor.noise_std': float(ctx.params['sensor.noise_std'])})
+
+
+def _command_lag(recorder, document, params):
+    # The samples the transport and the scheduling added to plant.delay during the
+    # experiment, measured at the plant (its ~/truth against the controller's ~/state).
+    from ..analysis.command_lag import command_lag
+
+    excitation = document.get('excitation') or {}
+    if excitation.get('stamp_start') is None or not recorder.applied:
+        return None
+    applied = np.array(recorder.applied, dtype=float)
+    state = np.array(recorder.state, dtype=float).reshape(-1, 5)
+    lag = command_lag(applied[:, 0], applied[:, 1], state[:, 0], state[:, 3],
+                      1.0 / float(params['sensor.rate']), excitation['stamp_start'],
+                      excitation['stamp_end'])
+    return lag.as_dict() if lag.matched else None
 
 
 def _identified(document, key):
@@ -204,7 +236,13 @@ def _rows(recording):
     params = recording.params
     f_d = float(params['force_setpoint'])
     tol = TOLERANCES['lockstep' if facts.get('lockstep') else 'real time']
-    why = document.get('fit.reason') or ('' if facts.get('lockstep') else _REAL_TIME_NOTE)
+    real_time_note = '' if facts.get('lockstep') else _lag_note(facts.get('command_lag'))
+    why = document.get('fit.reason') or real_time_note
+    # The loop the controller identifies: sim_plant's plant with the commands taking effect
+    # as late as they did (measured at the plant; 0 in lockstep).
+    loop = dict(truth)
+    loop['plant.delay'] += 1e-3 * (facts.get('command_lag') or {}).get('mean_ms', 0.0)
+    loop_kind = _TRUTH if loop['plant.delay'] == truth['plant.delay'] else _LOOP
     rows = []
     for key, label, unit, scale, tolerance in (
             ('plant.stiffness', 'stiffness K found by ~/identify', 'N/m', 1.0,
@@ -214,7 +252,11 @@ def _rows(recording):
              1e3, relative_tolerance(1e3 * truth['plant.robot_time_constant'], tol['tau']))):
         found = _identified(document, key)
         rows.append(Row('identify', label, unit, None if found is None else scale * found,
-                        scale * truth[key], tolerance, reference_kind=_TRUTH, note=why))
+                        scale * loop[key], tolerance,
+                        reference_kind=loop_kind if key == 'plant.delay' else _TRUTH,
+                        others=((("sim_plant's plant.delay", 1e3 * truth[key]),)
+                                if key == 'plant.delay' and loop_kind == _LOOP else ()),
+                        note=why))
     excitation = document.get('excitation') or {}
     rows.append(Row('identify', 'largest |F - f_d| during the excitation', 'N',
                     excitation.get('max_deviation'), 0.0, 0.1 * f_d, rule='at_most',
@@ -224,17 +266,30 @@ def _rows(recording):
     margins = document.get('margins') or {}
     gains = document.get('gains')
     if gains:
-        true_plant = Plant(truth['plant.robot_time_constant'], truth['plant.delay'],
-                           truth['plant.stiffness'], float(params['filter.time_constant']))
-        exact = discrete_margins(true_plant, PidGains(**gains), float(params['control.rate']),
-                                 derivative_on=str(params['pid.derivative_on']),
-                                 robot='euler').gain_margin
+        rate = float(params['control.rate'])
+
+        def margin(delay):
+            plant = Plant(truth['plant.robot_time_constant'], delay, truth['plant.stiffness'],
+                          float(params['filter.time_constant']))
+            return discrete_margins(plant, PidGains(**gains), rate,
+                                    derivative_on=str(params['pid.derivative_on']),
+                                    robot='euler').gain_margin
+
+        # The sampled loop delays by whole samples: between two of them, interpolated.
+        samples = loop['plant.delay'] * rate
+        below = math.floor(samples + 1e-9)
+        exact = margin(below / rate)
+        if samples - below > 1e-9:
+            exact += (samples - below) * (margin((below + 1) / rate) - exact)
         predicted = (margins.get('discrete') or {}).get('gain_margin')
         rows.append(Row('identify', 'gain margin of the running gains predicted from the '
                         'identified plant (sampled)', '', predicted, exact,
                         relative_tolerance(exact, tol['margin']),
-                        reference_kind="the exact sampled loop on sim_plant's plant",
-                        note='' if facts.get('lockstep') else _REAL_TIME_NOTE))
+                        reference_kind=("the exact sampled loop on sim_plant's plant"
+                                        + ('' if loop_kind == _TRUTH else
+                                           ' with the measured command lag (interpolated '
+                                           'between whole samples)')),
+                        note=real_time_note))
     command = ''
     if not recording.facts.get('bag'):
         fit = None   # no bag (lockstep): no rows for it
@@ -248,11 +303,12 @@ def _rows(recording):
             break
         value = getattr(fit, attribute) if fit is not None and fit.excited else None
         live = _identified(document, key)
-        note = reason or ('' if facts.get('lockstep') else _REAL_TIME_NOTE)
+        note = reason or real_time_note
         if command:
             note += ('; ' if note else '') + f'the same fit from the shell: {command}'
         rows.append(Row('identify', label, unit, None if value is None else scale * value,
-                        scale * truth[key], tolerance, reference_kind=_TRUTH,
+                        scale * loop[key], tolerance,
+                        reference_kind=loop_kind if key == 'plant.delay' else _TRUTH,
                         others=() if live is None else (('~/identify', scale * live),),
                         note=note))
     design = facts.get('design')
