@@ -1,6 +1,7 @@
 """
-The command lag (analysis.command_lag): how many samples later than in the sampled loop each
-command took effect, from the plant's record against the controller's.
+The command lag (analysis.command_lag): how late each command took effect.
+
+From the plant's record against the controller's, in samples later than in the sampled loop.
 
 The reference is built independently: a plant stepped by hand with a known schedule of which
 command each step used.
@@ -18,8 +19,12 @@ EPOCH = 1_766_000_000.0   # a ROS time of today [s]: stamps as large as the node
 
 
 def _records(answered_by_step, commands):
-    """Plant record of steps 1..n: step j applied the command that answered sample
-    ``answered_by_step[j - 1]``; the controller answered every sample k with ``commands[k]``."""
+    """
+    Plant and controller records of a known schedule.
+
+    Plant step j (1..n) applied the command that answered sample ``answered_by_step[j - 1]``;
+    the controller answered every sample k with ``commands[k]``.
+    """
     steps = np.arange(1, len(answered_by_step) + 1)
     plant_stamps = EPOCH + steps * PERIOD
     plant_commands = commands[np.asarray(answered_by_step)]

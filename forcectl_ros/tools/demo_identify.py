@@ -56,10 +56,13 @@ TOLERANCES = {'lockstep': {'stiffness': 0.03, 'delay_ms': 0.5, 'tau': 0.10, 'mar
 """Row tolerances.  Lockstep: the specification (K 3 %, T 0.5 ms, tau 10 %, GM 3 %).  Real
 time: the loop the controller identifies is sim_plant's plus the DDS latency and the
 scheduling of a shared machine (a command that misses the plant's next 1 ms step is applied
-one step late), which the fit reads as a longer delay and a few per cent of stiffness: on the
-two-core machine T came out 0-2.05 ms long (up to two plant ticks) and K up to 11 % low with
-it, so T takes the specification's 0.5 ms plus two ticks, K and GM 15 %; the specified
-accuracy is met in lockstep, offline and from bags (docs/identification.md)."""
+one step late).  The T and margin rows take its mean lag, measured at the plant
+(:func:`forcectl_ros.analysis.command_lag.command_lag`), into their reference; the fit of a
+jittering loop still reads more delay than the mean and a few per cent less stiffness (on
+the two-core machine T came out 0-2.05 ms long before the lag was measured, 0.6-1.0 ms
+longer than plant.delay plus the lag after, K up to 11 % low), so T takes the specification's
+0.5 ms plus two ticks, K and GM 15 %; the specified accuracy is met in lockstep, offline and
+from bags (docs/identification.md)."""
 
 _REAL_TIME_NOTE = ('real time: the identified loop includes the DDS latency and the '
                    "scheduling of this machine, not only sim_plant's plant")
