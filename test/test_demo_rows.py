@@ -10,6 +10,7 @@ import math
 import re
 import time
 
+import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
@@ -189,3 +190,69 @@ def test_a_sensor_timeout_that_cleared_is_reported_from_diagnostics():
         assert [(f['fault'], f['count']) for f in faults] == [('sensor_timeout', 1)]
     finally:
         ros.close()
+
+
+def _identify_recording(command_lag, lockstep=False):
+    from forcectl_ros.base.params import resolve
+    from forcectl_ros.tools.demo import DemoTiming
+    from forcectl_ros.tools.demo_phase import Recording
+
+    params = resolve({})
+    truth = {'plant.stiffness': 3000.0, 'plant.delay': 0.008,
+             'plant.robot_time_constant': 0.05}
+    document = {'plant.stiffness': 2900.0, 'plant.delay': 0.0091,
+                'plant.robot_time_constant': 0.048, 'fit.excited': True,
+                'gains': {'kp': params['pid.kp'], 'kd': params['pid.kd'],
+                          'ki': params['pid.ki']},
+                'margins': {'discrete': {'gain_margin': 3.0}},
+                'excitation': {'max_deviation': 2.0, 'method': 'prbs', 'status': 'done'}}
+    facts = {'truth': truth, 'lockstep': lockstep, 'identify': document}
+    if command_lag is not None:
+        facts['command_lag'] = {'mean_samples': command_lag, 'mean_ms': command_lag,
+                                'p90_samples': 1.0, 'largest_samples': 7.0,
+                                'matched': 4998, 'steps': 4998, 'period': 0.001}
+    empty = np.zeros((0, 7))
+    return Recording(empty, np.zeros((0, 5)), np.zeros(0), {'identify': facts}, params,
+                     DemoTiming())
+
+
+def _identify_rows(recording):
+    from forcectl_ros.tools.demo_identify import IDENTIFY
+
+    return {row.quantity: row for row in IDENTIFY.rows(recording)}
+
+
+@pytest.mark.parametrize('lag, delay_ms', [(0.5, 8.5), (1.25, 9.25)])
+def test_identify_rows_take_the_measured_command_lag_into_the_loop_delay(lag, delay_ms):
+    from forcectl_ros.analysis.margins import discrete_margins
+    from forcectl_ros.analysis.model import PidGains, Plant
+
+    rows = _identify_rows(_identify_recording(lag))
+    delay = rows['delay T found by ~/identify']
+    assert delay.reference == pytest.approx(delay_ms)
+    assert dict(delay.others)["sim_plant's plant.delay"] == pytest.approx(8.0)
+    assert f'{lag:.2f} samples later on average' in delay.note
+    # The margin between the sampled loops with whole-sample delays around it.
+    gains = PidGains(kp=0.004211, kd=0.001111, ki=0.0)
+
+    def margin(samples):
+        return discrete_margins(Plant(0.05, samples * 1e-3, 3000.0, 0.05), gains, 1000.0,
+                                robot='euler').gain_margin
+
+    below = math.floor(delay_ms)
+    expected = margin(below) + (delay_ms - below) * (margin(below + 1) - margin(below))
+    margin_row = rows['gain margin of the running gains predicted from the identified plant '
+                      '(sampled)']
+    assert margin_row.reference == pytest.approx(expected, rel=1e-12)
+    assert margin(8) > expected > margin(10)
+
+
+@pytest.mark.parametrize('lag, lockstep, note', [
+    (None, False, 'the command lag was not measured'),
+    (None, True, ''),
+])
+def test_identify_rows_without_a_lag_compare_with_the_plant_delay(lag, lockstep, note):
+    rows = _identify_rows(_identify_recording(lag, lockstep))
+    delay = rows['delay T found by ~/identify']
+    assert delay.reference == pytest.approx(8.0) and not delay.others
+    assert (note in delay.note) if note else delay.note == ''
