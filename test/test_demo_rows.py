@@ -256,3 +256,15 @@ def test_identify_rows_without_a_lag_compare_with_the_plant_delay(lag, lockstep,
     delay = rows['delay T found by ~/identify']
     assert delay.reference == pytest.approx(8.0) and not delay.others
     assert (note in delay.note) if note else delay.note == ''
+
+
+def test_a_refused_fit_names_its_reason_and_the_measured_lag():
+    recording = _identify_recording(1.5)
+    document = recording.facts['identify']['identify']
+    document.update({'plant.stiffness': None, 'plant.delay': None,
+                     'plant.robot_time_constant': None, 'fit.excited': False,
+                     'fit.reason': 'model mismatch: the residual RMS 0.35 N is 1.8 times'})
+    delay = _identify_rows(recording)['delay T found by ~/identify']
+    assert delay.verdict == 'FAIL (not measured)'
+    assert delay.note.startswith('model mismatch: the residual RMS 0.35 N is 1.8 times; ')
+    assert '1.50 samples later on average' in delay.note

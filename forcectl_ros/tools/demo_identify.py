@@ -240,7 +240,8 @@ def _rows(recording):
     f_d = float(params['force_setpoint'])
     tol = TOLERANCES['lockstep' if facts.get('lockstep') else 'real time']
     real_time_note = '' if facts.get('lockstep') else _lag_note(facts.get('command_lag'))
-    why = document.get('fit.reason') or real_time_note
+    # A refused fit says why; in real time the measured lag often tells the rest.
+    why = '; '.join(text for text in (document.get('fit.reason'), real_time_note) if text)
     # The loop the controller identifies: sim_plant's plant with the commands taking effect
     # as late as they did (measured at the plant; 0 in lockstep).
     loop = dict(truth)
@@ -306,7 +307,7 @@ def _rows(recording):
             break
         value = getattr(fit, attribute) if fit is not None and fit.excited else None
         live = _identified(document, key)
-        note = reason or real_time_note
+        note = '; '.join(text for text in (reason, real_time_note) if text)
         if command:
             note += ('; ' if note else '') + f'the same fit from the shell: {command}'
         rows.append(Row('identify', label, unit, None if value is None else scale * value,
