@@ -30,14 +30,26 @@ TOPICS = {'/wrench': 'geometry_msgs/msg/WrenchStamped',
           '/sim_plant/truth': 'std_msgs/msg/Float64MultiArray'}
 
 
-@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_recorded_bag_holds_what_the_cell_published(tmp_path, storage):
+def _events_executor(context):
+    from rclpy.experimental import EventsExecutor
+
+    return EventsExecutor(context=context)
+
+
+@pytest.mark.parametrize('storage, executor', [
+    ('mcap', 'single'), ('sqlite3', 'single'),
+    # the demo's recorder: rclpy's EventsExecutor, which cannot hand a raw subscription its
+    # message info (SystemError: null argument to internal routine), so the bag is stamped
+    # when each callback runs (arrival_stamps=False)
+    ('mcap', 'events'),
+])
+def test_recorded_bag_holds_what_the_cell_published(tmp_path, storage, executor):
     values = load_params_file(PAPER_YAML)
     values.update({'surface.profile': 'flat', 'autostart': True, 'lockstep': True,
                    'diagnostics.rate': 20.0, 'safety.wrench_timeout': 10.0})
     overrides = [parameter(k, v) for k, v in values.items()]
     truth = {}
-    ros = RosHarness()
+    ros = RosHarness(*(() if executor == 'single' else (_events_executor,)))
     bag = tmp_path / 'bag'
     try:
         ros.client_node.create_subscription(
@@ -46,7 +58,8 @@ def test_recorded_bag_holds_what_the_cell_published(tmp_path, storage):
             STATE_QOS)
         controller = ros.add(ForceControllerNode(context=ros.context,
                                                  parameter_overrides=overrides))
-        recorder = BagRecorder(ros.client_node, str(bag), TOPICS, storage=storage)
+        recorder = BagRecorder(ros.client_node, str(bag), TOPICS, storage=storage,
+                               arrival_stamps=executor == 'single')
         plant = ros.add(SimPlantNode(context=ros.context, parameter_overrides=overrides))
         ros.spin_until(lambda: len(truth) >= STEPS and controller.state == 'contact', 60.0,
                        f'{STEPS} lockstep samples')
