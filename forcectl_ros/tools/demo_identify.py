@@ -59,10 +59,10 @@ scheduling of a shared machine (a command that misses the plant's next 1 ms step
 one step late).  The T and margin rows take its mean lag, measured at the plant
 (:func:`forcectl_ros.analysis.command_lag.command_lag`), into their reference; the fit of a
 jittering loop still reads more delay than the mean and a few per cent less stiffness (on
-the two-core machine T came out 0-2.05 ms long before the lag was measured, 0.27-2.05 ms
-longer than plant.delay plus the lag after, K up to 11 % low), so T takes the specification's
-0.5 ms plus two ticks, K and GM 15 %; the specified accuracy is met in lockstep, offline and
-from bags (docs/identification.md)."""
+the two-core machine T came out 0-2.05 ms long before the lag was measured, up to 2.04 ms
+longer than plant.delay plus the lag after (28 runs), K up to 11 % low), so T takes the
+specification's 0.5 ms plus two ticks, K and GM 15 %; the specified accuracy is met in
+lockstep, offline and from bags (docs/identification.md)."""
 
 _REAL_TIME_NOTE = ('real time: the identified loop includes the DDS latency and the '
                    "scheduling of this machine, not only sim_plant's plant")
