@@ -55,3 +55,23 @@ def pytest_collection_modifyitems(config, items):
         if item.get_closest_marker('ros') is not None and \
                 item.get_closest_marker('flaky') is None:
             item.add_marker(pytest.mark.flaky(reruns=1))
+
+
+_RERUN_FAILURES = []
+
+
+def pytest_runtest_logreport(report):
+    """Keep the failure of every attempt that pytest-rerunfailures ran once more."""
+    if report.outcome == 'rerun':
+        lines = str(report.longrepr).strip().splitlines()
+        errors = [line for line in lines if line.startswith('E ')]
+        _RERUN_FAILURES.append((report.nodeid, report.when,
+                                (errors or lines[-1:] or ['?'])[0][:300]))
+
+
+def pytest_terminal_summary(terminalreporter):
+    """List the reruns with what failed the first time (the CI log keeps nothing else)."""
+    if _RERUN_FAILURES:
+        terminalreporter.section('reruns: what failed the first attempt')
+        for nodeid, when, error in _RERUN_FAILURES:
+            terminalreporter.write_line(f'{nodeid} ({when}): {error}')
