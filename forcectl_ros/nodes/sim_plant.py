@@ -235,15 +235,17 @@ class SimPlantNode(Node):
         self._started = True
 
     def _publish(self):
-        self._wrench_pub.publish(self._writer.fill(
-            self.plant.measured_force, self._t0_ros_ns + self.steps * self._dt_ns))
-        self._publish_truth()
+        stamp_ns = self._t0_ros_ns + self.steps * self._dt_ns
+        self._wrench_pub.publish(self._writer.fill(self.plant.measured_force, stamp_ns))
+        self._publish_truth(stamp_ns)
         self._last_publish_mono = time.monotonic()
 
-    def _publish_truth(self):
+    def _publish_truth(self, stamp_ns=None):
+        # ~/truth of the current step; stamp_ns: its wrench stamp when _publish has it.
         plant = self.plant
         steps = self.steps
-        stamp_ns = self._t0_ros_ns + steps * self._dt_ns
+        if stamp_ns is None:
+            stamp_ns = self._t0_ros_ns + steps * self._dt_ns
         data = self._truth.data
         data[0] = steps * self._dt_ns * 1e-9
         data[1] = plant.true_force
