@@ -315,3 +315,14 @@ def test_private_domain_from_the_pid_avoids_the_callers(monkeypatch, pid, caller
     assert demo_domain_id(pid) == expected
     monkeypatch.setenv('FORCECTL_DEMO_DOMAIN', '42')
     assert demo_domain_id(pid) == 42
+
+
+@pytest.mark.parametrize('value', ['bogus', 'Events', ''])
+def test_a_bad_executor_choice_is_refused_before_any_node_starts(tmp_path, value):
+    env = dict(os.environ, FORCECTL_EXECUTOR=value)
+    result = subprocess.run(_command('demo', '--quick', '--no-report', '--out', str(tmp_path)),
+                            cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert result.stderr.strip().splitlines() == [
+        f'forcectl: error: FORCECTL_EXECUTOR: must be one of events, single (got {value!r})']
+    assert _started_pids(result.stdout) == {}

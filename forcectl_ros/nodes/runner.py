@@ -30,7 +30,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from ..base.errors import ForceCtlError
 
-__all__ = ['run', 'usage', 'EXECUTOR_ENV', 'SPIN_TIMEOUT']
+__all__ = ['run', 'usage', 'executor_choice', 'EXECUTOR_ENV', 'SPIN_TIMEOUT']
 
 EXECUTOR_ENV = 'FORCECTL_EXECUTOR'
 """Environment variable choosing the executor of the 1 kHz nodes: ``events`` or ``single``."""
@@ -97,6 +97,21 @@ def _spin(executor, node, stop):
     context = node.context
     while not stop.is_set() and rclpy.ok(context=context):
         executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+
+
+def executor_choice(default):
+    """
+    Return ``FORCECTL_EXECUTOR`` (``'events'`` or ``'single'``), ``default`` when unset.
+
+    Raises
+    ------
+    ForceCtlError
+        For any other value (the message names the variable).
+    """
+    choice = os.environ.get(EXECUTOR_ENV, default)
+    if choice not in ('events', 'single'):
+        raise ForceCtlError(f'{EXECUTOR_ENV}: must be one of events, single (got {choice!r})')
+    return choice
 
 
 def _make_executor(choice, executor_factory, context):
@@ -172,10 +187,7 @@ def run(node_factory, args=None, *, program, executor_factory=SingleThreadedExec
             if stop.is_set():
                 return 0
             node = node_factory()
-            choice = os.environ.get(EXECUTOR_ENV, 'events' if events_executor else 'single')
-            if choice not in ('events', 'single'):
-                raise ForceCtlError(f'{EXECUTOR_ENV}: must be one of events, single '
-                                    f'(got {choice!r})')
+            choice = executor_choice('events' if events_executor else 'single')
             executor = _make_executor(choice, executor_factory, node.context)
             executor.add_node(node)
             _spin(executor, node, stop)

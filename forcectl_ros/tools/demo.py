@@ -120,7 +120,7 @@ class DemoTiming:
 class _Recorder:
     """The demo's rclpy client: records ``~/truth`` and ``~/state``, calls services."""
 
-    def __init__(self, context, processes, bag=None, bag_topics=None):
+    def __init__(self, context, processes, bag=None, bag_topics=None, *, events=True):
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import Vector3Stamped
         from rcl_interfaces.msg import ParameterEvent
@@ -131,7 +131,6 @@ class _Recorder:
         from std_srvs.srv import SetBool, Trigger
 
         from ..nodes.msgs import STATE_QOS
-        from ..nodes.runner import EXECUTOR_ENV
 
         self.processes = processes
         self.node = Node('forcectl_demo', context=context)
@@ -162,7 +161,6 @@ class _Recorder:
         # commands reached sim_plant 1.0-1.7 samples late on average. In lockstep the loop
         # outruns this recorder (gaps in ~/truth), so the demo's rows are judged on the
         # real-time run.
-        events = os.environ.get(EXECUTOR_ENV, 'events') == 'events'
         self.bag = None
         if bag is not None:   # the run as a rosbag2 (MCAP) bag
             from .bags import BagRecorder
@@ -1100,6 +1098,10 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
     marks = []
     facts = {}
     failure = None
+    from ..nodes.runner import executor_choice
+
+    # The recorder spins as the nodes do (FORCECTL_EXECUTOR); a bad value stops here.
+    events = executor_choice('events') == 'events'
     try:
         _say(f'demo: ROS_DOMAIN_ID={domain} (localhost only), '
              f'{"lockstep" if args.lockstep else "real time"}, logs in {logs}')
@@ -1112,7 +1114,7 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
         context = Context()
         rclpy.init(context=context, domain_id=domain,
                    signal_handler_options=SignalHandlerOptions.NO)
-        recorder = _Recorder(context, processes, bag, bag_topics)
+        recorder = _Recorder(context, processes, bag, bag_topics, events=events)
         facts['bag'] = recorder.bag.path if recorder.bag is not None else None
         recorder.wait_for_services(30.0)
         for phase in phases:
