@@ -130,6 +130,19 @@ def test_the_dither_refreshes_a_decrease_within_a_second_and_keeps_its_ripple():
     assert 0.2 < np.max(np.abs(ripple)) < 0.55
 
 
+@pytest.mark.parametrize('seed', [1, 2, 3, 4, 5])
+def test_after_a_decrease_the_dither_estimate_is_within_five_percent_in_a_second(seed):
+    # The case (adaptcases: the PD on the sine surface, 15 000 -> 3 000 N/m at the
+    # task speed, noise 0.2 N): the lock-in restarts on the decrease and the dither grows to
+    # the model's amplitude on the softer part at once (the ripple regulator alone took a
+    # second: -19.6 .. +19.1 % over these seeds).
+    from forcectl_ros.tools.adaptcases import measure
+
+    result = measure('PD', 'sine', 'schedule', dither=True, seed=seed)
+    assert not result.fault
+    assert abs(result.estimate_error_decrease) <= 0.05
+
+
 def test_without_dither_a_decrease_holds_the_estimate_untrusted():
     result = _run('schedule')
     k = result.stiffness_estimate

@@ -208,6 +208,42 @@ def test_the_dither_lock_in_refreshes_a_decrease_the_calm_loop_cannot_show():
     assert est.dither_estimate == pytest.approx(3000.0, rel=0.05)
 
 
+def test_a_restarted_lock_in_is_unbiased_and_knows_its_scatter():
+    # The decrease of the test above over 40 noise draws, 1.1 s after it: the lock-in
+    # restarts on the change, waits for the band-pass to forget the old stiffness and
+    # averages only what came after.  Its estimate is unbiased, its reported standard error
+    # is its scatter, and what it publishes until it is trusted stays below the value from
+    # before the decrease (the stiff side of the evidence).  (A restart from the fast
+    # lock-in, which still held the old stiffness, scattered by 5 % while reporting 2.2 %.)
+    n = 2600
+    t = np.arange(n) * 0.001
+    w = 2 * np.pi * 5.0
+    commands = 0.01 * np.sin(w * t)
+    errors, reported = [], []
+    for seed in range(40):
+        forces, commands, truth = _open_loop(15000.0, commands, positions=(-1.0, 0.015),
+                                             values=(15000.0, 3000.0), seed=seed,
+                                             surface=Surface('ramp', slope=0.0))
+        est = StiffnessEstimator(0.05, 0.008, 0.001, initial=15000.0, band_frequency=8.3,
+                                 dither_frequency=w)
+        change = int(np.argmax(truth < 10000.0))
+        highest = math.inf
+        for k, (m, u) in enumerate(zip(forces, commands)):
+            if k == change:
+                highest = est.value
+            est.observe(float(m), float(u), 0.001, True, True)
+            if not est.trusted:
+                assert est.value <= highest      # an uncertain estimate never raises it
+            highest = max(highest, est.value) if k >= change else highest
+        assert not est.restarting
+        errors.append(est.dither_estimate / 3000.0 - 1.0)
+        reported.append(est.dither_uncertainty)
+    scatter = float(np.std(errors))
+    assert abs(np.mean(errors)) < 2.5 * scatter / math.sqrt(len(errors))
+    assert scatter < 0.03
+    assert 0.67 < float(np.mean(reported)) / scatter < 1.5
+
+
 @pytest.mark.parametrize('kwargs, key', [
     (dict(min_stiffness=5000.0, max_stiffness=4000.0), 'adapt.min_stiffness'),
     (dict(forgetting_time=0.0), 'adapt.forgetting_time'),

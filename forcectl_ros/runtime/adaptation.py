@@ -52,7 +52,9 @@ Dither (``adapt.dither_amplitude > 0``): in contact a sine velocity at
 the rate limit and saturation) so that a calm loop still excites the estimate.  Its
 amplitude is regulated so that the force ripple it causes, measured by demodulating
 the force at the dither frequency, equals ``adapt.dither_ripple * force_setpoint``
-(at most 1 %), and never exceeds ``adapt.dither_amplitude``.
+(at most 1 %), and never exceeds ``adapt.dither_amplitude``.  While the lock-in restarts
+on a softer surface (:attr:`StiffnessEstimator.restarting`) the amplitude is at least the
+model's on the lock-in's new estimate as long as the measured ripple is below the target.
 """
 
 import cmath
@@ -809,8 +811,10 @@ class Adaptation:
         est.observe(force, command, dt, contact, contact and calm and self.dither != 0.0)
         if est.dither_resets != resets and est.dither_step < 1.0:
             # The lock-in saw the surface get softer: the same dither now makes a ripple
-            # dither_step times smaller.
-            self._amp = min(self._dither_max, self._amp / max(est.dither_step, 0.1))
+            # at least dither_step times smaller; the model's amplitude at the lock-in's new
+            # estimate if that is more (the measured ripple would take a second to get there).
+            self._amp = min(self._dither_max, max(self._amp / max(est.dither_step, 0.1),
+                                                  self._dither_target()))
         if contact:
             if not self._in_contact:
                 self._in_contact = True
@@ -883,6 +887,13 @@ class Adaptation:
             if settle > self._dither_settle:
                 error = math.log(self._ripple_target / max(ripple, 0.05 * self._ripple_target))
                 amp *= math.exp(self._dither_gain * max(-1.0, min(1.0, error)))
+            if self._estimator.restarting and ripple < self._ripple_target:
+                # The lock-in restarted on a softer surface: at least the model's amplitude at
+                # its estimate while the ripple is below the target (the regulator alone
+                # would take a second to raise it there).
+                target = self._dither_target()
+                if amp < target:
+                    amp = target
             # A trusted increase of the estimate caps the amplitude at once (the measured
             # ripple would take about a second to bring it down on the stiffer part).
             cap = self._dither_cap()

@@ -56,16 +56,26 @@ exponential forgetting (weights ``lambda^j``, time constant ``adapt.forgetting_t
    keeps the surface's drift out.  The
    phase of ``M / X`` must be near 0 (within 30 degrees) for the model to be believed.
    Trusted when ``u_d <= adapt.max_uncertainty``: this refreshes the estimate after a
-   decrease.
+   decrease.  A fast lock-in (one first-order low-pass of half the forgetting time) watches
+   for a change, 20 ms away from the slow one by at least 20 %: stiffer at 2 standard
+   errors (the slow one continues from the fast one, which the larger ripple makes
+   precise), softer at :data:`CHANGE_SIGMAS` (a restart, :attr:`StiffnessEstimator.restarting`:
+   the lock-in waits :data:`SETTLE` time constants of the band-pass, whose memory still
+   holds the old stiffness, then takes the running mean of the samples that follow, the
+   efficient estimate of one stiffness from them, with its variance ``1/n``, until that has
+   the weight of the low-passes, ``2 / g`` samples, and their forgetting takes over).
 
 The statistics only take samples in contact, and none is trusted before about
 half a forgetting time of data.  The *published* estimate
 :attr:`StiffnessEstimator.value` follows the better estimate that passes its checks
 (within ``adapt.min_stiffness/max_stiffness``) as it is while its uncertainty is at
-most ``adapt.max_uncertainty`` (:attr:`StiffnessEstimator.trusted`); a lower lock-in
-estimate already up to :data:`PUBLISH_FACTOR` times that, on its stiff side
-``K (1 + 2 (u - max_uncertainty))`` (after a decrease the gains rise as far as the
-evidence allows, no further); with more uncertainty the estimate holds.  An increase that eats
+most ``adapt.max_uncertainty`` (:attr:`StiffnessEstimator.trusted`); a lock-in estimate
+with ``u`` up to :data:`PUBLISH_FACTOR` times that moves it only as far as the evidence
+allows: a lower one on its stiff side ``K (1 + 2 (u - max_uncertainty))`` if that is below
+the value from before the decrease the lock-in saw (the gains rise no further than the
+evidence allows), a higher one after an increase the lock-in saw by its lower two-sigma
+bound ``K (1 - 2 u)`` if that is above the published value; with more uncertainty the
+estimate holds.  An increase that eats
 the margin makes the loop ring, which excites the estimate at once; a decrease
 leaves a calm loop with nothing to see, so the estimate holds (and says it is not
 trusted) until the dither or a disturbance refreshes it.
@@ -78,7 +88,8 @@ import math
 from ..base.errors import ParameterError
 
 __all__ = ['StiffnessEstimator', 'bandpass_coefficients', 'AGREEMENT', 'PUBLISH_FACTOR',
-           'EVALUATE_EVERY', 'STEP_UP', 'STEP_UP_UNCERTAINTY', 'SHRINK']
+           'EVALUATE_EVERY', 'STEP_UP', 'STEP_UP_UNCERTAINTY', 'SHRINK', 'CHANGE_SIGMAS',
+           'SETTLE']
 
 PUBLISH_FACTOR = 2.5
 """A lower dither (lock-in) estimate with ``u`` up to this times ``adapt.max_uncertainty``
@@ -107,6 +118,18 @@ SHRINK = 0.3
 _MAX_LAG = 16
 """Longest lag ``L`` of the differences [samples]: ``min(n + 1, 16)``; ``L <= n + 1``
 keeps the differenced noise uncorrelated with the instrument."""
+
+
+CHANGE_SIGMAS = 3.0
+"""A fast lock-in this many combined standard errors (and at least 20 %) below the slow one
+for 20 ms is a softer surface: the lock-in restarts (a stiffer one: 2 standard errors)."""
+
+_RESTART_TRUST = 0.3
+"""Relative standard error below which a restarted lock-in's own value sets the dither."""
+
+SETTLE = 4.0
+"""A restarted lock-in waits this many time constants of the band-pass's impulse response
+(the filters' memory of the stiffness before the change) before it takes samples."""
 
 
 def _positive(key, value):
@@ -188,7 +211,8 @@ class StiffnessEstimator:
         '_sby', '_sbb', 'dither_frequency', '_rot', '_phasor', '_g', '_p', '_gf', '_pf',
         '_mz1', '_mz2', '_xz1', '_xz2', '_fm', '_fx', '_p11', '_p12', '_p22', '_pff',
         '_dvar', '_dw', '_noise_in', '_count', '_cos_limit', '_changes', 'dither_resets',
-        'dither_step', '_tick', '_shrunk_at', '_window', '_limit_up',
+        'dither_step', '_tick', '_shrunk_at', '_window', '_limit_up', '_grow', '_grow_until',
+        '_wait', '_settle', '_restart_value', '_ceiling', '_stiffer',
         'value', 'raw', 'uncertainty', 'trusted', 'updates', 'samples', 'band_output',
         'ringing_estimate', 'ringing_uncertainty', 'band_estimate', 'dither_estimate',
         'dither_uncertainty',
@@ -233,6 +257,10 @@ class StiffnessEstimator:
         self._g = 1.0 - self._p
         self._pf = math.exp(-2.0 * self.period / self.forgetting_time)
         self._gf = 1.0 - self._pf
+        # After a restart the slow low-passes are a running mean of the samples since the
+        # change until it has the weight of their cascade (variance g/4: 2/g samples).
+        self._grow_until = int(round(2.0 / self._g))
+        self._settle = int(math.ceil(-SETTLE / math.log(math.sqrt(self._a2))))
         # Noise per sample of the demodulated band-passed force increment for a white sensor
         # noise of variance 1: |H|^2 (w h)^2 (times sigma^2 in observe).
         z = complex(math.cos(self.dither_frequency * self.period),
@@ -314,6 +342,11 @@ class StiffnessEstimator:
     def _forget_lock_in(self):
         self._mz1 = self._mz2 = self._xz1 = self._xz2 = self._fm = self._fx = 0j
         self._p11 = self._p12 = self._p22 = self._pff = 0.0   # their noise variances / N0
+        self._grow = 0          # samples of the running mean after a restart (0: none)
+        self._wait = 0          # samples left before it starts (the band-pass settles)
+        self._restart_value = math.nan
+        self._ceiling = math.nan  # the published value when the lock-in restarted
+        self._stiffer = False     # the lock-in saw a stiffer surface, not yet trusted
         self._dvar = self._dw = 0.0
         self._changes = 0
         self.dither_estimate = math.nan
@@ -466,12 +499,24 @@ class StiffnessEstimator:
         if ringing_ok or dither_ok:
             excess = best_u - self.max_uncertainty
             if excess > 0.0:
-                # The lock-in sees a softer surface, not yet precisely: publish its stiff
-                # side, best (1 + 2 (u - max_uncertainty)), and only as a decrease (the
-                # gains rise as far as the evidence allows, no further).
-                best *= 1.0 + 2.0 * excess
-                if best >= self.value:
+                # Not yet precise: the estimate moves only as far as the evidence allows.
+                # A softer surface: its stiff side best (1 + 2 (u - max_uncertainty)), if
+                # that is below the value from before the decrease the lock-in saw (else the
+                # current one), so the gains rise no further than the evidence allows.  A
+                # stiffer one the lock-in saw change to: its lower two-sigma bound
+                # best (1 - 2 u), if that is still above the current value (the gains come
+                # down as far as that is certain).
+                stiff_side = best * (1.0 + 2.0 * excess)
+                soft_side = best * (1.0 - 2.0 * best_u)
+                if stiff_side < (self._ceiling if self._ceiling > 0.0 else self.value):
+                    best = stiff_side
+                elif self._stiffer and soft_side > self.value:
+                    best = soft_side
+                else:
                     return
+            else:
+                self._ceiling = math.nan
+                self._stiffer = False
             self.updates += 1
             self.value = self.min_stiffness if best < self.min_stiffness else (
                 self.max_stiffness if best > self.max_stiffness else best)
@@ -484,28 +529,71 @@ class StiffnessEstimator:
             self._count = 0
             phasor /= abs(phasor)
         self._phasor = phasor
-        g, p = self._g, self._p
-        ym = y * phasor
-        wx = w * phasor
-        mz1 = self._mz1 = self._mz1 + g * (ym - self._mz1)
-        self._mz2 += g * (mz1 - self._mz2)
-        xz1 = self._xz1 = self._xz1 + g * (wx - self._xz1)
-        self._xz2 += g * (xz1 - self._xz2)
-        gf = self._gf
-        self._fm += gf * (ym - self._fm)
-        self._fx += gf * (wx - self._fx)
-        # Noise variance of the low-pass outputs (white input of variance 1):
-        # z1' = p z1 + g x, z2' = p z2 + g p z1 + g^2 x.
-        p11, p12 = self._p11, self._p12
-        pp = p * p
-        g2 = g * g
-        self._p22 = g2 * pp * p11 + 2.0 * g * pp * p12 + pp * self._p22 + g2 * g2
-        self._p12 = g * pp * p11 + pp * p12 + g2 * g
-        self._p11 = pp * p11 + g2
-        self._pff = self._pf * self._pf * self._pff + self._gf * self._gf
         lam = self._lam
         self._dvar = lam * self._dvar + dm * dm
         self._dw = lam * self._dw + 1.0
+        ym = y * phasor
+        wx = w * phasor
+        if self._wait:
+            # Restarted: the band-passed signals still carry the old stiffness; the fast
+            # lock-in alone runs (the slow one shows it, not trusted) until they settle.
+            self._wait -= 1
+            gf = self._gf
+            self._mz1 = self._mz2 = self._fm = self._fm + gf * (ym - self._fm)
+            self._xz1 = self._xz2 = self._fx = self._fx + gf * (wx - self._fx)
+            self._p11 = self._p12 = self._p22 = self._pff = (
+                self._pf * self._pf * self._pff + gf * gf)
+            if not self._wait:
+                self._grow = 1
+                self._mz1 = self._mz2 = ym
+                self._xz1 = self._xz2 = wx
+                self._p11 = self._p12 = self._p22 = 1.0
+            return
+        grow = self._grow
+        if grow:
+            # Running mean of the samples since the restart (the optimal weights for one
+            # stiffness; none from before the change), the fast lock-in with it until its
+            # own memory is shorter.
+            grow += 1
+            self._grow = grow if grow < self._grow_until else 0
+            c = 1.0 / grow
+            mz = self._mz2 = self._mz1 = self._mz2 + c * (ym - self._mz2)
+            xz = self._xz2 = self._xz1 = self._xz2 + c * (wx - self._xz2)
+            self._p11 = self._p12 = self._p22 = c
+            if c > self._gf:
+                self._fm = mz
+                self._fx = xz
+                self._pff = c
+                return
+        else:
+            g, p = self._g, self._p
+            mz1 = self._mz1 = self._mz1 + g * (ym - self._mz1)
+            self._mz2 += g * (mz1 - self._mz2)
+            xz1 = self._xz1 = self._xz1 + g * (wx - self._xz1)
+            self._xz2 += g * (xz1 - self._xz2)
+            # Noise variance of the low-pass outputs (white input of variance 1):
+            # z1' = p z1 + g x, z2' = p z2 + g p z1 + g^2 x.
+            p11, p12 = self._p11, self._p12
+            pp = p * p
+            g2 = g * g
+            self._p22 = g2 * pp * p11 + 2.0 * g * pp * p12 + pp * self._p22 + g2 * g2
+            self._p12 = g * pp * p11 + pp * p12 + g2 * g
+            self._p11 = pp * p11 + g2
+        gf = self._gf
+        self._fm += gf * (ym - self._fm)
+        self._fx += gf * (wx - self._fx)
+        self._pff = self._pf * self._pf * self._pff + gf * gf
+
+    @property
+    def restarting(self):
+        """Whether the lock-in restarted on a change and is not at its full memory yet."""
+        return bool(self._wait or self._grow)
+
+    def _restart_lock_in(self):
+        """Restart the lock-in on a softer surface: wait for the band-pass, then a running mean."""
+        self._changes = 0
+        self._grow = 0
+        self._wait = self._settle
 
     def _dither_estimate(self):
         """Return ``(K_d, u_d, ok)`` of the lock-in; restart it on a detected change."""
@@ -522,25 +610,52 @@ class StiffnessEstimator:
             kd = cross.real / xx
             kf = (fm * fx.conjugate()).real / fxx
             uf = math.sqrt(0.5 * noise * self._pff / fxx) / abs(kf) if kf != 0.0 else math.inf
-            if kd > 0.0:
+            if kd > 0.0 and not self._wait:
                 ud = math.sqrt(0.5 * noise * self._p22 / xx) / kd
-            # A change: the fast lock-in far from the slow one (no trust meanwhile); for
-            # 20 ms -> restart the slow one from the fast one (forget the old relation).
-            if (kf > 0.0 and kd > 0.0 and uf < 0.5
-                    and abs(math.log(kf / kd)) > max(0.2, 2.0 * math.hypot(uf, ud))):
+            # A change: the fast lock-in far from the slow one (no trust meanwhile) for
+            # 20 ms; a stiffer surface at 2 standard errors (a false one only lowers the
+            # gains), a softer one at CHANGE_SIGMAS (a false one would raise them).  While a
+            # restarted lock-in waits, only a surface stiffer than the one it restarted on
+            # counts (it has no slow estimate yet).
+            if self._wait:
+                reference, spread = self._restart_value, uf
+            else:
+                reference, spread = kd, math.hypot(uf, ud)
+            stiffer = kf > reference
+            if (kf > 0.0 and reference > 0.0 and uf < 0.5 and (stiffer or not self._wait)
+                    and abs(math.log(kf / reference)) > max(
+                        0.2, (2.0 if stiffer else CHANGE_SIGMAS) * spread)):
                 self._changes += EVALUATE_EVERY
                 if self._changes >= 20:
-                    self._changes = 0
                     self.dither_resets += 1
-                    self.dither_step = kf / kd
-                    self._mz1 = self._mz2 = fm
-                    self._xz1 = self._xz2 = fx
-                    self._p11 = self._p12 = self._p22 = self._pff
-                    kd, ud = kf, uf
+                    self.dither_step = kf / reference
+                    if stiffer:
+                        # Stiffer: the ripple grows and the fast lock-in is already precise;
+                        # the slow one continues from it.
+                        self._mz1 = self._mz2 = fm
+                        self._xz1 = self._xz2 = fx
+                        self._p11 = self._p12 = self._p22 = self._pff
+                        self._changes = 0
+                        self._grow = self._wait = 0
+                        self._ceiling = math.nan
+                        self._stiffer = True
+                        kd, ud = kf, uf
+                    else:
+                        # Softer: the same dither now gives a smaller ripple, and the fast
+                        # lock-in still holds the old stiffness; a fresh start (module).
+                        self._restart_lock_in()
+                        self._restart_value = kf
+                        if not self._ceiling > 0.0:
+                            self._ceiling = self.value
+                        kd, ud = kf, math.inf
             else:
                 self._changes = 0
                 dither_ok = (kd > 0.0 and ud <= self._limit
                              and cross.real >= self._cos_limit * abs(cross))
+        if (self._wait or self._grow) and not ud <= _RESTART_TRUST:
+            # A restarted lock-in's first samples do not tell the stiffness yet: the fast
+            # lock-in's value when it saw the change (for the dither's amplitude).
+            kd = self._restart_value
         self.dither_estimate = kd
         self.dither_uncertainty = ud
         return kd, ud, dither_ok
