@@ -7,9 +7,13 @@ is read back with rosbags and the identification reader and compared, sample for
 with the plant's own ``~/truth`` received by a plain subscription.
 """
 
+import os
+import signal
+import subprocess
+
 import numpy as np
 import pytest
-from node_harness import PAPER_YAML, RosHarness, parameter
+from node_harness import PAPER_YAML, VENV_BIN, Processes, RosHarness, parameter
 from std_msgs.msg import Float64MultiArray
 
 from forcectl_ros.base.errors import RecordingError
@@ -86,3 +90,54 @@ def test_recorded_bag_holds_what_the_cell_published(tmp_path, storage, executor)
     assert np.max(series.force) > 40.0               # it pressed: the record is in contact
     with pytest.raises(RecordingError, match='exists already'):
         BagRecorder(None, str(bag), TOPICS)
+
+
+@pytest.mark.parametrize('sig, executor', [(signal.SIGINT, 'single'), (signal.SIGTERM, 'single'),
+                                           (signal.SIGINT, 'events')],
+                         ids=['sigint', 'sigterm', 'sigint-events'])
+def test_forcectl_record_closes_a_whole_bag_on_a_signal_amid_messages(tmp_path, sig, executor):
+    # `forcectl record` stopped while messages pour in (5 000 in bursts): the signal only
+    # ends the loop between two callbacks, the bag is closed and reads back whole.  (A
+    # KeyboardInterrupt inside a write once left the last MCAP chunk a record short, which
+    # rosbags refused as "Truncated record"; SIGTERM, as `stop_all` sends it after 3 s,
+    # ended the process without metadata.yaml.)
+    from geometry_msgs.msg import WrenchStamped
+    from rosbags.highlevel import AnyReader
+
+    topic = '/record_signal_test/wrench'
+    bag = tmp_path / 'bag'
+    ros = RosHarness()
+    procs = Processes()
+    try:
+        publisher = ros.client_node.create_publisher(WrenchStamped, topic, 1000)
+        env = dict(os.environ, PYTHONUNBUFFERED='1', FORCECTL_EXECUTOR=executor)
+        recorder = subprocess.Popen(
+            [os.path.join(VENV_BIN, 'forcectl'), 'record', '--out', str(bag), '--topic', topic,
+             '--wait', '20'], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            env=env, start_new_session=True)
+        procs.procs.append(recorder)
+        ros.spin_until(lambda: ros.client_node.get_subscriptions_info_by_topic(topic), 30.0,
+                       'the recorder to subscribe')
+        message = WrenchStamped()
+        for burst in range(50):
+            for i in range(100):
+                message.wrench.force.z = float(100 * burst + i)
+                publisher.publish(message)
+            if burst == 25:
+                recorder.send_signal(sig)
+            ros.spin_for(0.002)
+        output, _ = recorder.communicate(timeout=20)
+    finally:
+        procs.close()
+        ros.close()
+    assert recorder.returncode == 0, output
+    assert f'bag written to {bag}' in output
+    # FORCECTL_EXECUTOR=events: half the CPU, the bag stamped at each callback (it says so)
+    assert ('stamped at each callback' in output) == (executor == 'events')
+    written = int(output.split(topic)[-1].split()[0])
+    assert written > 0
+    with AnyReader([bag]) as reader:                  # whole: every message reads back
+        values = [reader.deserialize(raw, conn.msgtype).wrench.force.z
+                  for conn, _, raw in reader.messages()]
+        assert reader.message_count == written == len(values)
+    assert values == sorted(values)                   # in order, none invented

@@ -173,3 +173,24 @@ def test_cpu_seconds_reads_proc_stat():
     # /proc/<pid>/stat counts whole clock ticks (10 ms): agree with process_time to 3 ticks.
     assert after - before == pytest.approx(own_after - own_before, abs=0.03)
     assert math.isnan(cpu_seconds(2 ** 22 + 12345))
+
+
+@pytest.mark.parametrize('doc, expected', [
+    ({'experiments': {'step': {'p99_ms': 1.0}}, 'identification': {'passed': True}}, []),
+    ({'experiments': {'step': {'error': 'sim_plant did not start'}}},
+     ['experiment step: sim_plant did not start']),
+    ({'identification': {'passed': False}},
+     ['identification: a case is outside its tolerances (the table says which)']),
+    ({'identification': {'passed': True, 'dds': {'node': {}},
+                         'dds_real_time': {'error': 'the recorded bag cannot be read: x'}}},
+     ['identification dds_real_time: the recorded bag cannot be read: x']),
+    # a real-time fit that the machine's load refused is reported, not a failure
+    ({'identification': {'passed': True,
+                         'dds_real_time': {'node': {'success': False, 'reason': 'mismatch'}}}},
+     []),
+])
+def test_what_fails_the_bench(doc, expected):
+    from forcectl_ros.tools.bench import failures
+
+    assert failures(doc) == expected
+

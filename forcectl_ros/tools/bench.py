@@ -1292,8 +1292,29 @@ def add_arguments(parser):
     parser.add_argument('--window', type=float, default=None, help=argparse.SUPPRESS)
 
 
+def failures(doc):
+    """
+    Return what in a bench document failed (one line each; empty when nothing did).
+
+    A measurement that could not be made (a section's ``error``) and the identification's
+    checks against its tolerances fail; numbers that are only reported (latencies, a
+    real-time fit the machine's load refused) do not.
+    """
+    lines = []
+    for name, experiment in (doc.get('experiments') or {}).items():
+        if isinstance(experiment, dict) and 'error' in experiment:
+            lines.append(f'experiment {name}: {experiment["error"]}')
+    identification = doc.get('identification') or {}
+    if identification and not identification.get('passed', True):
+        lines.append('identification: a case is outside its tolerances (the table says which)')
+    for key in ('dds', 'dds_real_time'):
+        if 'error' in (identification.get(key) or {}):
+            lines.append(f'identification {key}: {identification[key]["error"]}')
+    return lines
+
+
 def run(args):
-    """Run ``forcectl bench``; print the tables or the JSON document; return 0."""
+    """Run ``forcectl bench``; print the tables or the JSON document; return 0 or 1."""
     if args.window is not None and not args.window > 0:
         from ..base.errors import ParameterError
         raise ParameterError('--window', f'must be > 0 (got {args.window!r})')
@@ -1305,4 +1326,7 @@ def run(args):
         print(json.dumps(to_jsonable(doc), indent=2))
     else:
         print(format_report(doc))
-    return 0
+    failed = failures(doc)
+    for line in failed:
+        print(f'forcectl bench: failed: {line}', file=sys.stderr)
+    return 1 if failed else 0

@@ -235,6 +235,7 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
     from rclpy.executors import SingleThreadedExecutor
     from std_srvs.srv import SetBool, Trigger
 
+    from ..base.errors import ForceCtlError
     from ..base.params import default_params_path
     from .bags import read_series
     from .identify import identify_record
@@ -285,12 +286,15 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
                 raise RuntimeError('force_controller did not start')
             executor.spin_once(timeout_sec=0.05)
         # the bag is written by `forcectl record` in a process of its own (a lockstep loop
-        # outruns a recorder that shares a process and its interpreter lock)
+        # outruns a recorder that shares a process and its interpreter lock); in real time
+        # on rclpy's EventsExecutor (FORCECTL_EXECUTOR=events), which takes half the core
+        # the SingleThreadedExecutor does: on two cores that one starved the loop, whose
+        # late commands then failed the fit ("model mismatch")
         recorder = NodeProcess('record', [os.path.join(venv, 'forcectl'), 'record', '--out',
                                           bag, '--wait', '20',
                                           *sum((['--topic', t] for t in topics), [])],
                                os.path.join(folder, 'record.log'))
-        recorder.start(env)
+        recorder.start(env if lockstep else dict(env, FORCECTL_EXECUTOR='events'))
         deadline = time.monotonic() + 30.0
         while not any('recording' in line for line in recorder.tail(20)):
             if time.monotonic() > deadline or not recorder.alive():
@@ -330,10 +334,13 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
     document = json.loads(reply.message)
     # the controller's ~/state carries its sample's stamp: the exact pairing; cmd_vel's is
     # by receive order (its outliers are reported: many in lockstep, which outruns real time)
-    series = read_series(bag, axis=configured['axis.normal'], force_sign=configured['force_sign'],
-                         cmd_topic='state')
-    by_order = read_series(bag, axis=configured['axis.normal'],
-                           force_sign=configured['force_sign'], cmd_topic='cmd_vel')
+    try:
+        series = read_series(bag, axis=configured['axis.normal'],
+                             force_sign=configured['force_sign'], cmd_topic='state')
+        by_order = read_series(bag, axis=configured['axis.normal'],
+                               force_sign=configured['force_sign'], cmd_topic='cmd_vel')
+    except ForceCtlError as error:   # the bench's own bag: its failure, not the caller's input
+        raise RuntimeError(f'the recorded bag cannot be read: {error}') from None
     excitation = document.get('excitation') or {}
     cases = {'node': {'success': bool(reply.success), 'document': document}}
     if excitation.get('samples') and excitation.get('stamp_end') is not None:

@@ -9,7 +9,9 @@ The default topics are what identification and a replay need: ``wrench``, ``cmd_
 Foxglove and PlotJuggler, and ``forcectl identify --bag DIR`` reads it.
 """
 
+import signal
 import sys
+import threading
 import time
 
 from ..base.errors import RecordingError
@@ -35,11 +37,15 @@ def add_arguments(parser):
                         help='wait this long for every topic to have a publisher (default: 10)')
 
 
-def _discover(node, topics, wait):
-    """Return ``{topic: type}`` once every topic has a publisher (or raise after ``wait``)."""
+def _discover(node, topics, wait, stop):
+    """
+    Return ``{topic: type}`` once every topic has a publisher (or raise after ``wait``).
+
+    ``None`` if ``stop`` (a :class:`threading.Event`) is set first.
+    """
     deadline = time.monotonic() + wait
     resolved = {topic: node.resolve_topic_name(topic) for topic in topics}
-    while True:
+    while not stop.is_set():
         known = dict(node.get_topic_names_and_types())
         found = {topic: known[name][0] for topic, name in resolved.items() if known.get(name)}
         if len(found) == len(topics):
@@ -48,7 +54,8 @@ def _discover(node, topics, wait):
             missing = ', '.join(resolved[t] for t in topics if t not in found)
             raise RecordingError(f'record: no publisher of {missing} after {wait:g} s '
                                  '(same ROS_DOMAIN_ID? node running?)')
-        time.sleep(0.1)
+        stop.wait(0.1)
+    return None
 
 
 def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10.0,
@@ -62,34 +69,64 @@ def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10
         New bag directory.
     topics : sequence of str
     duration : float, optional
-        [s]; ``None`` until KeyboardInterrupt.
+        [s]; ``None`` until SIGINT (Ctrl-C) or SIGTERM.
     storage : {'mcap', 'sqlite3'}
     wait : float
         Longest wait for the topics' publishers [s].
+
+    Notes
+    -----
+    In the main thread SIGINT and SIGTERM only set a flag that the loop checks between two
+    callbacks, and the bag is closed: a ``KeyboardInterrupt`` raised in the middle of a
+    write left the MCAP writer's last chunk a record short (rosbags: "Truncated record"),
+    and SIGTERM ended the process without ``metadata.yaml``.
     """
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
+    try:
+        return _record(out, topics, duration, storage, wait, node_name, log, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _record(out, topics, duration, storage, wait, node_name, log, stop):
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
+    from ..nodes.runner import executor_choice
     from .bags import BagRecorder
 
+    events = executor_choice('single') == 'events'
     context = Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(node_name, context=context)
-    executor = SingleThreadedExecutor(context=context)
+    if events:
+        from rclpy.experimental import EventsExecutor
+
+        executor = EventsExecutor(context=context)
+    else:
+        executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     recorder = None
     try:
-        types = _discover(node, list(topics), wait)
-        recorder = BagRecorder(node, out, types, storage=storage)
+        types = _discover(node, list(topics), wait, stop)
+        if types is None:       # interrupted before the topics had publishers: no bag
+            raise KeyboardInterrupt
+        # The EventsExecutor cannot hand a raw subscription its message info (rclpy 7.1.6):
+        # its bag is stamped when each callback runs, not when the message arrived.
+        recorder = BagRecorder(node, out, types, storage=storage, arrival_stamps=not events)
         if log:
-            log(f'recording {", ".join(recorder.counts)} into {recorder.path}')
+            log(f'recording {", ".join(recorder.counts)} into {recorder.path}'
+                + (' (EventsExecutor: stamped at each callback)' if events else ''))
         end = None if duration is None else time.monotonic() + duration
-        try:
-            while end is None or time.monotonic() < end:
-                executor.spin_once(timeout_sec=0.05)
-        except KeyboardInterrupt:
-            pass
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            executor.spin_once(timeout_sec=0.05)
         return dict(recorder.counts)
     finally:
         if recorder is not None:
