@@ -110,3 +110,26 @@ def test_bad_input_starts_nothing(capsys, argv, pattern):
     assert captured.out == ''
     assert len(captured.err.splitlines()) == 1
     assert re.search(pattern, captured.err), captured.err
+
+
+@pytest.mark.parametrize('lockstep, assignments, expected', [
+    (False, [], None),                                        # real time: the file's 0.05 s
+    (True, [], 10.0),                                         # lockstep: at least 10 s
+    (True, ['safety.wrench_timeout=30'], 30.0),               # a longer one stays
+    (True, ['safety.wrench_timeout=0.05'], 10.0),             # a short one is raised
+])
+def test_a_lockstep_plant_gets_a_controller_whose_watchdog_cannot_step_it(lockstep, assignments,
+                                                                          expected):
+    # The lockstep plant steps on every command: a watchdog command sent while a sample is
+    # late would step it once more and delay the loop by a sample for good.
+    import argparse
+
+    from forcectl_ros.base.params import default_params_path
+    from forcectl_ros.tools.sim_up import _commands, _rules
+
+    params = default_params_path()
+    args = argparse.Namespace(lockstep=lockstep, disabled=False, set=assignments)
+    command = _commands(params, _rules(params, assignments), args)['force_controller']
+    rules = [command[i + 1] for i, word in enumerate(command) if word == '-p']
+    timeouts = [float(r.split(':=')[1]) for r in rules if r.startswith('safety.wrench_timeout')]
+    assert (timeouts[-1] if timeouts else None) == expected

@@ -75,6 +75,13 @@ READ_ONLY = ('sensor.rate', 'lockstep', 'command.stamped', 'axis.normal', 'axis.
 LOCKSTEP_RESEND = 0.5
 """Lockstep: wall time without a command after which the current sample is sent again [s]."""
 
+LOCKSTEP_WRENCH_TIMEOUT = 10.0
+"""``safety.wrench_timeout`` [s] the tools give the controller of a lockstep plant.  The plant
+steps on every command it receives, so a watchdog command the controller sends while a
+sample is late (a stall of the machine longer than the timeout) steps it once more and adds
+a sample of delay to the loop for good (the bench's lockstep identification found T +1.0 and
++8.9 ms that way in two of six runs with the default 0.05 s)."""
+
 MAX_CATCH_UP_STEPS = 1000
 """Real time: most steps taken in one tick; after a longer stall the clock is re-based."""
 

@@ -70,7 +70,9 @@ def add_arguments(parser):
     parser.add_argument('--disabled', action='store_true',
                         help='start the controller disabled (call /force_controller/enable)')
     parser.add_argument('--lockstep', action='store_true',
-                        help='sim_plant steps once per command instead of in real time')
+                        help='sim_plant steps once per command instead of in real time '
+                             "(the controller's safety.wrench_timeout then at least 10 s: a "
+                             'watchdog command would step the plant once more)')
     parser.add_argument('--logs', metavar='DIR', default=None,
                         help="folder for the nodes' logs (default: a new temporary folder)")
 
@@ -105,9 +107,18 @@ def _rules(params_file, assignments):
 def _commands(params_file, rules, args):
     from .processes import executable
 
+    controller = [f'autostart:={"false" if args.disabled else "true"}']
+    if args.lockstep:
+        # no watchdog command into a plant that steps on every command: the timeout at
+        # least LOCKSTEP_WRENCH_TIMEOUT (the banner shows it)
+        from ..base.params import load_parameters
+        from ..nodes.sim_plant import LOCKSTEP_WRENCH_TIMEOUT
+
+        timeout = load_parameters(params_file, args.set)['safety.wrench_timeout']
+        controller.append(f'safety.wrench_timeout:={max(timeout, LOCKSTEP_WRENCH_TIMEOUT)!r}')
     extra = {
         'sim_plant': [f'lockstep:={"true" if args.lockstep else "false"}'],
-        'force_controller': [f'autostart:={"false" if args.disabled else "true"}'],
+        'force_controller': controller,
         'design_service': ['design.apply_to:=force_controller'],
     }
     commands = {}
@@ -179,7 +190,14 @@ def _banner(domain, processes, params_file, rules, logs, ready, args):
     plant = 'lockstep' if args.lockstep else 'real-time'
     state = ('disabled: call /force_controller/enable with data: true' if args.disabled else
              f'enabled: pressing with force_setpoint on a {plant} plant')
-    lines += ['', f'the controller is {state}.', '',
+    lines += ['', f'the controller is {state}.']
+    if args.lockstep:
+        from ..nodes.sim_plant import LOCKSTEP_WRENCH_TIMEOUT
+
+        lines.append(f"lockstep: the controller's safety.wrench_timeout is at least "
+                     f'{LOCKSTEP_WRENCH_TIMEOUT:g} s (the plant steps on every command; a '
+                     'watchdog command would step it once more)')
+    lines += ['',
               'talk to them from another shell:',
               f'  export ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST',
               '  ros2 topic echo /force_controller/state          # with a ROS 2 install',
