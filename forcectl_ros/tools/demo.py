@@ -952,6 +952,20 @@ def _fault_rows(recording, phases=()):
 
 _DEMO_WATCHDOG = 0.25   # safety.wrench_timeout of the demo's controller, at least [s]
 
+
+def _watchdog_floor(lockstep):
+    """
+    Return the least ``safety.wrench_timeout`` of the demo's controller [s].
+
+    A lockstep plant steps on every command, so a watchdog command would step it once more
+    (a sample of delay for good): there the floor is ``sim_plant.LOCKSTEP_WRENCH_TIMEOUT``.
+    """
+    if lockstep:
+        from ..nodes.sim_plant import LOCKSTEP_WRENCH_TIMEOUT
+
+        return LOCKSTEP_WRENCH_TIMEOUT
+    return _DEMO_WATCHDOG
+
 from .demo_adaptation import ADAPTATION, RETRACT_OVERRIDES  # noqa: E402 (a phase of its own module)
 
 APPROACH = Phase('approach', 'enable, approach from a gap, hold a low force', _run_approach,
@@ -1063,11 +1077,13 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
         # max_approach_distance 50 mm: an unstable loop in the adaptation phase may bounce
         # off the hard part and retract further than the default 10 mm before it trips.
         # The watchdog at 0.25 s at least: the demo's five processes on a shared two-core
-        # machine hold one another 50-250 ms now and then (docs/cli.md, forcectl demo).
+        # machine hold one another 50-250 ms now and then (docs/cli.md, forcectl demo);
+        # 10 s with --lockstep (_watchdog_floor).
         'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false',
                              'diagnostics.rate:=10.0', 'safety.max_approach_distance:=0.05',
-                             'safety.wrench_timeout:='
-                             f'{max(_DEMO_WATCHDOG, float(params["safety.wrench_timeout"]))}',
+                             'safety.wrench_timeout:=' + repr(max(
+                                 _watchdog_floor(args.lockstep),
+                                 float(params['safety.wrench_timeout']))),
                              *RETRACT_OVERRIDES, *CONTROLLER_OVERRIDES],
         'design_service': ['design.apply_to:=force_controller', *DESIGN_OVERRIDES],
     }
