@@ -254,3 +254,16 @@ def test_a_restarted_lock_in_is_unbiased_and_knows_its_scatter():
 def test_estimator_refuses_bad_settings(kwargs, key):
     with pytest.raises(ParameterError, match=rf'^{key}: '):
         StiffnessEstimator(0.05, 0.008, 0.001, initial=3000.0, **kwargs)
+
+
+@pytest.mark.parametrize('q', [0.1, 0.3, 0.7, 5.0])
+@pytest.mark.parametrize('frequency', [1.0, 8.3, 100.0, 400.0])
+def test_a_restart_waits_four_time_constants_of_the_band_pass_whatever_its_poles(q, frequency):
+    # Over-damped band-passes (q < 0.5) have two real poles: the slowest one sets the wait
+    # (sqrt(a2), the radius of complex poles, is not even real for some of them).
+    from forcectl_ros.runtime.stiffness import SETTLE
+
+    est = StiffnessEstimator(0.05, 0.008, 0.001, initial=3000.0, band_frequency=frequency,
+                             band_q=q)
+    radius = max(abs(np.roots([1.0, est._a1, est._a2])))
+    assert est._settle == math.ceil(-SETTLE / math.log(radius))

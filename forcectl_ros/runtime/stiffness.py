@@ -83,6 +83,7 @@ trusted) until the dither or a disturbance refreshes it.
 Pure Python, one call per sample, a few microseconds (``forcectl bench``).
 """
 
+import cmath
 import math
 
 from ..base.errors import ParameterError
@@ -130,6 +131,15 @@ _RESTART_TRUST = 0.3
 SETTLE = 4.0
 """A restarted lock-in waits this many time constants of the band-pass's impulse response
 (the filters' memory of the stiffness before the change) before it takes samples."""
+
+
+def _settle_samples(a1, a2):
+    """Return :data:`SETTLE` time constants of the biquad ``1 + a1 z^-1 + a2 z^-2`` [samples]."""
+    root = cmath.sqrt(a1 * a1 - 4.0 * a2)
+    radius = max(abs(0.5 * (-a1 + root)), abs(0.5 * (-a1 - root)))
+    if not 0.0 < radius < 1.0:      # no memory (radius 0); an unstable filter cannot occur
+        return 1
+    return max(1, int(math.ceil(-SETTLE / math.log(radius))))
 
 
 def _positive(key, value):
@@ -260,7 +270,7 @@ class StiffnessEstimator:
         # After a restart the slow low-passes are a running mean of the samples since the
         # change until it has the weight of their cascade (variance g/4: 2/g samples).
         self._grow_until = int(round(2.0 / self._g))
-        self._settle = int(math.ceil(-SETTLE / math.log(math.sqrt(self._a2))))
+        self._settle = _settle_samples(self._a1, self._a2)
         # Noise per sample of the demodulated band-passed force increment for a white sensor
         # noise of variance 1: |H|^2 (w h)^2 (times sigma^2 in observe).
         z = complex(math.cos(self.dither_frequency * self.period),
