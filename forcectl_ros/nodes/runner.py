@@ -30,7 +30,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from ..base.errors import ForceCtlError
 
-__all__ = ['run', 'usage', 'executor_choice', 'EXECUTOR_ENV', 'SPIN_TIMEOUT']
+__all__ = ['run', 'usage', 'executor_choice', 'make_executor', 'EXECUTOR_ENV', 'SPIN_TIMEOUT']
 
 EXECUTOR_ENV = 'FORCECTL_EXECUTOR'
 """Environment variable choosing the executor of the 1 kHz nodes: ``events`` or ``single``."""
@@ -114,7 +114,12 @@ def executor_choice(default):
     return choice
 
 
-def _make_executor(choice, executor_factory, context):
+def make_executor(choice, context, executor_factory=SingleThreadedExecutor):
+    """
+    Return the executor ``choice`` (:func:`executor_choice`) names, on ``context``.
+
+    ``'single'`` builds ``executor_factory`` (with ``context`` if it takes one).
+    """
     if choice == 'events':
         # Measured on the 2-core bench machine at 1 kHz it halves the executor's CPU cost
         # against SingleThreadedExecutor.spin() (controller 55 % vs 97 % of a core).  Its
@@ -188,7 +193,7 @@ def run(node_factory, args=None, *, program, executor_factory=SingleThreadedExec
                 return 0
             node = node_factory()
             choice = executor_choice('events' if events_executor else 'single')
-            executor = _make_executor(choice, executor_factory, node.context)
+            executor = make_executor(choice, node.context, executor_factory)
             executor.add_node(node)
             _spin(executor, node, stop)
         except ForceCtlError as error:

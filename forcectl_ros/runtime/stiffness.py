@@ -599,11 +599,18 @@ class StiffnessEstimator:
         """Whether the lock-in restarted on a change and is not at its full memory yet."""
         return bool(self._wait or self._grow)
 
-    def _restart_lock_in(self):
-        """Restart the lock-in on a softer surface: wait for the band-pass, then a running mean."""
+    def _restart_lock_in(self, fast):
+        """
+        Restart the lock-in on a softer surface: wait for the band-pass, then a running mean.
+
+        ``fast`` is the fast lock-in's estimate that saw the change [N/m].
+        """
         self._changes = 0
         self._grow = 0
         self._wait = self._settle
+        self._restart_value = fast
+        if not self._ceiling > 0.0:
+            self._ceiling = self.value
 
     def _dither_estimate(self):
         """Return ``(K_d, u_d, ok)`` of the lock-in; restart it on a detected change."""
@@ -653,16 +660,13 @@ class StiffnessEstimator:
                     else:
                         # Softer: the same dither now gives a smaller ripple, and the fast
                         # lock-in still holds the old stiffness; a fresh start (module).
-                        self._restart_lock_in()
-                        self._restart_value = kf
-                        if not self._ceiling > 0.0:
-                            self._ceiling = self.value
+                        self._restart_lock_in(kf)
                         kd, ud = kf, math.inf
             else:
                 self._changes = 0
                 dither_ok = (kd > 0.0 and ud <= self._limit
                              and cross.real >= self._cos_limit * abs(cross))
-        if (self._wait or self._grow) and not ud <= _RESTART_TRUST:
+        if self.restarting and not ud <= _RESTART_TRUST:
             # A restarted lock-in's first samples do not tell the stiffness yet: the fast
             # lock-in's value when it saw the change (for the dither's amplitude).
             kd = self._restart_value

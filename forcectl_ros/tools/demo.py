@@ -131,6 +131,7 @@ class _Recorder:
         from std_srvs.srv import SetBool, Trigger
 
         from ..nodes.msgs import STATE_QOS
+        from ..nodes.runner import make_executor
 
         self.processes = processes
         self.node = Node('forcectl_demo', context=context)
@@ -168,14 +169,7 @@ class _Recorder:
             # The EventsExecutor cannot pass a raw subscription its message info: the bag
             # is stamped when each callback runs.
             self.bag = BagRecorder(self.node, bag, bag_topics, arrival_stamps=not events)
-        if events:
-            from rclpy.experimental import EventsExecutor
-
-            self.executor = EventsExecutor(context=context)
-        else:
-            from rclpy.executors import SingleThreadedExecutor
-
-            self.executor = SingleThreadedExecutor(context=context)
+        self.executor = make_executor('events' if events else 'single', context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)

@@ -51,12 +51,13 @@ PLANTS = (
 TOLERANCES = {'stiffness_percent': 3.0, 'delay_ms': 0.5, 'robot_time_constant_percent': 10.0,
               'gain_margin_percent': 3.0, 'relay_percent': 5.0, 'relay_gain_percent': 10.0,
               'deviation_percent': 10.0}
-"""Limits of the identification checks.  ``relay_percent`` bounds the relay's w_u,
+"""The accuracy the identification must meet (its pass/fail verdicts).
+
+``relay_percent`` bounds the relay's w_u,
 ``relay_gain_percent`` its K_u: over 8 noise seeds on the seven plants the 5 s relay's K_u
 error had a standard deviation of 2.75 % (mean -0.5 %, largest 7.6 %, 5 of 56 beyond 5 %), so
 10 % is about 3.6 standard deviations; its w_u error: standard deviation 0.59 %, largest
 1.67 %."""
-"""The accuracy the identification must meet (its pass/fail verdicts)."""
 
 _GUESS = (0.7, 1.5, 0.8)
 

@@ -96,22 +96,17 @@ def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10
 def _record(out, topics, duration, storage, wait, node_name, log, stop):
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from ..nodes.runner import executor_choice
+    from ..nodes.runner import executor_choice, make_executor
     from .bags import BagRecorder
 
-    events = executor_choice('single') == 'events'
+    choice = executor_choice('single')
+    events = choice == 'events'
     context = Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(node_name, context=context)
-    if events:
-        from rclpy.experimental import EventsExecutor
-
-        executor = EventsExecutor(context=context)
-    else:
-        executor = SingleThreadedExecutor(context=context)
+    executor = make_executor(choice, context)
     executor.add_node(node)
     recorder = None
     try:
