@@ -40,7 +40,6 @@ from geometry_msgs.msg import Twist, Vector3Stamped, WrenchStamped
 from rcl_interfaces.msg import Log
 from rcl_interfaces.srv import SetParameters, SetParametersAtomically
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -50,6 +49,7 @@ from std_srvs.srv import SetBool, Trigger
 from ..base.jsonio import to_jsonable
 from ..base.params import resolve
 from ..nodes.msgs import SENSOR_QOS
+from ..nodes.runner import make_executor
 from ..runtime.plant import PlantSimulator
 
 __all__ = [
@@ -445,10 +445,8 @@ def _make_executor(context):
     # rclpy's EventsExecutor (its spin_once; spin() runs no callbacks in rclpy 7.1.6) costs
     # about half the CPU of SingleThreadedExecutor per callback, which keeps a 1 kHz
     # in-process loop in real time on 2 cores; FORCECTL_FAULTS_EXECUTOR=single switches back.
-    if os.environ.get('FORCECTL_FAULTS_EXECUTOR', 'events') == 'single':
-        return SingleThreadedExecutor(context=context)
-    from rclpy.experimental import EventsExecutor
-    return EventsExecutor(context=context)
+    single = os.environ.get('FORCECTL_FAULTS_EXECUTOR', 'events') == 'single'
+    return make_executor('single' if single else 'events', context)
 
 
 class Loop:
