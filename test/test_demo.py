@@ -326,3 +326,16 @@ def test_a_bad_executor_choice_is_refused_before_any_node_starts(tmp_path, value
     assert result.stderr.strip().splitlines() == [
         f'forcectl: error: FORCECTL_EXECUTOR: must be one of events, single (got {value!r})']
     assert _started_pids(result.stdout) == {}
+
+
+@pytest.mark.parametrize(('lockstep', 'configured', 'expected'), [
+    (False, 0.05, 0.25),     # the demo's floor: its processes hold one another up to 0.25 s
+    (False, 0.8, 0.8),       # a longer configured watchdog stays
+    (True, 0.05, 10.0),      # lockstep: no watchdog command may step the plant
+    (True, 12.0, 12.0)])
+def test_the_demo_controllers_watchdog(lockstep, configured, expected):
+    from forcectl_ros.nodes.sim_plant import LOCKSTEP_WRENCH_TIMEOUT
+    from forcectl_ros.tools.demo import _demo_watchdog
+
+    assert LOCKSTEP_WRENCH_TIMEOUT == 10.0
+    assert _demo_watchdog(lockstep, configured) == expected

@@ -15,7 +15,9 @@ a 0.1 s timeout) sees it, stops dispatching, and only then the executor is shut 
 node destroyed (its timers and subscriptions first) and the context shut down, in that order.
 An invalid parameter at start prints one line ``<program>: error: <key>: <rule>`` on stderr
 and exits with status 2, and so does a ROS argument rcl cannot parse (a bad ``-p`` rule, a
-missing ``--params-file``).
+missing ``--params-file``) or an environment rcl would not take as meant (a
+``ROS_DOMAIN_ID`` that is not an integer within 0..232, an unknown
+``ROS_AUTOMATIC_DISCOVERY_RANGE``: :mod:`forcectl_ros.nodes.environment`).
 """
 
 import os
@@ -29,11 +31,9 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from ..base.errors import ForceCtlError
+from .environment import EXECUTOR_ENV, check_ros_environment, executor_choice
 
 __all__ = ['run', 'usage', 'executor_choice', 'make_executor', 'EXECUTOR_ENV', 'SPIN_TIMEOUT']
-
-EXECUTOR_ENV = 'FORCECTL_EXECUTOR'
-"""Environment variable choosing the executor of the 1 kHz nodes: ``events`` or ``single``."""
 
 SPIN_TIMEOUT = 0.1
 """Longest wait of one ``spin_once`` [s]: a signal is acted on within this time."""
@@ -99,21 +99,6 @@ def _spin(executor, node, stop):
         executor.spin_once(timeout_sec=SPIN_TIMEOUT)
 
 
-def executor_choice(default):
-    """
-    Return ``FORCECTL_EXECUTOR`` (``'events'`` or ``'single'``), ``default`` when unset.
-
-    Raises
-    ------
-    ForceCtlError
-        For any other value (the message names the variable).
-    """
-    choice = os.environ.get(EXECUTOR_ENV, default)
-    if choice not in ('events', 'single'):
-        raise ForceCtlError(f'{EXECUTOR_ENV}: must be one of events, single (got {choice!r})')
-    return choice
-
-
 def make_executor(choice, context, executor_factory=SingleThreadedExecutor):
     """
     Return the executor ``choice`` (:func:`executor_choice`) names, on ``context``.
@@ -171,6 +156,11 @@ def run(node_factory, args=None, *, program, executor_factory=SingleThreadedExec
         except BrokenPipeError:  # `force_controller --help | head`: the reader left early
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    try:
+        check_ros_environment()   # ROS_DOMAIN_ID, discovery range, FORCECTL_EXECUTOR
+    except ForceCtlError as error:
+        print(f'{program}: error: {error}', file=sys.stderr)
+        return 2
     stop = threading.Event()
 
     def on_signal(signum, frame):

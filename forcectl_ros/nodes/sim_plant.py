@@ -49,7 +49,8 @@ from .ros_params import NodeParameters
 from .runner import run
 
 __all__ = ['SimPlantNode', 'main', 'NODE_NAME', 'TRUTH_FIELDS', 'READ_ONLY',
-           'LOCKSTEP_RESEND', 'MAX_CATCH_UP_STEPS', 'PUBLISH_BURST', 'TRUTH_BURST']
+           'LOCKSTEP_RESEND', 'LOCKSTEP_WRENCH_TIMEOUT', 'lockstep_wrench_timeout',
+           'MAX_CATCH_UP_STEPS', 'PUBLISH_BURST', 'TRUTH_BURST']
 
 NODE_NAME = 'sim_plant'
 
@@ -81,6 +82,23 @@ steps on every command it receives, so a watchdog command the controller sends w
 sample is late (a stall of the machine longer than the timeout) steps it once more and adds
 a sample of delay to the loop for good (the bench's lockstep identification found T +1.0 and
 +8.9 ms that way in two of six runs with the default 0.05 s)."""
+
+
+def lockstep_wrench_timeout(configured):
+    """
+    Return the ``safety.wrench_timeout`` for the controller of a lockstep plant [s].
+
+    Parameters
+    ----------
+    configured : float
+        The configured timeout [s].
+
+    Returns
+    -------
+    float
+        ``configured``, at least :data:`LOCKSTEP_WRENCH_TIMEOUT` (a longer one stays).
+    """
+    return max(float(configured), LOCKSTEP_WRENCH_TIMEOUT)
 
 MAX_CATCH_UP_STEPS = 1000
 """Real time: most steps taken in one tick; after a longer stall the clock is re-based."""

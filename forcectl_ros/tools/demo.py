@@ -911,7 +911,7 @@ def _sensor_stall(recording, faults):
     ``None`` otherwise.
     """
     stall = _plant_stall(recording)
-    timeout = max(_DEMO_WATCHDOG, float(recording.params['safety.wrench_timeout']))
+    timeout = _demo_watchdog(False, recording.params['safety.wrench_timeout'])
     if stall is None or stall[0] < timeout:
         return None
     late, at = stall
@@ -947,18 +947,20 @@ def _fault_rows(recording, phases=()):
 _DEMO_WATCHDOG = 0.25   # safety.wrench_timeout of the demo's controller, at least [s]
 
 
-def _watchdog_floor(lockstep):
+def _demo_watchdog(lockstep, configured):
     """
-    Return the least ``safety.wrench_timeout`` of the demo's controller [s].
+    Return the demo controller's ``safety.wrench_timeout`` [s].
 
-    A lockstep plant steps on every command, so a watchdog command would step it once more
-    (a sample of delay for good): there the floor is ``sim_plant.LOCKSTEP_WRENCH_TIMEOUT``.
+    At least ``_DEMO_WATCHDOG``; with a lockstep plant at least
+    :func:`~forcectl_ros.nodes.sim_plant.lockstep_wrench_timeout` (a lockstep plant steps on
+    every command, so a watchdog command would step it once more: a sample of delay for good).
     """
+    timeout = max(_DEMO_WATCHDOG, float(configured))
     if lockstep:
-        from ..nodes.sim_plant import LOCKSTEP_WRENCH_TIMEOUT
+        from ..nodes.sim_plant import lockstep_wrench_timeout
 
-        return LOCKSTEP_WRENCH_TIMEOUT
-    return _DEMO_WATCHDOG
+        timeout = lockstep_wrench_timeout(timeout)
+    return timeout
 
 from .demo_adaptation import ADAPTATION, RETRACT_OVERRIDES  # noqa: E402 (a phase of its own module)
 
@@ -1072,12 +1074,11 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
         # off the hard part and retract further than the default 10 mm before it trips.
         # The watchdog at 0.25 s at least: the demo's five processes on a shared two-core
         # machine hold one another 50-250 ms now and then (docs/cli.md, forcectl demo);
-        # 10 s with --lockstep (_watchdog_floor).
+        # 10 s with --lockstep (_demo_watchdog).
         'force_controller': [f'force_setpoint:={_LOW_FORCE}', 'autostart:=false',
                              'diagnostics.rate:=10.0', 'safety.max_approach_distance:=0.05',
-                             'safety.wrench_timeout:=' + repr(max(
-                                 _watchdog_floor(args.lockstep),
-                                 float(params['safety.wrench_timeout']))),
+                             'safety.wrench_timeout:=' + repr(_demo_watchdog(
+                                 args.lockstep, params['safety.wrench_timeout'])),
                              *RETRACT_OVERRIDES, *CONTROLLER_OVERRIDES],
         'design_service': ['design.apply_to:=force_controller', *DESIGN_OVERRIDES],
     }
@@ -1108,7 +1109,7 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
     marks = []
     facts = {}
     failure = None
-    from ..nodes.runner import executor_choice
+    from ..nodes.environment import executor_choice
 
     # The recorder spins as the nodes do (FORCECTL_EXECUTOR); a bad value stops here.
     events = executor_choice('events') == 'events'
@@ -1187,6 +1188,10 @@ def run_demo(args):
     params = load_parameters(params_file)
     phases = select_phases(getattr(args, 'phases', None))
     plant_rules = _plant_overrides(params_file, getattr(args, 'plant_set', None) or [])
+    from ..nodes.environment import executor_choice
+
+    demo_domain_id()            # FORCECTL_DEMO_DOMAIN and FORCECTL_EXECUTOR: checked before
+    executor_choice('events')   # anything is written or started
     out_dir = os.path.abspath(args.out)
     os.makedirs(out_dir, exist_ok=True)
     timing = DemoTiming.quick() if args.quick else DemoTiming()

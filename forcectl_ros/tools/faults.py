@@ -444,9 +444,11 @@ _LOOP_COUNT = [0]
 def _make_executor(context):
     # rclpy's EventsExecutor (its spin_once; spin() runs no callbacks in rclpy 7.1.6) costs
     # about half the CPU of SingleThreadedExecutor per callback, which keeps a 1 kHz
-    # in-process loop in real time on 2 cores; FORCECTL_FAULTS_EXECUTOR=single switches back.
-    single = os.environ.get('FORCECTL_FAULTS_EXECUTOR', 'events') == 'single'
-    return make_executor('single' if single else 'events', context)
+    # in-process loop in real time on 2 cores; FORCECTL_EXECUTOR=single switches back, as
+    # for the nodes.
+    from ..nodes.environment import executor_choice
+
+    return make_executor(executor_choice('events'), context)
 
 
 class Loop:
@@ -1746,9 +1748,12 @@ def add_arguments(parser):
 
 def run(args):
     """Run ``forcectl faults``: 0 if every scenario passed with no unsafe command, else 1."""
+    from ..nodes.environment import check_ros_environment
+
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    if 'ROS_DOMAIN_ID' not in os.environ:
+    if not os.environ.get('ROS_DOMAIN_ID', '').strip():
         os.environ['ROS_DOMAIN_ID'] = str(101 + os.getpid() % 100)
+    check_ros_environment()     # a caller's bad ROS_DOMAIN_ID: one line, exit 2
     os.environ.setdefault('RCUTILS_LOGGING_SEVERITY', 'FATAL')
     quiet = args.json
 

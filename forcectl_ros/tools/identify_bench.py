@@ -264,9 +264,10 @@ def dds_case(stiffness=3000.0, delay=0.008, tau=0.05, *, lockstep=True, env=None
                   '-p', f'lockstep:={"true" if lockstep else "false"}']
     controller_args = ['-p', 'autostart:=true', '-p', 'identify.robot_model:=euler']
     if lockstep:   # no watchdog command into a plant that steps on every command
-        from ..nodes.sim_plant import LOCKSTEP_WRENCH_TIMEOUT
+        from ..nodes.sim_plant import lockstep_wrench_timeout
 
-        controller_args += ['-p', f'safety.wrench_timeout:={LOCKSTEP_WRENCH_TIMEOUT!r}']
+        timeout = lockstep_wrench_timeout(configured['safety.wrench_timeout'])
+        controller_args += ['-p', f'safety.wrench_timeout:={timeout!r}']
     for key in ('pid.kp', 'pid.kd', 'plant.stiffness', 'plant.delay',
                 'plant.robot_time_constant'):
         controller_args += ['-p', f'{key}:={configured[key]!r}']

@@ -67,9 +67,11 @@ def demo_domain_id(pid=None):
     The ids 1..100 are inside the range every RMW accepts and avoid the default 0; the
     caller's own ``ROS_DOMAIN_ID`` (a test session, a running system) is skipped.
     """
-    override = os.environ.get('FORCECTL_DEMO_DOMAIN')
-    if override:
-        return int(override)
+    from ..nodes.environment import domain_id
+
+    override = os.environ.get('FORCECTL_DEMO_DOMAIN', '')
+    if override.strip():
+        return domain_id(override, 'FORCECTL_DEMO_DOMAIN')
     domain = 1 + (os.getpid() if pid is None else pid) % 100
     if os.environ.get('ROS_DOMAIN_ID') == str(domain):
         domain = 1 + domain % 100

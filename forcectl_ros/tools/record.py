@@ -98,9 +98,11 @@ def _record(out, topics, duration, storage, wait, node_name, log, stop):
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
 
-    from ..nodes.runner import executor_choice, make_executor
+    from ..nodes.environment import check_ros_environment, executor_choice
+    from ..nodes.runner import make_executor
     from .bags import BagRecorder
 
+    check_ros_environment()     # the graph it joins: one line for a bad variable, exit 2
     choice = executor_choice('single')
     events = choice == 'events'
     context = Context()

@@ -78,21 +78,11 @@ def add_arguments(parser):
 
 
 def _domain(args):
-    from ..base.errors import ParameterError
+    from ..nodes.environment import domain_id, environment_domain
 
     if args.domain is not None:
-        domain = args.domain
-        option = '--domain'
-    else:
-        text = os.environ.get('ROS_DOMAIN_ID', '') or '0'
-        option = 'ROS_DOMAIN_ID'
-        try:
-            domain = int(text)
-        except ValueError:
-            raise ParameterError(option, f'must be an integer (got {text!r})') from None
-    if not 0 <= domain <= 232:
-        raise ParameterError(option, f'must be within 0..232 (got {domain})')
-    return domain
+        return domain_id(args.domain, '--domain')
+    return environment_domain()
 
 
 def _rules(params_file, assignments):
@@ -112,10 +102,10 @@ def _commands(params_file, rules, args):
         # no watchdog command into a plant that steps on every command: the timeout at
         # least LOCKSTEP_WRENCH_TIMEOUT (the banner shows it)
         from ..base.params import load_parameters
-        from ..nodes.sim_plant import LOCKSTEP_WRENCH_TIMEOUT
+        from ..nodes.sim_plant import lockstep_wrench_timeout
 
         timeout = load_parameters(params_file, args.set)['safety.wrench_timeout']
-        controller.append(f'safety.wrench_timeout:={max(timeout, LOCKSTEP_WRENCH_TIMEOUT)!r}')
+        controller.append(f'safety.wrench_timeout:={lockstep_wrench_timeout(timeout)!r}')
     extra = {
         'sim_plant': [f'lockstep:={"true" if args.lockstep else "false"}'],
         'force_controller': controller,
