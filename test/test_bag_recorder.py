@@ -141,3 +141,29 @@ def test_forcectl_record_closes_a_whole_bag_on_a_signal_amid_messages(tmp_path, 
                   for conn, _, raw in reader.messages()]
         assert reader.message_count == written == len(values)
     assert values == sorted(values)                   # in order, none invented
+
+
+@pytest.mark.parametrize(('argv', 'line'), [
+    (['--topic', 'bad//name'],
+     "--topic: 'bad//name' is not a topic name: topic name must not contain repeated '/'"),
+    (['--topic', ''], "--topic: '' is not a topic name: topic name must not be empty string"),
+    (['--topic', '1abc'],
+     "--topic: '1abc' is not a topic name: topic name token must not start with a number"),
+    (['--topic', 'wrench', '--topic', '/wrench'],
+     "--topic: /wrench named twice ('wrench' and '/wrench')"),
+    (['--topic', '~/x', '--topic', '/forcectl_record/x'],
+     "--topic: /forcectl_record/x named twice ('~/x' and '/forcectl_record/x')"),
+    (['--wait', '-5'], '--wait: must be >= 0 (got -5.0)'),
+    (['--wait', 'nan'], '--wait: must be >= 0 (got nan)'),
+    (['--duration', '0'], '--duration: must be > 0 (got 0.0)')])
+def test_forcectl_record_refuses_bad_input_before_it_joins_the_graph(tmp_path, capsys, argv,
+                                                                     line):
+    # rcl's own refusals of a topic name came out of the recording as an internal error
+    # (exit 1); a NaN wait waited for ever; a topic named twice, subscribed twice
+    from forcectl_ros.tools.cli import main
+
+    status = main(['record', '--out', str(tmp_path / 'bag'), *argv])
+    captured = capsys.readouterr()
+    assert status == 2
+    assert captured.err.splitlines() == [f'forcectl: error: {line}']
+    assert not (tmp_path / 'bag').exists()

@@ -16,7 +16,7 @@ import time
 
 from ..base.errors import RecordingError
 
-__all__ = ['DEFAULT_TOPICS', 'add_arguments', 'run', 'record']
+__all__ = ['DEFAULT_TOPICS', 'add_arguments', 'run', 'record', 'checked_topics']
 
 DEFAULT_TOPICS = ('wrench', 'cmd_vel', '/force_controller/state', '/diagnostics')
 """Topics ``forcectl record`` records unless ``--topic`` names others."""
@@ -58,6 +58,43 @@ def _discover(node, topics, wait, stop):
     return None
 
 
+def checked_topics(topics, node_name='forcectl_record'):
+    """
+    Return ``topics`` (a list) if each is a valid ROS topic name, none named twice.
+
+    Relative names and ``~`` resolve as rcl resolves them for a node ``node_name`` in the
+    root namespace; two names that resolve to the same topic are one topic named twice.
+
+    Raises
+    ------
+    ParameterError
+        ``--topic: <name>: <what rcl says is wrong>``, or the topic named twice.
+    """
+    from rclpy.exceptions import NameValidationException
+    from rclpy.expand_topic_name import expand_topic_name
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+
+    from ..base.errors import ParameterError
+
+    topics = list(topics)
+    if not topics:
+        raise ParameterError('--topic', 'at least one topic to record')
+    seen = {}
+    for topic in topics:
+        try:
+            full = expand_topic_name(topic, node_name, '/')
+            validate_full_topic_name(full)
+        except (ValueError, NameValidationException) as error:   # expand, validate
+            reason = str(error).split(', at /')[0].split('\n')[0]
+            reason = reason.split(' is invalid: ')[-1].replace('Invalid topic name: ', '')
+            raise ParameterError('--topic', f'{topic!r} is not a topic name: '
+                                 f'{reason.rstrip(":")}') from None
+        if full in seen:
+            raise ParameterError('--topic', f'{full} named twice ({seen[full]!r} and {topic!r})')
+        seen[full] = topic
+    return topics
+
+
 def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10.0,
            node_name='forcectl_record', log=None):
     """
@@ -72,7 +109,13 @@ def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10
         [s]; ``None`` until SIGINT (Ctrl-C) or SIGTERM.
     storage : {'mcap', 'sqlite3'}
     wait : float
-        Longest wait for the topics' publishers [s].
+        Longest wait for the topics' publishers [s] (>= 0; ``inf``: until they appear).
+
+    Raises
+    ------
+    ParameterError
+        A topic name rcl would refuse or one named twice (:func:`checked_topics`), a
+        ``wait`` below 0 or NaN, a ``duration`` not > 0.
 
     Notes
     -----
@@ -81,6 +124,13 @@ def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10
     write left the MCAP writer's last chunk a record short (rosbags: "Truncated record"),
     and SIGTERM ended the process without ``metadata.yaml``.
     """
+    from ..base.errors import ParameterError
+
+    topics = checked_topics(topics, node_name)
+    if not wait >= 0.0:
+        raise ParameterError('--wait', f'must be >= 0 (got {wait!r})')
+    if duration is not None and not duration > 0.0:
+        raise ParameterError('--duration', f'must be > 0 (got {duration!r})')
     stop = threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():
@@ -135,10 +185,6 @@ def _record(out, topics, duration, storage, wait, node_name, log, stop):
 
 def run(args):
     """Run ``forcectl record``; return the exit status."""
-    from ..base.errors import ParameterError
-
-    if args.duration is not None and not args.duration > 0.0:
-        raise ParameterError('--duration', f'must be > 0 (got {args.duration!r})')
     counts = record(args.out, args.topic or DEFAULT_TOPICS, duration=args.duration,
                     storage=args.storage, wait=args.wait,
                     log=lambda text: sys.stdout.write(f'forcectl record: {text}\n'))
