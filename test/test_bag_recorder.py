@@ -53,6 +53,7 @@ def test_recorded_bag_holds_what_the_cell_published(tmp_path, storage, executor)
                    'diagnostics.rate': 20.0, 'safety.wrench_timeout': 10.0})
     overrides = [parameter(k, v) for k, v in values.items()]
     truth = {}
+    tapped = []
     ros = RosHarness(*(() if executor == 'single' else (_events_executor,)))
     bag = tmp_path / 'bag'
     try:
@@ -63,7 +64,9 @@ def test_recorded_bag_holds_what_the_cell_published(tmp_path, storage, executor)
         controller = ros.add(ForceControllerNode(context=ros.context,
                                                  parameter_overrides=overrides))
         recorder = BagRecorder(ros.client_node, str(bag), TOPICS, storage=storage,
-                               arrival_stamps=executor == 'single')
+                               arrival_stamps=executor == 'single',
+                               taps={'/sim_plant/truth': lambda msg: tapped.append(
+                                   tuple(msg.data))})
         plant = ros.add(SimPlantNode(context=ros.context, parameter_overrides=overrides))
         ros.spin_until(lambda: len(truth) >= STEPS and controller.state == 'contact', 60.0,
                        f'{STEPS} lockstep samples')
@@ -88,8 +91,25 @@ def test_recorded_bag_holds_what_the_cell_published(tmp_path, storage, executor)
     assert n >= STEPS - 1
     np.testing.assert_allclose(series.force[:n], measured[:n], rtol=0, atol=1e-9)
     assert np.max(series.force) > 40.0               # it pressed: the record is in contact
+    # The tap (the demo follows ~/truth that way) got every ~/truth message of the bag, in
+    # the bag's order, deserialized: the same values as the plain subscription's.
+    assert tapped == _bag_messages(bag, '/sim_plant/truth')
+    assert len(tapped) >= STEPS - 1
+    assert all(truth[int(round(row[0] * 1000.0))] == row for row in tapped)
     with pytest.raises(RecordingError, match='exists already'):
         BagRecorder(None, str(bag), TOPICS)
+    with pytest.raises(RecordingError, match='^/rosout: a tap on a topic that is not recorded$'):
+        BagRecorder(None, str(tmp_path / 'other'), TOPICS, taps={'/rosout': print})
+    assert not (tmp_path / 'other').exists()
+
+
+def _bag_messages(bag, topic):
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        connections = [c for c in reader.connections if c.topic == topic]
+        return [tuple(float(x) for x in reader.deserialize(raw, c.msgtype).data)
+                for c, _, raw in reader.messages(connections=connections)]
 
 
 @pytest.mark.parametrize('sig, executor', [(signal.SIGINT, 'single'), (signal.SIGTERM, 'single'),

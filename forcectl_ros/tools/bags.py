@@ -391,9 +391,16 @@ class BagRecorder:
         info).  False: with the node's clock when the callback runs, for rclpy's
         EventsExecutor, which in rclpy 7.1.6 cannot pass the message info to a raw
         subscription (``SystemError: null argument to internal routine``).
+    taps : mapping of str to callable, optional
+        Topic -> ``callback(message)``: each message of that topic, written to the bag, is
+        also handed to the callback deserialized (in the executor's thread, after the
+        write), so a caller that needs the messages too does not subscribe a second time
+        (the same message delivered and called back twice).  A tapped topic is subscribed
+        reliable unless a publisher already is best effort.
     """
 
-    def __init__(self, node, path, topics, *, storage='mcap', depth=1000, arrival_stamps=True):
+    def __init__(self, node, path, topics, *, storage='mcap', depth=1000, arrival_stamps=True,
+                 taps=None):
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         if storage not in STORAGES:
@@ -402,6 +409,10 @@ class BagRecorder:
         if os.path.exists(path):
             raise RecordingError(f'{path}: exists already (a bag is written into a new '
                                  'directory)')
+        taps = dict(taps or {})
+        unknown = sorted(set(taps) - set(topics))
+        if unknown:
+            raise RecordingError(f'{unknown[0]}: a tap on a topic that is not recorded')
         self.node = node
         self.path = os.path.abspath(path)
         self._lock = threading.Lock()
@@ -415,10 +426,10 @@ class BagRecorder:
         self._clock = node.get_clock()
         self._arrival_stamps = bool(arrival_stamps)
         for topic, msgtype in topics.items():
-            self.add(topic, msgtype, depth=depth)
+            self.add(topic, msgtype, depth=depth, tap=taps.get(topic))
 
-    def add(self, topic, msgtype, *, depth=1000):
-        """Record one more topic (its messages from now on)."""
+    def add(self, topic, msgtype, *, depth=1000, tap=None):
+        """Record one more topic (its messages from now on); ``tap`` as in the class."""
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         if msgtype not in self._store.types:
@@ -427,7 +438,7 @@ class BagRecorder:
         msg_class = getattr(importlib.import_module(f'{package}.msg'), name)
         resolved = self.node.resolve_topic_name(topic)
         publishers = self.node.get_publishers_info_by_topic(resolved)
-        reliable = bool(publishers) and all(
+        reliable = (bool(publishers) or tap is not None) and all(
             info.qos_profile.reliability == ReliabilityPolicy.RELIABLE for info in publishers)
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                          reliability=(ReliabilityPolicy.RELIABLE if reliable
@@ -436,9 +447,12 @@ class BagRecorder:
             connection = self._writer.add_connection(resolved, msgtype, typestore=self._store)
             self.counts[resolved] = 0
         self._subscriptions.append(self.node.create_subscription(
-            msg_class, resolved, self._writer_for(connection, resolved), qos, raw=True))
+            msg_class, resolved, self._writer_for(connection, resolved, msg_class, tap), qos,
+            raw=True))
 
-    def _writer_for(self, connection, name):
+    def _writer_for(self, connection, name, msg_class, tap):
+        from rclpy.serialization import deserialize_message
+
         clock = self._clock
 
         def write(data, stamp):
@@ -447,6 +461,8 @@ class BagRecorder:
                     return
                 self._writer.write(connection, int(stamp), data)
                 self.counts[name] += 1
+            if tap is not None:
+                tap(deserialize_message(data, msg_class))
 
         def on_message(data, info):
             # the time the message reached this process (rmw's received_timestamp, as

@@ -140,12 +140,27 @@ class _Recorder:
         self.state = []     # (stamp, filtered_force, error, command, recv)
         self.diagnostics = []   # dicts: node, name, level, message, values, receive, sim_time
         self.parameter_events = []   # (receive, node, {name: value}) of changed parameters
-        self.node.create_subscription(Float64MultiArray, '/sim_plant/truth', self._on_truth,
-                                      STATE_QOS)
-        self.node.create_subscription(Vector3Stamped, '/force_controller/state',
-                                      self._on_state, STATE_QOS)
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
-                                      100)
+        streams = {'/sim_plant/truth': self._on_truth, '/force_controller/state': self._on_state,
+                   '/diagnostics': self._on_diagnostics}
+        self.bag = None
+        if bag is not None:   # the run as a rosbag2 (MCAP) bag
+            from .bags import BagRecorder
+
+            # The EventsExecutor cannot pass a raw subscription its message info: the bag
+            # is stamped when each callback runs.  The streams this client follows are the
+            # bag's taps: one subscription each (two would deliver and call back each of
+            # 2 000 messages a second twice on the demo's two cores).
+            taps = {topic: callback for topic, callback in streams.items() if topic in bag_topics}
+            self.bag = BagRecorder(self.node, bag, bag_topics, arrival_stamps=not events,
+                                   taps=taps)
+            streams = {topic: callback for topic, callback in streams.items()
+                       if topic not in taps}
+        kinds = {'/sim_plant/truth': (Float64MultiArray, STATE_QOS),
+                 '/force_controller/state': (Vector3Stamped, STATE_QOS),
+                 '/diagnostics': (DiagnosticArray, 100)}
+        for topic, callback in streams.items():
+            kind, qos = kinds[topic]
+            self.node.create_subscription(kind, topic, callback, qos)
         self.node.create_subscription(ParameterEvent, '/parameter_events',
                                       self._on_parameter_event, qos_profile_parameter_events)
         self.enable = self.node.create_client(SetBool, '/force_controller/enable')
@@ -156,19 +171,13 @@ class _Recorder:
                                                     '/sim_plant/set_parameters_atomically')
         self.design = self.node.create_client(Trigger, '/force_design/design')
         # rclpy's EventsExecutor, as the 1 kHz nodes spin (FORCECTL_EXECUTOR=single: the
-        # SingleThreadedExecutor): this recorder takes about 4 000 messages a second, and
+        # SingleThreadedExecutor): this recorder takes about 4 000 messages a second (the
+        # bag's four 1 kHz topics; ~/truth and ~/state reach it once, as the bag's taps), and
         # with the SingleThreadedExecutor it used 82-87 % of a core on the two-core machine,
         # beside the nodes at about 45 % each: the loop then waited for a core, and the
         # commands reached sim_plant 1.0-1.7 samples late on average. In lockstep the loop
         # outruns this recorder (gaps in ~/truth), so the demo's rows are judged on the
         # real-time run.
-        self.bag = None
-        if bag is not None:   # the run as a rosbag2 (MCAP) bag
-            from .bags import BagRecorder
-
-            # The EventsExecutor cannot pass a raw subscription its message info: the bag
-            # is stamped when each callback runs.
-            self.bag = BagRecorder(self.node, bag, bag_topics, arrival_stamps=not events)
         self.executor = make_executor('events' if events else 'single', context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
