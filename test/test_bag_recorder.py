@@ -187,3 +187,22 @@ def test_forcectl_record_refuses_bad_input_before_it_joins_the_graph(tmp_path, c
     assert status == 2
     assert captured.err.splitlines() == [f'forcectl: error: {line}']
     assert not (tmp_path / 'bag').exists()
+
+
+@pytest.mark.parametrize('case', ['exists', 'no_folder'])
+def test_forcectl_record_refuses_an_out_it_cannot_create_before_it_waits(tmp_path, capsys,
+                                                                         case):
+    # was: a wait of --wait seconds for the publishers, and only then the refusal
+    from forcectl_ros.tools.cli import main
+
+    if case == 'exists':
+        out = tmp_path / 'bag'
+        out.write_text('')
+        line = f'{out}: exists already (a bag is written into a new directory)'
+    else:
+        out = tmp_path / 'missing' / 'bag'
+        line = f'{out}: its folder {tmp_path / "missing"} does not exist'
+    status = main(['record', '--out', str(out), '--wait', '30'])
+    captured = capsys.readouterr()
+    assert status == 2
+    assert captured.err.splitlines() == [f'forcectl: error: {line}']

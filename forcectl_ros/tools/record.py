@@ -9,6 +9,7 @@ The default topics are what identification and a replay need: ``wrench``, ``cmd_
 Foxglove and PlotJuggler, and ``forcectl identify --bag DIR`` reads it.
 """
 
+import os
 import signal
 import sys
 import threading
@@ -95,6 +96,18 @@ def checked_topics(topics, node_name='forcectl_record'):
     return topics
 
 
+def _check_out(out):
+    """Refuse a bag directory that cannot be created, before waiting for any publisher."""
+    path = os.path.abspath(out)
+    if os.path.exists(path):
+        raise RecordingError(f'{out}: exists already (a bag is written into a new directory)')
+    parent = os.path.dirname(path)
+    if not os.path.isdir(parent):
+        raise RecordingError(f'{out}: its folder {parent} does not exist')
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RecordingError(f'{out}: its folder {parent} is not writable')
+
+
 def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10.0,
            node_name='forcectl_record', log=None):
     """
@@ -116,6 +129,9 @@ def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10
     ParameterError
         A topic name rcl would refuse or one named twice (:func:`checked_topics`), a
         ``wait`` below 0 or NaN, a ``duration`` not > 0.
+    RecordingError
+        ``out`` exists already, or its folder does not exist or is not writable (before
+        the wait for publishers).
 
     Notes
     -----
@@ -127,6 +143,7 @@ def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10
     from ..base.errors import ParameterError
 
     topics = checked_topics(topics, node_name)
+    _check_out(out)
     if not wait >= 0.0:
         raise ParameterError('--wait', f'must be >= 0 (got {wait!r})')
     if duration is not None and not duration > 0.0:
