@@ -69,6 +69,7 @@ run time, in any state, through ``configure`` on the law and the supervisor
 schema's rule; gains are judged on the start plant too (docs/safety.md).
 """
 
+import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -87,7 +88,7 @@ from ..runtime.adaptation import AdaptSettings, attach, loop_tables
 from ..runtime.control_law import ControlLawSettings, ForceControlLaw
 from ..runtime.supervisor import SafetySettings, Supervisor
 from .identify_service import IdentifyService
-from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, axis_reader, set_stamp
+from .msgs import COMMAND_QOS, SENSOR_QOS, STATE_QOS, TwistWriter, WrenchReader, set_stamp
 from .ros_params import NodeParameters
 from .runner import run
 
@@ -350,7 +351,7 @@ class ForceControllerNode(Node):
         self._gate_reference = p   # the margin gate also judges on the plant of the start
         self._build_core(p)
         self._timer_mode = p['control.mode'] == 'timer'
-        self._get_force = axis_reader(p['axis.normal'])
+        self._read_wrench = WrenchReader(p['axis.normal']).read
         self._sign = p['force_sign']
         self._frame_id = p['sensor.frame_id']
         self._writer = TwistWriter(stamped=p['command.stamped'], normal_axis=p['axis.normal'],
@@ -366,6 +367,7 @@ class ForceControllerNode(Node):
         self._reset_window()
         self.commands_published = 0
         self.frame_mismatches = 0
+        self.unreadable_samples = 0     # wrench messages whose bytes did not read
         self._mismatched_frame = None   # frame of the last sample if it was the wrong one
         self._cmd_pub = self.create_publisher(self._writer.msg_type, 'cmd_vel', COMMAND_QOS)
         self._state_pub = self.create_publisher(Vector3Stamped, '~/state', STATE_QOS)
@@ -377,10 +379,11 @@ class ForceControllerNode(Node):
         self._adapt_msg.data = [0.0] * len(ADAPTATION_FIELDS)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # qos_overrides./<ns>/wrench.subscription.{depth,history,reliability} may replace
-        # SENSOR_QOS at start (-p or --params-file), the standard ROS 2 way.
+        # SENSOR_QOS at start (-p or --params-file), the standard ROS 2 way.  Raw: the
+        # samples are read from their bytes (msgs.WrenchReader), not built as messages.
         self._wrench_sub = self.create_subscription(
             WrenchStamped, 'wrench', self._on_wrench, SENSOR_QOS,
-            qos_overriding_options=QoSOverridingOptions.with_default_policies())
+            qos_overriding_options=QoSOverridingOptions.with_default_policies(), raw=True)
         self.create_service(SetBool, '~/enable', self._on_enable)
         self.create_service(Trigger, '~/tare', self._on_tare)
         self.create_service(Trigger, '~/reset', self._on_reset)
@@ -487,10 +490,10 @@ class ForceControllerNode(Node):
             f'{key}={params[key]!r}' for key in changed))
 
     # ------------------------------------------------------------ the loop
-    def _stamp(self, header):
+    def _stamp(self, sec, nanosec):
         # Header stamp as seconds since the first stamp (exact integer nanoseconds first, so
         # the interval keeps full precision); None (receive time) for an unset stamp.
-        stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+        stamp_ns = sec * 1_000_000_000 + nanosec
         if stamp_ns == 0:
             return None
         if self._stamp_epoch_ns is None:
@@ -507,33 +510,43 @@ class ForceControllerNode(Node):
         self._tick_timer.timer_period_ns = max(int(due_ns), _MIN_WATCHDOG_PERIOD_NS)
         self._tick_timer.reset()
 
-    def _on_wrench(self, msg):
+    def _on_wrench(self, data):
         start = time.perf_counter_ns()
         receive = time.monotonic()
         self._have_sample = True
         self._window_samples += 1
-        header = msg.header
-        if self._frame_id and header.frame_id != self._frame_id:
+        sample = self._read_wrench(data)
+        if sample is None:
+            # Bytes that are no WrenchStamped: a bad sample (NaN force, receive time), which
+            # the supervisor drops and counts like any other.
+            self.unreadable_samples += 1
+            header_stamp = stamp = None
+            frame = self._frame_id
+            force = math.nan
+        else:
+            sec, nanosec, frame, force = sample
+            force *= self._sign
+            header_stamp = (sec, nanosec)     # the answer carries the sample's stamp
+            stamp = self._stamp(sec, nanosec)
+        if self._frame_id and frame != self._frame_id:
             self.frame_mismatches += 1
-            self._mismatched_frame = header.frame_id
+            self._mismatched_frame = frame
             command = self.supervisor.fault(
-                'frame_mismatch', f'wrench in frame {header.frame_id!r}, expected '
+                'frame_mismatch', f'wrench in frame {frame!r}, expected '
                 f'{self._frame_id!r}', receive)
         elif self._timer_mode:
-            self._latest = (self._sign * self._get_force(msg.wrench.force), self._stamp(header),
-                            receive, header.stamp)
+            self._latest = (force, stamp, receive, header_stamp)
             return
         else:
             self._mismatched_frame = None
             supervisor = self.supervisor
-            force = self._sign * self._get_force(msg.wrench.force)
-            command = supervisor.on_sample(force, self._stamp(header), receive)
+            command = supervisor.on_sample(force, stamp, receive)
             if command is None:  # dropped sample: the previous command stands
                 command = supervisor.current_command()
             elif self._tick_fast and supervisor.watchdog_time == receive:
                 self._tick_fast = False  # fresh samples are back after a timeout
                 self._arm_watchdog(receive)
-        self._publish(command, header.stamp)
+        self._publish(command, header_stamp)
         elapsed = time.perf_counter_ns() - start
         self._window_latency_ns += elapsed
         if elapsed > self._window_latency_max_ns:
@@ -585,7 +598,8 @@ class ForceControllerNode(Node):
             if stamp is None:
                 set_stamp(state.header.stamp, now_ns)
             else:
-                state.header.stamp = stamp
+                header_stamp = state.header.stamp
+                header_stamp.sec, header_stamp.nanosec = stamp
             vector = state.vector
             vector.x = law.filtered_force
             vector.y = error
@@ -607,7 +621,7 @@ class ForceControllerNode(Node):
         if stamp is None:
             data[0] = (now_ns or 0) * 1e-9
         else:
-            data[0] = stamp.sec + stamp.nanosec * 1e-9
+            data[0] = stamp[0] + stamp[1] * 1e-9
         estimate = adapt.estimator
         data[1] = estimate.value
         data[2] = adapt.gain_scale
@@ -742,6 +756,7 @@ class ForceControllerNode(Node):
             ('stamp_reanchors', str(st.reanchors)),
             ('approach_travel_m', f'{st.approach_travel:.6f}'),
             ('frame_mismatches', str(self.frame_mismatches)),
+            ('unreadable_samples', str(self.unreadable_samples)),
             ('commands_published', str(self.commands_published)),
             ('tare_bias', f'{st.bias:.6f}'),
             ('tare_pending', str(st.tare_pending)),
