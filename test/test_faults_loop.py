@@ -66,6 +66,10 @@ def test_bad_samples_dropped_then_fault():
     assert result.worst_reaction_s >= 0.009
     assert result.details['single_bad_values'] == ['nan', 'inf', '-inf', '1000000000.0',
                                                    '-5000.0']
+    # one single sample and every second of the burst were bytes cut short: each dropped
+    # as a bad sample and counted as unreadable
+    assert result.details['unreadable_samples'] == 1 + 10 // 2
+    assert result.checks['unreadable_counted'] is True
 
 
 def test_out_of_order_and_duplicate_stamps_dropped():

@@ -171,11 +171,15 @@ class Sample:
         Header stamp [ns].
     publish : bool
         False suppresses the sample (a silent sensor).
+    garble : bool
+        Publish the sample's serialized bytes cut short (a message whose bytes are no
+        ``WrenchStamped``: a driver bug, a corrupted transport).
     """
 
     force: float
     stamp_ns: int
     publish: bool = True
+    garble: bool = False
 
 
 class ShiftedSurface:
@@ -429,7 +433,12 @@ class InjectorNode(Node):
         msg.wrench.force.x = float(sample.force)
         self.published.append((time.monotonic(), sample.force, sample.stamp_ns))
         self._sent_stamps.add(int(sample.stamp_ns))
-        self._pub.publish(msg)
+        if sample.garble:
+            from rclpy.serialization import serialize_message
+
+            self._pub.publish(serialize_message(msg)[:30])   # raw bytes, cut in the frame
+        else:
+            self._pub.publish(msg)
         return True
 
     def controller_diagnostics(self):
@@ -809,7 +818,13 @@ _BAD_VALUES = (math.nan, math.inf, -math.inf, 1e9, -5e3)
 
 
 def scenario_bad_samples(quick=False):
-    """NaN, Inf and absurd samples are dropped; ``safety.max_bad_samples`` in a row: fault."""
+    """
+    NaN, Inf, absurd and unreadable samples are dropped; a burst of them is a fault.
+
+    ``safety.max_bad_samples`` in a row latch ``bad_samples``.  Among the single bad
+    samples is a message whose bytes are cut short (no ``WrenchStamped``), and the burst
+    alternates them with the bad values.
+    """
     with Loop({'diagnostics.rate': 50.0, **_LENIENT}) as loop:
         p = loop.params
         loop.run(0.1)
@@ -817,9 +832,12 @@ def scenario_bad_samples(quick=False):
         singles = {k: _BAD_VALUES[i % len(_BAD_VALUES)]
                    for i, k in enumerate(range(loop.injector.k + 10, loop.injector.k + 60, 10))}
 
+        garbled = max(singles)            # the last single one: bytes that do not read
+
         def single(k, sample):
             if k in singles:
                 sample.force = singles[k]
+                sample.garble = k == garbled
             return sample
 
         last_single = max(singles) + 5
@@ -834,6 +852,7 @@ def scenario_bad_samples(quick=False):
         def burst(k, sample):
             if first <= k < first + n:
                 sample.force = _BAD_VALUES[(k - first) % len(_BAD_VALUES)]
+                sample.garble = (k - first) % 2 == 1
                 if k == first:
                     burst_start['t'] = time.monotonic()
             return sample
@@ -854,8 +873,10 @@ def scenario_bad_samples(quick=False):
                   'logged_once': _logged(loop, 'fault bad_samples') == 1}
         ok, message = loop.reset()
         checks['reset_clears'] = ok
+        checks['unreadable_counted'] = loop.controller.unreadable_samples == 1 + n // 2
         details = {'single_bad_values': [repr(v) for v in singles.values()],
-                   'max_bad_samples': n}
+                   'garbled_single': garbled, 'unreadable_samples':
+                   loop.controller.unreadable_samples, 'max_bad_samples': n}
         bound = _bound(loop, n / p['sensor.rate'])
         return _result('bad_samples', loop, 1 + len(singles), reactions + [0.0] * (
             len(singles) if no_fault and dropped_single else 0), bound, checks, details)
