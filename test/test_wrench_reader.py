@@ -1,25 +1,26 @@
 """
-``msgs.WrenchReader`` reads what rclpy's and rosbags' serializers write, and nothing else.
+The raw readers (``msgs.WrenchReader``, ``msgs.TwistReader``) read what serializers write.
 
 The controller subscribes to ``wrench`` raw and reads the stamp, frame and one force
-component from the bytes.  The references are two serializers it shares no code with:
-rclpy's (the typed message the node used to take, little endian) and rosbags' (also big
-endian).  Bytes that are no ``WrenchStamped`` give ``None``, never an exception; over DDS
-such a message is a bad sample the supervisor drops.
+component from the bytes; sim_plant reads ``cmd_vel`` the same way.  The references are two
+serializers they share no code with: rclpy's (the typed message the nodes used to take,
+little endian) and rosbags' (also big endian).  Bytes that are no such message give
+``None``, never an exception; over DDS a wrench of them is a bad sample the supervisor
+drops, a command of them is ignored by the plant.
 """
 
 import math
 import struct
 
 import pytest
-from geometry_msgs.msg import WrenchStamped
+from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from node_harness import parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 
-from forcectl_ros.nodes.msgs import WrenchReader
+from forcectl_ros.nodes.msgs import TwistReader, TwistWriter, WrenchReader
 
 INT32 = st.integers(-2**31, 2**31 - 1)
 UINT32 = st.integers(0, 2**32 - 1)
@@ -136,3 +137,87 @@ def test_the_controller_drops_bytes_that_are_no_wrench_as_bad_samples(ros):
     values = {kv.key: kv.value for kv in node.diagnostic_status().values}
     assert values['unreadable_samples'] == '3' and values['dropped_bad_samples'] == '3'
     assert node.commands_published == 4          # the previous command stood for each
+
+
+def _twist(stamped, linear, angular=(0.5, 0.25, -0.125), frame='base', stamp=(3, 4)):
+    msg = TwistStamped() if stamped else Twist()
+    body = msg.twist if stamped else msg
+    body.linear.x, body.linear.y, body.linear.z = linear
+    body.angular.x, body.angular.y, body.angular.z = angular
+    if stamped:
+        msg.header.frame_id = frame
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+    return msg
+
+
+@settings(max_examples=200, deadline=None)
+@given(stamped=st.booleans(), linear=st.tuples(FLOATS, FLOATS, FLOATS), frame=FRAMES,
+       normal=st.sampled_from('xyz'), tangential=st.sampled_from('xyz'),
+       sign=st.sampled_from([1.0, -1.0]))
+def test_twist_reader_reads_what_rclpy_serializes(stamped, linear, frame, normal, tangential,
+                                                 sign):
+    data = serialize_message(_twist(stamped, linear, frame=frame))
+    reader = TwistReader(stamped, normal, tangential, sign)
+    got = reader.read(data)
+    axes = 'xyz'
+    assert _same(got[0], sign * linear[axes.index(normal)])
+    assert _same(got[1], linear[axes.index(tangential)])
+    library = reader._library(data)
+    assert _same(library[0], got[0]) and _same(library[1], got[1])
+
+
+@pytest.mark.parametrize('stamped', [False, True])
+@pytest.mark.parametrize('little', [True, False])
+def test_twist_reader_reads_what_rosbags_serializes(stamped, little):
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    types = store.types
+    vector = types['geometry_msgs/msg/Vector3']
+    twist = types['geometry_msgs/msg/Twist'](vector(0.1, -0.2, 0.3), vector(1.0, 2.0, 3.0))
+    if stamped:
+        header = types['std_msgs/msg/Header'](types['builtin_interfaces/msg/Time'](5, 6),
+                                              'tool0_frame')
+        msg, name = types['geometry_msgs/msg/TwistStamped'](header, twist), \
+            'geometry_msgs/msg/TwistStamped'
+    else:
+        msg, name = twist, 'geometry_msgs/msg/Twist'
+    data = bytes(store.serialize_cdr(msg, name, little_endian=little))
+    assert TwistReader(stamped, 'z', 'y', -1.0).read(data) == (-0.3, -0.2)
+
+
+@pytest.mark.parametrize('stamped', [False, True])
+def test_twist_reader_is_the_inverse_of_the_writer_and_refuses_every_truncation(stamped):
+    writer = TwistWriter(stamped=stamped, normal_axis='x', tangential_axis='y', sign=-1.0,
+                         frame_id='base_link')
+    data = serialize_message(writer.fill(0.004, 0.025, 1_797_000_000_000_000_000))
+    reader = TwistReader(stamped, 'x', 'y', -1.0)
+    assert reader.read(data) == (0.004, 0.025)
+    for size in range(len(data)):
+        assert reader.read(data[:size]) is None, size
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=120), stamped=st.booleans())
+def test_twist_reader_gives_a_command_or_none_for_any_bytes(data, stamped):
+    result = TwistReader(stamped, 'x', 'y', 1.0).read(data)
+    assert result is None or (len(result) == 2 and all(isinstance(v, float) for v in result))
+
+
+@pytest.mark.ros
+def test_sim_plant_ignores_command_bytes_that_are_no_twist(ros):
+    from forcectl_ros.nodes.msgs import COMMAND_QOS
+    from forcectl_ros.nodes.sim_plant import SimPlantNode
+
+    plant = ros.add(SimPlantNode(context=ros.context, parameter_overrides=[
+        parameter('lockstep', False)]))
+    publisher = ros.client_node.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
+    ros.spin_until(lambda: plant._command_sub.get_publisher_count() > 0
+                   and publisher.get_subscription_count() > 0, 10.0, 'matching')
+    good = serialize_message(_twist(False, (0.002, 0.0, 0.0)))
+    publisher.publish(good)
+    ros.spin_until(lambda: plant.commands_received == 1, 10.0, 'the command')
+    assert plant._v_normal == pytest.approx(0.002)
+    publisher.publish(good[:20])
+    ros.spin_until(lambda: plant.unreadable_commands == 1, 10.0, 'the unreadable command')
+    assert plant.commands_received == 1 and plant._v_normal == pytest.approx(0.002)

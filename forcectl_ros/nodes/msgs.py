@@ -29,9 +29,9 @@ __all__ = [
     'set_stamp',
     'axis_reader',
     'TwistWriter',
-    'twist_reader',
     'WrenchWriter',
     'WrenchReader',
+    'TwistReader',
 ]
 
 AXES = ('x', 'y', 'z')
@@ -149,27 +149,6 @@ class TwistWriter:
         return self.msg
 
 
-def twist_reader(stamped, normal_axis, tangential_axis, sign):
-    """
-    Return ``read(msg) -> (normal, tangential)`` for incoming velocity commands.
-
-    The normal velocity is multiplied by ``sign`` (``force_sign``), the inverse of
-    :meth:`TwistWriter.fill`.
-    """
-    get_normal = axis_reader(normal_axis)
-    get_tangential = axis_reader(tangential_axis)
-    sign = float(sign)
-    if stamped:
-        def read(msg):
-            linear = msg.twist.linear
-            return sign * get_normal(linear), get_tangential(linear)
-    else:
-        def read(msg):
-            linear = msg.linear
-            return sign * get_normal(linear), get_tangential(linear)
-    return read
-
-
 class WrenchWriter:
     """
     One reused ``WrenchStamped`` carrying the pressing force on the normal axis.
@@ -204,6 +183,42 @@ _CDR_HEAD = {0: struct.Struct('>iII'), 1: struct.Struct('<iII')}   # sec, nanose
 _CDR_VECTOR = {0: struct.Struct('>3d'), 1: struct.Struct('<3d')}
 
 
+class _FrameCache:
+    """The last ``header.frame_id`` decoded (a stream keeps its frame: decoded once)."""
+
+    __slots__ = ('raw', 'text')
+
+    def __init__(self):
+        self.raw = b''
+        self.text = ''
+
+
+def _read_header(data, kind, payload, cache):
+    """
+    Read a ``std_msgs/Header`` at the start of a plain-CDR message.
+
+    Returns ``(sec, nanosec, frame_id, start)``, ``start`` the offset of the next 8-aligned
+    field after the header with ``payload`` more bytes available there, or ``None`` when
+    the bytes are too short or the frame is not a NUL-terminated UTF-8 string.
+    """
+    size = len(data)
+    if size < 16:
+        return None
+    sec, nanosec, length = _CDR_HEAD[kind].unpack_from(data, 4)
+    end = 16 + length
+    start = 4 + ((end - 4 + 7) & ~7)        # 8-aligned from the end of the encapsulation
+    if length == 0 or start + payload > size or data[end - 1] != 0:
+        return None
+    frame = data[16:end - 1]
+    if frame != cache.raw:
+        try:
+            text = frame.decode('utf-8')
+        except UnicodeDecodeError:
+            return None
+        cache.raw, cache.text = frame, text
+    return sec, nanosec, cache.text, start
+
+
 class WrenchReader:
     """
     Read a ``geometry_msgs/WrenchStamped`` from its serialized bytes: stamp, frame, one force.
@@ -226,13 +241,12 @@ class WrenchReader:
         ``'x'``, ``'y'`` or ``'z'``: the force component returned.
     """
 
-    __slots__ = ('_axis', '_frame_bytes', '_frame')
+    __slots__ = ('_axis', '_cache')
 
     def __init__(self, normal_axis):
         axis_reader(normal_axis)  # validates the axis name
         self._axis = AXES.index(normal_axis)
-        self._frame_bytes = b''
-        self._frame = ''
+        self._cache = _FrameCache()
 
     def read(self, data):
         """
@@ -250,23 +264,13 @@ class WrenchReader:
             ``wrench.force`` component of ``normal_axis`` [N, as published]; ``None``
             when the bytes are not a ``WrenchStamped``.
         """
-        size = len(data)
-        if size >= 16 and data[0] == 0 and data[1] <= 1:
+        if len(data) >= 4 and data[0] == 0 and data[1] <= 1:
             kind = data[1]
-            sec, nanosec, length = _CDR_HEAD[kind].unpack_from(data, 4)
-            end = 16 + length
-            start = 4 + ((end - 4 + 7) & ~7)         # the force, 8-aligned after the header
-            if length == 0 or start + 48 > size or data[end - 1] != 0:
+            header = _read_header(data, kind, 48, self._cache)   # force and torque follow
+            if header is None:
                 return None
-            frame = data[16:end - 1]
-            if frame != self._frame_bytes:
-                try:
-                    text = frame.decode('utf-8')
-                except UnicodeDecodeError:
-                    return None
-                self._frame_bytes, self._frame = frame, text
-            force = _CDR_VECTOR[kind].unpack_from(data, start)[self._axis]
-            return sec, nanosec, self._frame, force
+            sec, nanosec, frame, start = header
+            return sec, nanosec, frame, _CDR_VECTOR[kind].unpack_from(data, start)[self._axis]
         return self._library(data)
 
     def _library(self, data):
@@ -280,3 +284,67 @@ class WrenchReader:
         force = msg.wrench.force
         return stamp.sec, stamp.nanosec, msg.header.frame_id, (force.x, force.y,
                                                                force.z)[self._axis]
+
+
+class TwistReader:
+    """
+    Read the normal and tangential velocity of a serialized ``Twist`` or ``TwistStamped``.
+
+    For ``sim_plant``'s ``cmd_vel`` subscription (``raw=True``), as :class:`WrenchReader` for
+    the controller: plain CDR read directly (``Twist``: ``linear`` then ``angular``, three
+    ``float64`` each, from the end of the encapsulation header; ``TwistStamped``: a header
+    first), other encapsulations through rclpy's deserializer, ``None`` for bytes that do
+    not read.  The inverse of :meth:`TwistWriter.fill`: the normal velocity times ``sign``.
+
+    Parameters
+    ----------
+    stamped : bool
+        ``TwistStamped`` instead of ``Twist``.
+    normal_axis, tangential_axis : str
+    sign : float
+        ``force_sign``.
+    """
+
+    __slots__ = ('_stamped', '_normal', '_tangential', '_sign', '_cache')
+
+    def __init__(self, stamped, normal_axis, tangential_axis, sign):
+        axis_reader(normal_axis)
+        axis_reader(tangential_axis)
+        self._stamped = bool(stamped)
+        self._normal = AXES.index(normal_axis)
+        self._tangential = AXES.index(tangential_axis)
+        self._sign = float(sign)
+        self._cache = _FrameCache()
+
+    @property
+    def msg_type(self):
+        """``TwistStamped`` or ``Twist``."""
+        return TwistStamped if self._stamped else Twist
+
+    def read(self, data):
+        """Return ``(normal, tangential)`` [m/s] of one serialized command, or ``None``."""
+        if len(data) >= 4 and data[0] == 0 and data[1] <= 1:
+            kind = data[1]
+            if self._stamped:
+                header = _read_header(data, kind, 48, self._cache)
+                if header is None:
+                    return None
+                start = header[3]
+            else:
+                start = 4
+                if len(data) < start + 48:
+                    return None
+            linear = _CDR_VECTOR[kind].unpack_from(data, start)
+            return self._sign * linear[self._normal], linear[self._tangential]
+        return self._library(data)
+
+    def _library(self, data):
+        from rclpy.serialization import deserialize_message
+
+        try:
+            msg = deserialize_message(bytes(data), self.msg_type)
+        except Exception:  # noqa: BLE001 - any bytes rmw cannot read are not a command
+            return None
+        linear = msg.twist.linear if self._stamped else msg.linear
+        values = (linear.x, linear.y, linear.z)
+        return self._sign * values[self._normal], values[self._tangential]

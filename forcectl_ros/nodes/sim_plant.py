@@ -38,13 +38,13 @@ duplicate stamp).
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Twist, TwistStamped, WrenchStamped
+from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ..base.params import PLANT
 from ..runtime.plant import PlantSimulator
-from .msgs import COMMAND_QOS, SENSOR_PUBLISHER_QOS, STATE_QOS, WrenchWriter, twist_reader
+from .msgs import COMMAND_QOS, SENSOR_PUBLISHER_QOS, STATE_QOS, TwistReader, WrenchWriter
 from .ros_params import NodeParameters
 from .runner import run
 
@@ -139,8 +139,9 @@ class SimPlantNode(Node):
         self.plant = PlantSimulator.from_params(p, dt=1.0 / p['sensor.rate'])
         self._writer = WrenchWriter(normal_axis=p['axis.normal'], sign=p['force_sign'],
                                     frame_id=p['sensor.frame_id'])
-        self._read_command = twist_reader(p['command.stamped'], p['axis.normal'],
-                                          p['axis.tangential'], p['force_sign'])
+        command_reader = TwistReader(p['command.stamped'], p['axis.normal'],
+                                     p['axis.tangential'], p['force_sign'])
+        self._read_command = command_reader.read
         self._command_timeout_ns = round(p['command.timeout'] * 1e9)
         self._wrench_pub = self.create_publisher(WrenchStamped, 'wrench', SENSOR_PUBLISHER_QOS)
         self._truth_pub = self.create_publisher(Float64MultiArray, '~/truth', STATE_QOS)
@@ -148,13 +149,14 @@ class SimPlantNode(Node):
         self._truth.layout.dim = [MultiArrayDimension(
             label=','.join(TRUTH_FIELDS), size=len(TRUTH_FIELDS), stride=len(TRUTH_FIELDS))]
         self._truth.data = [0.0] * len(TRUTH_FIELDS)
-        command_type = TwistStamped if p['command.stamped'] else Twist
-        self._command_sub = self.create_subscription(command_type, 'cmd_vel', self._on_command,
-                                                     COMMAND_QOS)
+        # Raw: the commands are read from their bytes (msgs.TwistReader), not built as messages.
+        self._command_sub = self.create_subscription(command_reader.msg_type, 'cmd_vel',
+                                                     self._on_command, COMMAND_QOS, raw=True)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # State of the loop.
         self.steps = 0                     # plant steps taken (sample index)
         self.commands_received = 0
+        self.unreadable_commands = 0       # cmd_vel messages whose bytes did not read
         self._applied_normal = 0.0         # normal velocity the last step applied
         self._v_normal = 0.0
         self._v_tangential = 0.0
@@ -208,8 +210,12 @@ class SimPlantNode(Node):
             f'{key}={params[key]!r}' for key in changed))
 
     # ------------------------------------------------------------------- loop
-    def _on_command(self, msg):
-        self._v_normal, self._v_tangential = self._read_command(msg)
+    def _on_command(self, data):
+        command = self._read_command(data)
+        if command is None:        # bytes that are no Twist: ignored, as a robot would
+            self.unreadable_commands += 1
+            return
+        self._v_normal, self._v_tangential = command
         self._last_command_ns = time.monotonic_ns()
         self.commands_received += 1
         if self.lockstep and self._started:
@@ -309,6 +315,7 @@ class SimPlantNode(Node):
             ('steps', str(self.steps)),
             ('sim_time', f'{self.steps * self._dt_ns * 1e-9:.6f}'),
             ('commands_received', str(self.commands_received)),
+            ('unreadable_commands', str(self.unreadable_commands)),
             ('command_age', f'{age:.6f}'),
             ('holding_still', str(holding).lower()),
             ('true_force', f'{plant.true_force:.6f}'),
