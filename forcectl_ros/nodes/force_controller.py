@@ -583,6 +583,8 @@ class ForceControllerNode(Node):
             self._publish(command, None)
 
     def _publish(self, command, stamp):
+        # stamp: the answered sample's header stamp (sec, nanosec), or None (a watchdog tick,
+        # an unreadable sample): then ~/state and ~/adaptation carry the node's clock.
         writer = self._writer
         now_ns = self._ros_clock.now().nanoseconds if writer.stamped or stamp is None else None
         self._cmd_pub.publish(writer.fill(command.normal, command.tangential, now_ns))
