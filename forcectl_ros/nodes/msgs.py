@@ -178,7 +178,6 @@ class WrenchWriter:
         return self.msg
 
 
-
 _CDR_HEAD = {0: struct.Struct('>iII'), 1: struct.Struct('<iII')}   # sec, nanosec, len(frame)
 _CDR_VECTOR = {0: struct.Struct('>3d'), 1: struct.Struct('<3d')}
 
@@ -191,6 +190,16 @@ class _FrameCache:
     def __init__(self):
         self.raw = b''
         self.text = ''
+
+
+def _deserialized(data, msg_type):
+    """``msg_type`` from serialized ``data`` by rclpy's deserializer, ``None`` if it cannot."""
+    from rclpy.serialization import deserialize_message
+
+    try:
+        return deserialize_message(bytes(data), msg_type)
+    except Exception:  # noqa: BLE001 - any bytes rmw cannot read are not a message
+        return None
 
 
 def _read_header(data, kind, payload, cache):
@@ -274,11 +283,8 @@ class WrenchReader:
         return self._library(data)
 
     def _library(self, data):
-        from rclpy.serialization import deserialize_message
-
-        try:
-            msg = deserialize_message(bytes(data), WrenchStamped)
-        except Exception:  # noqa: BLE001 - any bytes rmw cannot read are not a sample
+        msg = _deserialized(data, WrenchStamped)
+        if msg is None:
             return None
         stamp = msg.header.stamp
         force = msg.wrench.force
@@ -339,11 +345,8 @@ class TwistReader:
         return self._library(data)
 
     def _library(self, data):
-        from rclpy.serialization import deserialize_message
-
-        try:
-            msg = deserialize_message(bytes(data), self.msg_type)
-        except Exception:  # noqa: BLE001 - any bytes rmw cannot read are not a command
+        msg = _deserialized(data, self.msg_type)
+        if msg is None:
             return None
         linear = msg.twist.linear if self._stamped else msg.linear
         values = (linear.x, linear.y, linear.z)

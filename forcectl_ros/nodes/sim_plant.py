@@ -100,6 +100,7 @@ def lockstep_wrench_timeout(configured):
     """
     return max(float(configured), LOCKSTEP_WRENCH_TIMEOUT)
 
+
 MAX_CATCH_UP_STEPS = 1000
 """Real time: most steps taken in one tick; after a longer stall the clock is re-based."""
 

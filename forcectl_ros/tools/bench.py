@@ -101,12 +101,11 @@ _SWEEP = (250.0, 500.0, 1000.0, 2000.0, 3000.0, 4000.0, 6000.0, 8000.0)
 
 
 def _env():
-    from ..nodes.environment import check_ros_environment
+    from ..nodes.environment import check_ros_environment, environment_domain
 
     env = os.environ.copy()
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    if not env.get('ROS_DOMAIN_ID', '').strip():
-        env['ROS_DOMAIN_ID'] = str(151 + os.getpid() % 80)
+    env['ROS_DOMAIN_ID'] = str(environment_domain(env, default=151 + os.getpid() % 80))
     check_ros_environment(env)
     env.setdefault('ROS_LOG_DIR', os.path.join(tempfile.gettempdir(), 'forcectl_bench_log'))
     return env

@@ -1064,13 +1064,13 @@ def _plant_overrides(params_file, items):
     return [f'{key}:={ros_value(merged[key])}' for key in values]
 
 
-def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
+def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules, domain,
+             events_executor):
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
     from std_srvs.srv import SetBool
 
-    domain = demo_domain_id()
     env = private_environment(domain, log_dir=os.path.join(out_dir, 'logs', 'ros'))
     logs = os.path.join(out_dir, 'logs')
     os.makedirs(logs, exist_ok=True)
@@ -1118,10 +1118,6 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
     marks = []
     facts = {}
     failure = None
-    from ..nodes.environment import executor_choice
-
-    # The recorder spins as the nodes do (FORCECTL_EXECUTOR); a bad value stops here.
-    events = executor_choice('events') == 'events'
     try:
         _say(f'demo: ROS_DOMAIN_ID={domain} (localhost only), '
              f'{"lockstep" if args.lockstep else "real time"}, logs in {logs}')
@@ -1134,7 +1130,7 @@ def _ros_run(args, params, params_file, out_dir, timing, phases, plant_rules):
         context = Context()
         rclpy.init(context=context, domain_id=domain,
                    signal_handler_options=SignalHandlerOptions.NO)
-        recorder = _Recorder(context, processes, bag, bag_topics, events=events)
+        recorder = _Recorder(context, processes, bag, bag_topics, events=events_executor)
         facts['bag'] = recorder.bag.path if recorder.bag is not None else None
         recorder.wait_for_services(30.0)
         for phase in phases:
@@ -1199,8 +1195,10 @@ def run_demo(args):
     plant_rules = _plant_overrides(params_file, getattr(args, 'plant_set', None) or [])
     from ..nodes.environment import executor_choice
 
-    demo_domain_id()            # FORCECTL_DEMO_DOMAIN and FORCECTL_EXECUTOR: checked before
-    executor_choice('events')   # anything is written or started
+    # FORCECTL_DEMO_DOMAIN and FORCECTL_EXECUTOR, checked before anything is written or
+    # started; the recorder spins as the nodes do (FORCECTL_EXECUTOR).
+    domain = demo_domain_id()
+    events_executor = executor_choice('events') == 'events'
     out_dir = os.path.abspath(args.out)
     os.makedirs(out_dir, exist_ok=True)
     timing = DemoTiming.quick() if args.quick else DemoTiming()
@@ -1214,7 +1212,8 @@ def run_demo(args):
         if threading.current_thread() is threading.main_thread() else None
     try:
         facts, truth, state, marks, diagnostics, events, failure = _ros_run(
-            args, params, params_file, out_dir, timing, phases, plant_rules)
+            args, params, params_file, out_dir, timing, phases, plant_rules, domain,
+            events_executor)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -1769,12 +1769,12 @@ def add_arguments(parser):
 
 def run(args):
     """Run ``forcectl faults``: 0 if every scenario passed with no unsafe command, else 1."""
-    from ..nodes.environment import check_ros_environment
+    from ..nodes.environment import check_ros_environment, environment_domain
 
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    if not os.environ.get('ROS_DOMAIN_ID', '').strip():
-        os.environ['ROS_DOMAIN_ID'] = str(101 + os.getpid() % 100)
-    check_ros_environment()     # a caller's bad ROS_DOMAIN_ID: one line, exit 2
+    # the caller's ROS_DOMAIN_ID (checked: one line, exit 2), else a private one
+    os.environ['ROS_DOMAIN_ID'] = str(environment_domain(default=101 + os.getpid() % 100))
+    check_ros_environment()
     os.environ.setdefault('RCUTILS_LOGGING_SEVERITY', 'FATAL')
     quiet = args.json
 
