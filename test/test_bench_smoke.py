@@ -18,12 +18,29 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 FORCECTL = os.path.join(os.path.dirname(sys.executable), 'forcectl')
 
 
+def _machine_lost_samples(document):
+    # A sample or a reply the loaded machine lost leaves the controller's one 0.5 s window
+    # unpaired (replies paired in arrival order only when they are as many as the samples):
+    # its latencies are NaN.  A fresh-clone CI run had that on the plain controller.
+    latency = document['latency']
+    return any(latency[target]['lost'] or latency[target]['matching'] == 'arrival_order_partial'
+               for target in ('controller', 'relay', 'controller_adapt'))
+
+
 @pytest.fixture(scope='module')
 def document():
-    done = subprocess.run([FORCECTL, 'bench', '--quick', '--json', '--window', '0.5'],
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
-    return json.loads(done.stdout)
+    # Real time on the machine of the suite: like the other real-time tests (test/conftest.py,
+    # whose rerun would reuse this module's document) it runs once more when the machine
+    # lost a sample; the tests then judge the second document whatever it holds.
+    for _ in range(2):
+        done = subprocess.run([FORCECTL, 'bench', '--quick', '--json', '--window', '0.5'],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr[-2000:]
+        document = json.loads(done.stdout)
+        if not _machine_lost_samples(document):
+            break
+        print('first bench run: the machine lost a sample; once more')
+    return document
 
 
 @pytest.mark.parametrize('target', ['controller', 'relay', 'controller_adapt'])
