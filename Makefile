@@ -23,7 +23,7 @@ browser:
 
 test: $(STAMP) browser
 	$(VENV)/bin/ruff check forcectl_ros test scripts
-	FORCECTL_REQUIRE_BROWSER=1 $(PY) -m pytest
+	FORCECTL_REQUIRE_BROWSER=1 $(PY) -m pytest -n 2 --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check forcectl_ros test scripts

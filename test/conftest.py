@@ -8,9 +8,18 @@ import pytest
 # A distinct ROS_DOMAIN_ID per test process group, so parallel runs or leftover nodes never
 # cross-talk; subprocesses started by the tests inherit it. Each test module then gets its own
 # domain (below), so a node left over by one module cannot answer another module's calls.
-if 'FORCECTL_TEST_DOMAIN_SET' not in os.environ:
-    os.environ['ROS_DOMAIN_ID'] = str(1 + os.getpid() % 100)
+# `make test` runs two pytest-xdist workers (docs/development.md): worker k of n takes the
+# k-th of n blocks of the domains 1..200, and the demos it starts run on 201 + k.
+_WORKER = os.environ.get('PYTEST_XDIST_WORKER', '')
+_WORKER_INDEX = int(_WORKER[2:]) if _WORKER.startswith('gw') else 0
+_SPAN = 200 // max(1, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
+if _SPAN < 4:
+    raise RuntimeError('at most 50 pytest-xdist workers (four ROS domains each)')
+_FIRST_DOMAIN = 1 + _WORKER_INDEX * _SPAN
+if 'FORCECTL_TEST_DOMAIN_SET' not in os.environ or _WORKER:
+    os.environ['ROS_DOMAIN_ID'] = str(_FIRST_DOMAIN + os.getpid() % _SPAN)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ['FORCECTL_DEMO_DOMAIN'] = str(201 + _WORKER_INDEX % 32)
     os.environ['FORCECTL_TEST_DOMAIN_SET'] = '1'
 os.environ.setdefault('ROS_LOG_DIR', os.path.join('/tmp', f'forcectl_ros_log_{os.getpid()}'))
 
@@ -20,9 +29,10 @@ _NEXT_MODULE = itertools.count()
 
 @pytest.fixture(autouse=True, scope='module')
 def _module_ros_domain():
-    """Give every test module its own ROS_DOMAIN_ID (1..100), restored afterwards."""
+    """Give every test module its own ROS_DOMAIN_ID (in the worker's block), restored after."""
     previous = os.environ.get('ROS_DOMAIN_ID')
-    os.environ['ROS_DOMAIN_ID'] = str(1 + (_SESSION_DOMAIN + next(_NEXT_MODULE)) % 100)
+    os.environ['ROS_DOMAIN_ID'] = str(
+        _FIRST_DOMAIN + (_SESSION_DOMAIN + next(_NEXT_MODULE)) % _SPAN)
     yield
     if previous is None:
         os.environ.pop('ROS_DOMAIN_ID', None)

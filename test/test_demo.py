@@ -48,12 +48,11 @@ def quick_demo(tmp_path_factory):
     # (test/conftest.py) it runs once more when a row that is not the machine's failed (a
     # fresh-clone CI run: the schedule crossing's estimate stopped at 5 699 N/m on the
     # 15 000 N/m part and the loop tripped over_force, where the offline runs never fault).
-    env = dict(os.environ)
-    env.pop('FORCECTL_DEMO_DOMAIN', None)
+    # Its domain: the worker's FORCECTL_DEMO_DOMAIN (test/conftest.py).
     for attempt in range(2):
         out = tmp_path_factory.mktemp('demo')
         result = subprocess.run(_command('demo', '--quick', '--out', str(out)), cwd=ROOT,
-                                env=env, capture_output=True, text=True, timeout=150)
+                                capture_output=True, text=True, timeout=150)
         try:
             document = json.loads((out / 'demo.json').read_text())
         except (OSError, ValueError):

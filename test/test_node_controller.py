@@ -168,8 +168,12 @@ def test_enable_tare_and_diagnostics(ros):
                     return {kv.key: kv.value for kv in s.values}
         return None
 
-    ros.spin_until(lambda: status() is not None and status()['state'] == 'approach', 10.0,
-                   'diagnostics in approach')
+    # The diagnostics timer runs on its own: a message published just before the last
+    # sample was taken (21 received) can arrive after that sample's reply; wait for the
+    # count to reach the samples sent (it must not pass them).
+    ros.spin_until(lambda: status() is not None and status()['state'] == 'approach'
+                   and int(status()['samples_received']) >= 22, 10.0,
+                   'diagnostics in approach with the 22 samples')
     values = status()
     for key in ('input_rate_hz', 'filtered_force', 'error_rms', 'latency_mean_us',
                 'dropped_bad_samples', 'dropped_stamp_samples', 'fault', 'tare_bias'):
