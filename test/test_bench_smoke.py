@@ -79,6 +79,11 @@ def test_other_sections(document):
     for key in ('margins_ms', 'design_sweep_200x200_s', 'simulate_60s_nonlinear_s',
                 'simulate_60s_linear_ms'):
         assert core[key] > 0.0
+    adaptation = core['adaptation']
+    for section in (adaptation, adaptation['without_dither']):
+        assert section['added_us'] == pytest.approx(section['schedule_us'] - section['off_us'])
+        assert all(section[key] > 0.0 for key in ('off_us', 'monitor_us', 'schedule_us'))
+    assert adaptation['samples'] == 8001
     assert core['design_service']['successful'] == core['design_service']['requests'] == 2
     assert core['design_service']['p50_ms'] <= core['design_service']['p99_ms']
     machine = document['machine']

@@ -36,6 +36,7 @@ from ..base.errors import RecordingError
 
 __all__ = [
     'STORAGES',
+    'check_new_bag_path',
     'COMMAND_TYPES',
     'WRENCH_TYPE',
     'BagSeries',
@@ -364,6 +365,23 @@ def write_series(path, t, command, force, *, storage='mcap', command_type='Twist
             writer.write(c_conn, stamp + delay_ns, store.serialize_cdr(msg, msgtype))
 
 
+def check_new_bag_path(path):
+    """
+    Refuse a bag directory that cannot be created (``RecordingError``, one line).
+
+    A bag is written into a new directory: ``path`` must not exist, and its folder must
+    exist and be writable.
+    """
+    full = os.path.abspath(path)
+    if os.path.exists(full):
+        raise RecordingError(f'{path}: exists already (a bag is written into a new directory)')
+    parent = os.path.dirname(full)
+    if not os.path.isdir(parent):
+        raise RecordingError(f'{path}: its folder {parent} does not exist')
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RecordingError(f'{path}: its folder {parent} is not writable')
+
+
 class BagRecorder:
     """
     Record topics of a running ROS graph into a rosbag2 bag (MCAP by default).
@@ -406,9 +424,7 @@ class BagRecorder:
         if storage not in STORAGES:
             raise RecordingError(f'--storage: must be one of {", ".join(STORAGES)} '
                                  f'(got {storage!r})')
-        if os.path.exists(path):
-            raise RecordingError(f'{path}: exists already (a bag is written into a new '
-                                 'directory)')
+        check_new_bag_path(path)
         taps = dict(taps or {})
         unknown = sorted(set(taps) - set(topics))
         if unknown:

@@ -963,16 +963,20 @@ def adaptation_cost(quick=False):
     """
     Time what the stiffness adaptation adds to ``Supervisor.on_sample``, per sample.
 
-    One recorded stream of 8 s (the paper's PD crossing a 3 000 -> 15 000 -> 3 000 N/m part
-    with noise 0.2 N, ``adapt.mode: schedule`` with the dither: the estimator, observer,
-    dither and schedule all work) is fed to a fresh supervisor with the adaptation and to
-    one without it; the difference of the two loops' times per sample.  No plant, no ROS.
+    A recorded stream of 8 s (the paper's PD crossing a 3 000 -> 15 000 -> 3 000 N/m part
+    with noise 0.2 N, ``adapt.mode: schedule``) is fed to a fresh supervisor with the
+    adaptation and to one without it; the difference of the two loops' times per sample.
+    Twice: with the dither (``adapt.dither_amplitude`` 0.02 m/s: the estimator, its
+    lock-in, observer, dither and schedule all work) and without it (the estimator,
+    observer and schedule: what the adaptation costs without the optional dither), each on
+    its own recorded stream.  No plant, no ROS.
 
     Returns
     -------
     dict
-        ``off_us``, ``schedule_us``, ``monitor_us`` (per ``on_sample`` call [us], the
-        fastest of the repeats) and ``added_us`` (schedule minus off).
+        With the dither: ``off_us``, ``schedule_us``, ``monitor_us`` (per ``on_sample``
+        call [us], the fastest of the repeats) and ``added_us`` (schedule minus off);
+        ``without_dither`` the same four keys without it; ``samples`` per stream.
     """
     from ..base.params import load_parameters
     from ..runtime.adaptation import AdaptSettings, attach
@@ -980,30 +984,37 @@ def adaptation_cost(quick=False):
     from ..runtime.simulation import simulate
     from ..runtime.supervisor import SafetySettings, Supervisor
 
-    params = load_parameters(None, [
-        'adapt.mode=schedule', 'adapt.dither_amplitude=0.02', 'sensor.noise_std=0.2',
-        'surface.stiffness_positions=[0.02, 0.05]', 'surface.stiffness_values=[15000, 3000]'])
-    stream = [float(f) for f in simulate(params, 'ramp', 8.0, supervised=True).measured_force]
-    stamps = [k * 0.001 for k in range(len(stream))]
+    def timed(dither):
+        params = load_parameters(None, [
+            'adapt.mode=schedule', f'adapt.dither_amplitude={dither}', 'sensor.noise_std=0.2',
+            'surface.stiffness_positions=[0.02, 0.05]',
+            'surface.stiffness_values=[15000, 3000]'])
+        stream = [float(f) for f in
+                  simulate(params, 'ramp', 8.0, supervised=True).measured_force]
+        stamps = [k * 0.001 for k in range(len(stream))]
 
-    def loop(mode):
-        def run():
-            law = ForceControlLaw(ControlLawSettings.from_params(params))
-            law.reset(filtered_force=params['force_setpoint'])
-            supervisor = Supervisor(law, SafetySettings.from_params(params))
-            attach(supervisor, AdaptSettings.from_params(params.replace(
-                **{'adapt.mode': mode})))
-            supervisor.enable(True)
-            on_sample = supervisor.on_sample
-            start = time.perf_counter()
-            for force, stamp in zip(stream, stamps):
-                on_sample(force, stamp, stamp)
-            return time.perf_counter() - start
-        return min(run() for _ in range(2 if quick else 5)) / len(stream) * 1e6
+        def loop(mode):
+            def run():
+                law = ForceControlLaw(ControlLawSettings.from_params(params))
+                law.reset(filtered_force=params['force_setpoint'])
+                supervisor = Supervisor(law, SafetySettings.from_params(params))
+                attach(supervisor, AdaptSettings.from_params(params.replace(
+                    **{'adapt.mode': mode})))
+                supervisor.enable(True)
+                on_sample = supervisor.on_sample
+                start = time.perf_counter()
+                for force, stamp in zip(stream, stamps):
+                    on_sample(force, stamp, stamp)
+                return time.perf_counter() - start
+            return min(run() for _ in range(2 if quick else 5)) / len(stream) * 1e6
 
-    off, monitor, schedule = loop('off'), loop('monitor'), loop('schedule')
-    return {'off_us': off, 'monitor_us': monitor, 'schedule_us': schedule,
-            'added_us': schedule - off, 'samples': len(stream)}
+        off, monitor, schedule = loop('off'), loop('monitor'), loop('schedule')
+        return {'off_us': off, 'monitor_us': monitor, 'schedule_us': schedule,
+                'added_us': schedule - off}, len(stream)
+
+    with_dither, samples = timed(0.02)
+    without_dither, _ = timed(0.0)
+    return dict(with_dither, without_dither=without_dither, samples=samples)
 
 
 def design_service_latency(requests=10, env=None):
@@ -1269,7 +1280,8 @@ def format_report(doc):
               f'adaptation: Supervisor.on_sample {_fmt(core["adaptation"]["off_us"], 2)} us '
               f'off, {_fmt(core["adaptation"]["monitor_us"], 2)} us monitor, '
               f'{_fmt(core["adaptation"]["schedule_us"], 2)} us schedule with dither '
-              f'(+{_fmt(core["adaptation"]["added_us"], 2)} us per sample)',
+              f'(+{_fmt(core["adaptation"]["added_us"], 2)} us per sample; without the '
+              f'dither +{_fmt(core["adaptation"]["without_dither"]["added_us"], 2)} us)',
               f'design service: first request {_fmt(core["design_service"]["first_ms"], 1)} '
               f'ms, later p50 {_fmt(core["design_service"]["later_p50_ms"], 1)} ms; p50 '
               f'{_fmt(core["design_service"]["p50_ms"], 1)} ms, p99 '

@@ -9,7 +9,6 @@ The default topics are what identification and a replay need: ``wrench``, ``cmd_
 Foxglove and PlotJuggler, and ``forcectl identify --bag DIR`` reads it.
 """
 
-import os
 import signal
 import sys
 import threading
@@ -96,18 +95,6 @@ def checked_topics(topics, node_name='forcectl_record'):
     return topics
 
 
-def _check_out(out):
-    """Refuse a bag directory that cannot be created, before waiting for any publisher."""
-    path = os.path.abspath(out)
-    if os.path.exists(path):
-        raise RecordingError(f'{out}: exists already (a bag is written into a new directory)')
-    parent = os.path.dirname(path)
-    if not os.path.isdir(parent):
-        raise RecordingError(f'{out}: its folder {parent} does not exist')
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise RecordingError(f'{out}: its folder {parent} is not writable')
-
-
 def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10.0,
            node_name='forcectl_record', log=None):
     """
@@ -141,9 +128,10 @@ def record(out, topics=DEFAULT_TOPICS, *, duration=None, storage='mcap', wait=10
     and SIGTERM ended the process without ``metadata.yaml``.
     """
     from ..base.errors import ParameterError
+    from .bags import check_new_bag_path
 
     topics = checked_topics(topics, node_name)
-    _check_out(out)
+    check_new_bag_path(out)     # before waiting for any publisher
     if not wait >= 0.0:
         raise ParameterError('--wait', f'must be >= 0 (got {wait!r})')
     if duration is not None and not duration > 0.0:
