@@ -12,14 +12,16 @@ import pytest
 # k-th of n blocks of the domains 1..200, and the demos it starts run on 201 + k.
 _WORKER = os.environ.get('PYTEST_XDIST_WORKER', '')
 _WORKER_INDEX = int(_WORKER[2:]) if _WORKER.startswith('gw') else 0
-_SPAN = 200 // max(1, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
-if _SPAN < 4:
-    raise RuntimeError('at most 50 pytest-xdist workers (four ROS domains each)')
+_WORKERS = int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1'))
+if not 1 <= _WORKERS <= 32:
+    raise RuntimeError(f'at most 32 pytest-xdist workers (got {_WORKERS}): a demo domain '
+                       '201 + k for each within the 232 domains Fast DDS gives ports to')
+_SPAN = 200 // _WORKERS
 _FIRST_DOMAIN = 1 + _WORKER_INDEX * _SPAN
 if 'FORCECTL_TEST_DOMAIN_SET' not in os.environ or _WORKER:
     os.environ['ROS_DOMAIN_ID'] = str(_FIRST_DOMAIN + os.getpid() % _SPAN)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    os.environ['FORCECTL_DEMO_DOMAIN'] = str(201 + _WORKER_INDEX % 32)
+    os.environ['FORCECTL_DEMO_DOMAIN'] = str(201 + _WORKER_INDEX)
     os.environ['FORCECTL_TEST_DOMAIN_SET'] = '1'
 os.environ.setdefault('ROS_LOG_DIR', os.path.join('/tmp', f'forcectl_ros_log_{os.getpid()}'))
 
