@@ -77,8 +77,13 @@ def pytest_runtest_logreport(report):
     if report.outcome == 'rerun':
         lines = str(report.longrepr).strip().splitlines()
         errors = [line for line in lines if line.startswith('E ')]
+        # where it failed: the test's own line (the crash line may be inside a helper)
+        entries = getattr(getattr(report.longrepr, 'reprtraceback', None), 'reprentries', [])
+        places = [entry.reprfileloc for entry in entries
+                  if getattr(entry, 'reprfileloc', None) is not None]
+        where = f'{places[0].path}:{places[0].lineno}: ' if places else ''
         _RERUN_FAILURES.append((report.nodeid, report.when,
-                                (errors or lines[-1:] or ['?'])[0][:300]))
+                                where + (errors or lines[-1:] or ['?'])[0][:300]))
 
 
 def pytest_terminal_summary(terminalreporter):
