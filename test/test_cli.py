@@ -148,6 +148,19 @@ BAD_INPUT = [
                                                        r'not exist'),
     (['tune', '--settling-time', '0'], r'--settling-time: must be > 0'),
     (['tune', '--overshoot', 'nan'], r'--overshoot: must be a finite number'),
+    # every command's numbers are finite (tools/arguments.py): inf waited or ran for ever
+    (['bench', '--window', 'inf'], r"^forcectl: error: argument --window: must be a finite "
+                                   r"number \(got 'inf'\)$"),
+    (['record', '--out', '/nonexistent-dir/bag', '--wait', 'inf'],
+     r"^forcectl: error: argument --wait: must be a finite number \(got 'inf'\)$"),
+    (['record', '--out', '/nonexistent-dir/bag', '--duration', 'nan'],
+     r"^forcectl: error: argument --duration: must be a finite number \(got 'nan'\)$"),
+    (['identify', '--csv', 'x.csv', '--start=-inf'],
+     r"^forcectl: error: argument --start: must be a finite number \(got '-inf'\)$"),
+    (['simulate', '--duration', '1e999'],
+     r"^forcectl: error: argument --duration: must be a finite number \(got '1e999'\)$"),
+    (['bench', '--window', 'fast'], r"^forcectl: error: argument --window: must be a number "
+                                    r"\(got 'fast'\)$"),
     ([], r'required: COMMAND'),
 ]
 

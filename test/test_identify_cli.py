@@ -175,7 +175,7 @@ def test_a_window_fits_the_experiment_of_a_longer_record(capsys, session_csv):
 @pytest.mark.parametrize('window, message', [
     (['--start', '30', '--end', '20'], '--end: must be after --start 30 s (got 20 s)'),
     (['--start', '1e9'], '--start: the window holds 0 samples of the record (it spans 0.3'),
-    (['--end', 'nan'], '--end: must be a finite number of seconds (got nan)'),
+    (['--end', 'nan'], "argument --end: must be a finite number (got 'nan')"),
 ])
 def test_a_bad_window_is_exit_2_with_one_line(capsys, csv_file, window, message):
     status, out, err = _run(capsys, 'identify', '--csv', csv_file, *window)

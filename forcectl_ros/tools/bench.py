@@ -67,6 +67,7 @@ import time
 import numpy as np
 
 from ..base.jsonio import to_jsonable
+from .arguments import finite_number
 from .bench_nodes import percentile
 
 __all__ = [
@@ -1304,7 +1305,7 @@ def add_arguments(parser):
 
     parser.add_argument('--json', action='store_true', help='print one JSON document')
     parser.add_argument('--quick', action='store_true', help='short windows (under 60 s)')
-    parser.add_argument('--window', type=float, default=None, help=argparse.SUPPRESS)
+    parser.add_argument('--window', type=finite_number, default=None, help=argparse.SUPPRESS)
 
 
 def failures(doc):

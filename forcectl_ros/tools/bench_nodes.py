@@ -47,6 +47,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 
 from ..nodes.msgs import SENSOR_QOS
+from .arguments import finite_number
 
 __all__ = [
     'EXECUTORS',
@@ -684,7 +685,7 @@ def _parser():
     ctrl.add_argument('--executor', choices=EXECUTORS, default='single')
     recorder = sub.add_parser('recorder', help='enable the controller, record ~/truth')
     recorder.add_argument('--namespace', default='')
-    recorder.add_argument('--duration', type=float, default=3.0, help='[s] after enable')
+    recorder.add_argument('--duration', type=finite_number, default=3.0, help='[s] after enable')
     recorder.add_argument('--samples', type=int, default=None,
                           help='stop after this many truth samples')
     recorder.add_argument('--state', action='store_true', help='also record ~/state')
@@ -696,28 +697,29 @@ def _parser():
     recorder.add_argument('--from-motion', action='store_true',
                           help='count --duration and --set-at from the first sample in which '
                                'the tool moved (DDS matching can delay the first command)')
-    recorder.add_argument('--timeout', type=float, default=30.0, help='[s]')
+    recorder.add_argument('--timeout', type=finite_number, default=30.0, help='[s]')
     driver = sub.add_parser('driver', help='fixed-rate source and round-trip timer')
     driver.add_argument('--target', nargs=4, action='append', required=True,
                         metavar=('NAME', 'NAMESPACE', 'PID', 'PAIRING'),
                         help=f'a target (pairing: {", ".join(PAIRINGS)}); several are '
                         'measured in interleaved slices')
     driver.add_argument('--executor', choices=('single', 'events'), default='events')
-    driver.add_argument('--rates', type=float, nargs='+', default=[1000.0])
-    driver.add_argument('--duration', type=float, default=5.0, help='per rate and target [s]')
-    driver.add_argument('--slice', type=float, default=1.0,
+    driver.add_argument('--rates', type=finite_number, nargs='+', default=[1000.0])
+    driver.add_argument('--duration', type=finite_number, default=5.0,
+                        help='per rate and target [s]')
+    driver.add_argument('--slice', type=finite_number, default=1.0,
                         help='interleaving slice [s]: the targets take turns')
-    driver.add_argument('--warmup', type=float, default=0.5, help='[s]')
-    driver.add_argument('--force', type=float, default=50.0, help='mean force [N]')
-    driver.add_argument('--amplitude', type=float, default=1.0, help='2 Hz sine [N]')
-    driver.add_argument('--sweep', type=float, nargs='*', default=[],
+    driver.add_argument('--warmup', type=finite_number, default=0.5, help='[s]')
+    driver.add_argument('--force', type=finite_number, default=50.0, help='mean force [N]')
+    driver.add_argument('--amplitude', type=finite_number, default=1.0, help='2 Hz sine [N]')
+    driver.add_argument('--sweep', type=finite_number, nargs='*', default=[],
                         help='rates tried after the main phases, up to two failures in a row')
-    driver.add_argument('--sweep-duration', type=float, default=2.0, help='per rate [s]')
+    driver.add_argument('--sweep-duration', type=finite_number, default=2.0, help='per rate [s]')
     driver.add_argument('--sweep-targets', nargs='*', default=[],
                         help='sweep only these targets (default all)')
-    driver.add_argument('--p99-limit-ms', type=float, default=2.0,
+    driver.add_argument('--p99-limit-ms', type=finite_number, default=2.0,
                         help='sweep: a rate is sustained with no loss and p99 below this')
-    driver.add_argument('--discovery-timeout', type=float, default=10.0)
+    driver.add_argument('--discovery-timeout', type=finite_number, default=10.0)
     return parser
 
 

@@ -17,7 +17,6 @@ step, or an internal error (one line; ``--debug`` shows the traceback); 2 bad in
 
 import argparse
 import importlib
-import math
 import os
 import sys
 import textwrap
@@ -33,6 +32,7 @@ from ..design.documents import (
     simulation_summary,
     tuning_summary,
 )
+from .arguments import finite_number
 
 __all__ = [
     'EXIT_OK',
@@ -138,16 +138,6 @@ def _emit(args, document, rows, title):
 def _positive(option, value):
     if not value > 0:
         raise ParameterError(option, f'must be > 0 (got {value!r})')
-    return value
-
-
-def _number(text):
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'must be a number (got {text!r})') from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f'must be a finite number (got {text!r})')
     return value
 
 
@@ -598,9 +588,9 @@ def build_parser(argv=()):
     _common(p)
     p.add_argument('--structure', choices=('P', 'PI', 'PD', 'PID'), default=None,
                    help='controller structure (default: design.structure)')
-    p.add_argument('--settling-time', type=_number, default=None, metavar='S',
+    p.add_argument('--settling-time', type=finite_number, default=None, metavar='S',
                    help='target 2 %% settling time [s] (default: Table 1 of the structure)')
-    p.add_argument('--overshoot', type=_number, default=None, metavar='PERCENT',
+    p.add_argument('--overshoot', type=finite_number, default=None, metavar='PERCENT',
                    help='target overshoot [%%] (default: Table 1 of the structure)')
     p.set_defaults(func=_cmd_tune)
 
@@ -611,7 +601,7 @@ def build_parser(argv=()):
     p.add_argument('--scenario', choices=('step', 'ramp', 'sine', 'surface'), default='step',
                    help='step of force_setpoint, ramp or sine surface, or the configured '
                         'surface.profile (default: step)')
-    p.add_argument('--duration', type=_number, default=None, metavar='S',
+    p.add_argument('--duration', type=finite_number, default=None, metavar='S',
                    help="simulated time [s] (default: the scenario's own)")
     p.add_argument('--supervised', action='store_true',
                    help='run the safety supervisor around the law (as the ROS node does)')

@@ -22,6 +22,7 @@ import sys
 import numpy as np
 
 from ..base.errors import InfeasibleDesignError, ParameterError, RecordingError
+from .arguments import finite_number
 
 __all__ = ['add_arguments', 'run', 'read_csv', 'select_window', 'write_params_file',
            'identify_record']
@@ -46,11 +47,11 @@ def add_arguments(parser):
                              'force_sign, identify.*, the gains judged on the identified plant')
     parser.add_argument('--set', metavar='KEY=VALUE', action='append', default=[],
                         help='override one parameter (repeatable; wins over --params)')
-    parser.add_argument('--start', metavar='SECONDS', type=float, default=None,
+    parser.add_argument('--start', metavar='SECONDS', type=finite_number, default=None,
                         help='fit only from this time of the record on [s] (the time axis of '
                              'the record: the CSV t column, the bag from its first wrench '
                              'sample; a bag of a whole session holds more than the experiment)')
-    parser.add_argument('--end', metavar='SECONDS', type=float, default=None,
+    parser.add_argument('--end', metavar='SECONDS', type=finite_number, default=None,
                         help='fit only up to this time of the record [s]')
     parser.add_argument('--relay', action='store_true',
                         help='also analyse the record as a relay experiment (default: when '

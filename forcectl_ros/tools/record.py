@@ -15,6 +15,7 @@ import threading
 import time
 
 from ..base.errors import RecordingError
+from .arguments import finite_number
 
 __all__ = ['DEFAULT_TOPICS', 'add_arguments', 'run', 'record', 'checked_topics']
 
@@ -29,11 +30,11 @@ def add_arguments(parser):
     parser.add_argument('--topic', action='append', default=[], metavar='TOPIC',
                         help='topic to record (repeatable; default: ' + ', '.join(DEFAULT_TOPICS)
                              + ')')
-    parser.add_argument('--duration', type=float, default=None, metavar='S',
+    parser.add_argument('--duration', type=finite_number, default=None, metavar='S',
                         help='stop after this many seconds (default: at Ctrl-C)')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
                         help='rosbag2 storage (default: mcap)')
-    parser.add_argument('--wait', type=float, default=10.0, metavar='S',
+    parser.add_argument('--wait', type=finite_number, default=10.0, metavar='S',
                         help='wait this long for every topic to have a publisher (default: 10)')
 
 
