@@ -123,9 +123,13 @@ def test_human_output_is_a_table(capsys):
 
 
 BAD_INPUT = [
-    (['analyze', '--set', 'plant.stiffness=-1'], r'plant\.stiffness: must be > 0 \(got -1\.0\)'),
-    (['analyze', '--set', 'plant.stiffness=0'], r'plant\.stiffness: must be > 0'),
-    (['analyze', '--set', 'plant.robot_time_constant=0'], r'plant\.robot_time_constant: .*> 0'),
+    (['analyze', '--set', 'plant.stiffness=-1'], r'plant\.stiffness: must be >= 1 and <= 1e\+09 '
+                                                r'\(got -1\.0\)'),
+    (['analyze', '--set', 'plant.stiffness=0'], r'plant\.stiffness: must be >= 1 and'),
+    (['analyze', '--set', 'plant.stiffness=2e9'], r'plant\.stiffness: must be >= 1 and <= '
+                                                 r'1e\+09 \(got 2000000000\.0\)'),
+    (['analyze', '--set', 'plant.robot_time_constant=0'],
+     r'plant\.robot_time_constant: must be >= 0\.0001 and <= 10'),
     (['analyze', '--set', 'plant.robot_time_constant=-0.05'], r'plant\.robot_time_constant'),
     (['analyze', '--set', 'filter.time_constant=nan'], r'filter\.time_constant: .*finite'),
     (['analyze', '--set', 'pid.kp=abc'], r'pid\.kp: must be a number'),
@@ -183,7 +187,7 @@ def test_bad_params_file_content(tmp_path, capsys):
     path.write_text('/**:\n  ros__parameters:\n    plant: {stiffness: -5.0}\n')
     status, _, err = _run(capsys, 'analyze', '--params', str(path))
     assert status == 2
-    assert err.strip() == 'forcectl: error: plant.stiffness: must be > 0 (got -5.0)'
+    assert err.strip() == 'forcectl: error: plant.stiffness: must be >= 1 and <= 1e+09 (got -5.0)'
     path.write_text('not: [valid')
     status, _, err = _run(capsys, 'analyze', '--params', str(path))
     assert status == 2 and 'is not valid YAML' in err and len(err.splitlines()) == 1
@@ -193,7 +197,8 @@ def test_bad_input_from_the_installed_program():
     result = _forcectl('analyze', '--json', '--set', 'plant.stiffness=-1')
     assert result.returncode == 2
     assert result.stdout == ''
-    assert result.stderr == 'forcectl: error: plant.stiffness: must be > 0 (got -1.0)\n'
+    assert result.stderr == ('forcectl: error: plant.stiffness: must be >= 1 and <= 1e+09 '
+                             '(got -1.0)\n')
 
 
 def test_help_documents_exit_status(capsys):
@@ -303,7 +308,7 @@ def test_output_path_that_cannot_be_written_is_bad_input(capsys):
 def test_debug_shows_the_exception_instead_of_one_line():
     from forcectl_ros.base.errors import ParameterError
 
-    with pytest.raises(ParameterError, match=r'plant\.stiffness: must be > 0'):
+    with pytest.raises(ParameterError, match=r'plant\.stiffness: must be >= 1 and <= 1e\+09'):
         main(['--debug', 'analyze', '--set', 'plant.stiffness=-1'])
 
 

@@ -93,12 +93,18 @@ _MARGIN_FIELDS = ('gain_margin', 'gain_margin_db', 'phase_crossover_frequency',
                   'kp_only_gain_margin')
 
 
+GRID_CEILING = 1e9
+"""Highest frequency of the scan grid's linear part [rad/s] (:func:`frequency_grid`)."""
+
+
 def frequency_grid(plant, gains=None, *, points_per_decade=120):
     """
     Return the scan grid: log-spaced from 1e-5 to 1e5 rad/s plus a linear part.
 
     The linear part has a step of ``0.2/T`` up to ``400/T`` rad/s so that the delay
-    phase moves less than 0.2 rad between points (``T`` = ``plant.delay``).
+    phase moves less than 0.2 rad between points (``T`` = ``plant.delay``), and not beyond
+    :data:`GRID_CEILING` (where ``|L|`` of any loop within the parameter ranges is below
+    1e-16; a delay of 1e-300 s would otherwise put it at 1e302 rad/s, beyond floats).
 
     Returns
     -------
@@ -109,8 +115,9 @@ def frequency_grid(plant, gains=None, *, points_per_decade=120):
     grid = np.logspace(-5.0, 5.0, 10 * points_per_decade + 1)
     if plant.delay > 0.0:
         step = 0.2 / plant.delay
-        linear = np.arange(step, 400.0 / plant.delay, step)
-        grid = np.union1d(grid, linear)
+        if step < GRID_CEILING:
+            linear = np.arange(step, min(400.0 / plant.delay, GRID_CEILING), step)
+            grid = np.union1d(grid, linear)
     return grid
 
 
@@ -132,12 +139,25 @@ def _sign_changes(values):
     return np.nonzero(sign[:-1] * sign[1:] < 0.0)[0]
 
 
+def _root(func, low, high, tol):
+    """
+    Return the root of ``func`` in ``[low, high]``, where the vectorised grid saw a change.
+
+    The scalar ``func`` can round the other way at an end where the value is near 0 (gains
+    or time constants at the ends of their ranges, e.g. ``pid.ki`` 1e-12): then that end,
+    the nearer of the two to the root within the grid's resolution, is the root.
+    """
+    f_low, f_high = func(low), func(high)
+    if f_low == 0.0:
+        return low
+    if f_high == 0.0 or not f_low * f_high < 0.0:
+        return low if abs(f_low) < abs(f_high) else high
+    return brentq(func, low, high, xtol=tol, rtol=tol)
+
+
 def _crossings(func, grid, values):
-    """Refine the sign changes of ``values = func(grid)`` with brentq; return the roots."""
-    roots = []
-    for i in _sign_changes(values):
-        roots.append(brentq(func, grid[i], grid[i + 1], xtol=1e-12, rtol=1e-12))
-    return roots
+    """Refine the sign changes of ``values = func(grid)``; return the roots."""
+    return [_root(func, grid[i], grid[i + 1], 1e-12) for i in _sign_changes(values)]
 
 
 def _negative_real_crossings(loop, grid, values, *, endpoint=False):
@@ -174,7 +194,7 @@ def _negative_real_crossings(loop, grid, values, *, endpoint=False):
                 found.append((0.5 * (grid[i] + grid[i + 1]), math.sqrt(lo * hi), direction, 2,
                               False))
                 continue
-            w = brentq(func, grid[i], grid[i + 1], xtol=1e-13, rtol=1e-13)
+            w = _root(func, grid[i], grid[i + 1], 1e-13)
             value = loop(w)
             if value.real < 0.0:
                 found.append((w, abs(value), direction, 2, True))
@@ -253,14 +273,16 @@ def _kp_only_margin(gains, make_loop, grid, stable, *, endpoint=False):
         def loop_rest(w):
             return 0.0
         values_rest = 0.0
-    ratio = (1.0 + values_rest) / vec_p(grid)
+    with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
+        # a Kp near 0 (1e-300) overflows the ratio: those points are no candidates (NaN)
+        ratio = (1.0 + values_rest) / vec_p(grid)
+        imag = ratio.imag / np.abs(ratio)
 
     def func(w):
         value = (1.0 + loop_rest(w)) / loop_p(w)
         return value.imag / abs(value)
 
     candidates = []
-    imag = ratio.imag / np.abs(ratio)
     index = np.array([i for i in _sign_changes(imag)
                       if ratio[i].real < 0.0 or ratio[i + 1].real < 0.0], dtype=int)
     if index.size:
@@ -272,7 +294,7 @@ def _kp_only_margin(gains, make_loop, grid, stable, *, endpoint=False):
         for i, lo in zip(index, c_low):
             if lo > 1.25 * bound:
                 continue  # cannot be the smallest boundary factor
-            w = brentq(func, grid[i], grid[i + 1], xtol=1e-13, rtol=1e-13)
+            w = _root(func, grid[i], grid[i + 1], 1e-13)
             factor = -((1.0 + loop_rest(w)) / loop_p(w)).real
             if factor > 0.0:
                 candidates.append(factor)

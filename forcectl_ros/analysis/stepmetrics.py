@@ -24,6 +24,8 @@ __all__ = [
     'SIGNALS',
     'step_metrics',
     'loop_simulation',
+    'fine_step',
+    'MIN_RESOLVED_DELAY',
     'closed_loop_step',
     'step_response_metrics',
 ]
@@ -165,10 +167,28 @@ def step_metrics(t, y, final=None, *, band=0.02):
                        band=band)
 
 
-def _fine_step(delay, step):
+MAX_FINE_STEPS = 2_000_000
+"""Most fine steps of one :func:`loop_simulation` (a few arrays of that length)."""
+
+
+MIN_RESOLVED_DELAY = 0.01
+"""A delay below this fraction of the target fine step is simulated as none (see
+:func:`fine_step`)."""
+
+
+def fine_step(delay, step):
+    """
+    Return ``(h, lag)``: the fine step [s] and the delay in whole steps (``T = lag h``).
+
+    ``h`` is the target ``step`` shortened so that the delay ``T`` is a whole number of
+    steps (exact).  A delay below :data:`MIN_RESOLVED_DELAY` of the step (0.1 us of the
+    default 0.1 ms) is below what the fine step resolves anyway and is simulated as none
+    (``lag`` 0, ``h = step``): exact, it would shorten the step to itself (1e-12 s: 3e12
+    samples for 3 s).
+    """
     if not (math.isfinite(step) and step > 0.0):
         raise ParameterError('step', f'must be > 0 (got {step!r})')
-    if delay == 0.0:
+    if delay < MIN_RESOLVED_DELAY * step:
         return step, 0
     samples = max(1, math.ceil(delay / step - 1e-9))
     return delay / samples, samples
@@ -248,8 +268,14 @@ def loop_simulation(plant, gains, duration, *, setpoint=0.0, disturbance=None, s
     """
     if not (math.isfinite(duration) and duration > 0.0):
         raise ParameterError('duration', f'must be > 0 (got {duration!r})')
-    h, lag = _fine_step(plant.delay, step)
+    h, lag = fine_step(plant.delay, step)
     count = int(math.ceil(duration / h - 1e-9)) + 1
+    if count > MAX_FINE_STEPS:
+        # The exact delay is a whole number of fine steps: a delay far below the step
+        # shortens the step to it (1e-12 s would be 3e12 samples for 3 s).
+        raise ParameterError('plant.delay', (
+            f'{plant.delay:g} s needs the fine step {h:g} s for the exact delay: {count:.3g} '
+            f'samples over {duration:g} s, at most {MAX_FINE_STEPS} (a shorter run)'))
     t = np.arange(count) * h
     f_d = np.asarray(setpoint(t), dtype=float) if callable(setpoint) else np.full(count,
                                                                                float(setpoint))

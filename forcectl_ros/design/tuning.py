@@ -83,7 +83,7 @@ from scipy.linalg import expm
 
 from ..analysis.margins import MarginCache, Margins
 from ..analysis.model import PidGains, Plant, delay_free_polynomials
-from ..analysis.stepmetrics import StepMetrics, closed_loop_step, step_metrics
+from ..analysis.stepmetrics import StepMetrics, closed_loop_step, fine_step, step_metrics
 from ..base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
 
 __all__ = ['STRUCTURES', 'TuningResult', 'tune', 'measured_step', 'loop_filter']
@@ -235,10 +235,7 @@ def loop_filter(plant, gains, *, step=_STEP):
     by about 1 % of its peak after seconds.  Good for a search; report with the
     reference functions.
     """
-    if not (math.isfinite(step) and step > 0.0):
-        raise ParameterError('step', f'must be > 0 (got {step!r})')
-    lag = max(1, math.ceil(plant.delay / step - 1e-9)) if plant.delay > 0.0 else 0
-    h = plant.delay / lag if lag else step
+    h, lag = fine_step(plant.delay, step)
     num, den = delay_free_polynomials(plant, gains)
     phi, gamma = _zoh_core(tuple(float(c) for c in den), h)
     order = len(den) - 1

@@ -213,6 +213,13 @@ class PlantSimulator:
             raise ParameterError('plant.delay', f'must be >= 0 (got {delay!r})')
         if not (math.isfinite(dt) and dt > 0.0):
             raise ParameterError('control.rate', f'step must be > 0 (got dt={dt!r})')
+        if robot_time_constant < dt:
+            # forward Euler: v[k+1] = v[k] + dt/tau (u - v) overshoots for dt > tau and
+            # diverges for dt > 2 tau (1e-4 s at 1 kHz: the force overflowed in 50 ms)
+            raise ParameterError('plant.robot_time_constant', (
+                f'{robot_time_constant:g} s is shorter than the simulation step {dt:g} s: the '
+                'robot model (forward Euler) does not hold below it (a higher control.rate or '
+                'sensor.rate)'))
         if not (math.isfinite(noise_std) and noise_std >= 0.0):
             raise ParameterError('sensor.noise_std', f'must be >= 0 (got {noise_std!r})')
         for key, value in (('plant.initial_penetration', initial_penetration),

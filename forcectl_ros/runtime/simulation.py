@@ -62,6 +62,7 @@ from .control_law import ControlLawSettings, ForceControlLaw
 from .plant import PlantSimulator, Surface
 
 __all__ = [
+    'MAX_SAMPLES',
     'SCENARIOS',
     'SCENARIO_METRICS',
     'Scenario',
@@ -393,6 +394,22 @@ def _gains_tuple(gains, params):
     return (float(kp), float(kd), float(ki))
 
 
+MAX_SAMPLES = 1_000_000
+"""Most samples one simulation takes (16.7 min at 1 kHz): a supervised run keeps about 1 kB
+per sample (600 s at 1 kHz: 0.59 GB, 16 s), so a duration or a rate typed a few zeros too
+long would fill the memory of the machine before it said anything."""
+
+
+def _sample_count(duration, rate):
+    """``round(duration * rate) + 1``, refused above :data:`MAX_SAMPLES` (naming both)."""
+    count = int(round(duration * rate)) + 1
+    if count > MAX_SAMPLES:
+        raise ParameterError('duration', f'{duration:g} s at control.rate {rate:g} Hz is '
+                             f'{count} samples; at most {MAX_SAMPLES} (a shorter run or a '
+                             'lower control.rate)')
+    return count
+
+
 def simulate(params, scenario='step', duration=None, *, supervised=False, gains=None,
              excitation=None, excitation_start=0.0, changes=()):
     """
@@ -454,7 +471,7 @@ def simulate(params, scenario='step', duration=None, *, supervised=False, gains=
         tangential_velocity=scenario.tangential_velocity,
         initial_penetration=(scenario.initial_force / stiffness if scenario.name != 'step'
                              else float(params.get('plant.initial_penetration', 0.0))))
-    n = int(round(scenario.duration * rate)) + 1
+    n = _sample_count(scenario.duration, rate)
     supervisor = None
     adaptation = None
     if supervised:
@@ -1004,11 +1021,11 @@ def simulate_linear(plant, gains, duration=None, *, rate=1000.0, setpoint=50.0,
                                 np.atleast_1d(disturbance if disturbance is not None else 0.0))
                if len(v) > 1]
     if duration is not None:
-        n = int(round(duration * rate)) + 1
+        n = _sample_count(duration, rate)
     elif lengths:
         n = max(lengths)
     else:
-        n = int(round(_STEP_DURATION * rate)) + 1
+        n = _sample_count(_STEP_DURATION, rate)
     if np.ndim(setpoint) == 0:
         r = np.full(n, float(setpoint))
     else:
