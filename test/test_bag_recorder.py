@@ -174,7 +174,7 @@ def test_forcectl_record_closes_a_whole_bag_on_a_signal_amid_messages(tmp_path, 
     (['--topic', '~/x', '--topic', '/forcectl_record/x'],
      "--topic: /forcectl_record/x named twice ('~/x' and '/forcectl_record/x')"),
     (['--wait', '-5'], '--wait: must be >= 0 (got -5.0)'),
-    (['--wait', 'nan'], '--wait: must be >= 0 (got nan)'),
+    (['--wait', 'nan'], "argument --wait: must be a finite number (got 'nan')"),
     (['--duration', '0'], '--duration: must be > 0 (got 0.0)')])
 def test_forcectl_record_refuses_bad_input_before_it_joins_the_graph(tmp_path, capsys, argv,
                                                                      line):

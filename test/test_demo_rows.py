@@ -81,7 +81,7 @@ def test_phase_selection():
 @pytest.mark.parametrize(('argv', 'pattern'), [
     (['demo', '--phases', 'nope'], r"--phases: unknown phase 'nope'"),
     (['demo', '--plant-set', 'pid.kp=1'], r'pid\.kp: not a sim_plant parameter'),
-    (['demo', '--plant-set', 'plant.stiffness=-3'], r'plant\.stiffness: must be > 0'),
+    (['demo', '--plant-set', 'plant.stiffness=-3'], r'plant\.stiffness: must be >= 1 and'),
     (['demo', '--plant-set', 'plant.stiffnes=3'], r'plant\.stiffnes: unknown parameter'),
 ])
 def test_bad_demo_options_are_one_line_before_any_node_starts(capsys, tmp_path, argv, pattern):

@@ -102,7 +102,8 @@ def test_parameter_updates_rejected_with_reason():
     result = faults.scenario_parameters(quick=True)
     _assert_scenario(result, timed=False)
     reasons = result.details['reasons']
-    assert reasons['filter.time_constant'] == 'filter.time_constant: must be > 0 (got 0.0)'
+    assert reasons['filter.time_constant'] == \
+        'filter.time_constant: must be >= 0.0001 and <= 10 (got 0.0)'
     assert 'must be <= command.max_velocity' in reasons['safety.approach_velocity']
     assert 'finite' in reasons['safety.wrench_timeout']
     for key in ('pid.kp', 'pid.kd', 'command.max_velocity', 'force_setpoint'):
@@ -157,7 +158,7 @@ def test_abusive_parameter_values_are_refused_with_key_and_rule():
     result = faults.scenario_abusive_parameters(quick=True)
     _assert_scenario(result, timed=False)
     assert result.details['reasons']['plant.stiffness=-3.0'] == \
-        'plant.stiffness: must be > 0 (got -3.0)'
+        'plant.stiffness: must be >= 1 and <= 1e+09 (got -3.0)'
 
 
 def test_command_violations_catches_unsafe_commands():

@@ -64,7 +64,7 @@ def test_every_schema_key_is_declared_and_described(ros, factory, scope, read_on
     ('pid.kp', -0.001, 'pid.kp'),
     ('pid.kd', math.nan, 'pid.kd'),
     ('pid.ki', math.inf, 'pid.ki'),
-    ('filter.time_constant', 0.0, 'filter.time_constant: must be > 0'),
+    ('filter.time_constant', 0.0, 'filter.time_constant: must be >= 0.0001 and <= 10'),
     ('filter.time_constant', -0.05, 'filter.time_constant'),
     ('safety.approach_velocity', 0.5, 'safety.approach_velocity: must be <= command.max_velocity'),
     ('command.max_velocity', 0.005, 'safety.approach_velocity: must be <= command.max_velocity'),
@@ -75,7 +75,7 @@ def test_every_schema_key_is_declared_and_described(ros, factory, scope, read_on
     ('force_setpoint', -1.0, 'force_setpoint'),
     ('control.mode', 'timer', 'read-only'),
     # The schema's words, not rclpy's (issue 10 item 6): its range and name checks come first.
-    ('plant.stiffness', -3.0, 'plant.stiffness: must be > 0 (got -3.0)'),
+    ('plant.stiffness', -3.0, 'plant.stiffness: must be >= 1 and <= 1e+09 (got -3.0)'),
     ('safety.wrench_timeout', 1e-12, 'safety.wrench_timeout: must be >= 2 / control.rate'),
     ('safety.max_bad_samples', 10**18, 'safety.max_bad_samples: must be >= 1 and <= 1000'),
     ('force_setpoint', 1e6, 'force_setpoint: must be < safety.max_force 200 N'),
@@ -214,7 +214,7 @@ def test_sim_plant_checks_the_surface_geometry_and_applies_valid_changes(ros):
 
 @pytest.mark.parametrize('executable, args, message', [
     ('sim_plant', ['-p', 'plant.stiffness:=-1.0'],
-     'sim_plant: error: plant.stiffness: must be > 0 (got -1.0)'),
+     'sim_plant: error: plant.stiffness: must be >= 1 and <= 1e+09 (got -1.0)'),
     ('sim_plant', ['-p', 'plant.stifness:=3000.0'],
      "sim_plant: error: plant.stifness: unknown parameter (did you mean 'plant.stiffness'?)"),
     ('force_controller', ['-p', 'pid.kp:=0.0105275', '-p', 'pid.kd:=0.0027775'],

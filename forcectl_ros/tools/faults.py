@@ -1397,7 +1397,7 @@ _ABUSIVE_UPDATES = (
     ({'safety.max_approach_distance': 1e3}, False, 'safety.max_approach_distance: must be'),
     ({'command.max_velocity': 5.0}, False, 'command.max_velocity: must be <= 0.25 at run time'),
     ({'safety.wrench_timeout': 30.0}, False, 'safety.wrench_timeout: must be <= 0.25 at run'),
-    ({'plant.stiffness': -3.0}, False, 'plant.stiffness: must be > 0 (got -3.0)'),
+    ({'plant.stiffness': -3.0}, False, 'plant.stiffness: must be >= 1 and <= 1e+09 (got -3.0)'),
     ({'pid.kq': 0.01}, False, "pid.kq: unknown parameter (did you mean 'pid.kp'?)"),
     ({'design.min_gain_margin': 1.01}, False, 'design.min_gain_margin: must be >= 2 at run'),
 )
