@@ -259,17 +259,22 @@ def test_event_mode_watchdog_ticks_about_once_per_timeout_while_samples_flow(ros
     # The watchdog re-arms itself for one timeout after the newest sample: while samples
     # flow it ticks about once per safety.wrench_timeout, neither per sample nor at
     # control.rate (a free-running 1 kHz tick cost a third of a core).
-    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': 0.02},
+    # A gap between two samples longer than the timeout (the test process held on a loaded
+    # machine) rightly switches the tick to control.rate until samples return: 0.1 s, so
+    # that a held test is not counted (at 0.02 s a run beside another worker ticked 19
+    # times in 0.305 s, 142 samples).
+    timeout = 0.1
+    loop = Loop(ros, {'autostart': True, 'safety.wrench_timeout': timeout},
                 node_class=_TickCounter)
     loop.send({'x': 10.0})
     start, ticks0 = time.monotonic(), loop.node.ticks
-    while time.monotonic() - start < 0.3:
+    while time.monotonic() - start < 0.6:
         loop.send({'x': 10.0})   # one sample every few ms, each answered
     elapsed = time.monotonic() - start
     samples = loop.k - 1
     assert loop.node.supervisor.fault_name == ''
     assert samples > 30
-    assert 1 <= loop.node.ticks - ticks0 <= elapsed / 0.02 + 2 < samples / 2, \
+    assert 1 <= loop.node.ticks - ticks0 <= elapsed / timeout + 2 < samples / 2, \
         (loop.node.ticks - ticks0, samples, elapsed)
 
 
