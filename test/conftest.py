@@ -1,5 +1,6 @@
 """Shared test set-up: a private ROS domain for each test module."""
 
+import hashlib
 import itertools
 import os
 
@@ -9,19 +10,23 @@ import pytest
 # cross-talk; subprocesses started by the tests inherit it. Each test module then gets its own
 # domain (below), so a node left over by one module cannot answer another module's calls.
 # `make test` runs two pytest-xdist workers (docs/development.md): worker k of n takes the
-# k-th of n blocks of the domains 1..200, and the demos it starts run on 201 + k.
+# k-th of n blocks of the domains 1..200, and the demos it starts run on one of 201..232,
+# 201 + (run + k) % 32 with `run` drawn from the session's xdist run id (the workers of one
+# session never share it; two sessions on one machine seldom do).
 _WORKER = os.environ.get('PYTEST_XDIST_WORKER', '')
 _WORKER_INDEX = int(_WORKER[2:]) if _WORKER.startswith('gw') else 0
 _WORKERS = int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1'))
 if not 1 <= _WORKERS <= 32:
     raise RuntimeError(f'at most 32 pytest-xdist workers (got {_WORKERS}): a demo domain '
-                       '201 + k for each within the 232 domains Fast DDS gives ports to')
+                       'of 201..232 for each, the last domains Fast DDS gives ports to')
 _SPAN = 200 // _WORKERS
 _FIRST_DOMAIN = 1 + _WORKER_INDEX * _SPAN
 if 'FORCECTL_TEST_DOMAIN_SET' not in os.environ or _WORKER:
     os.environ['ROS_DOMAIN_ID'] = str(_FIRST_DOMAIN + os.getpid() % _SPAN)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    os.environ['FORCECTL_DEMO_DOMAIN'] = str(201 + _WORKER_INDEX)
+    _RUN = int(hashlib.sha1(os.environ.get('PYTEST_XDIST_TESTRUNUID', str(os.getpid()))
+                            .encode()).hexdigest(), 16)
+    os.environ['FORCECTL_DEMO_DOMAIN'] = str(201 + (_RUN + _WORKER_INDEX) % 32)
     os.environ['FORCECTL_TEST_DOMAIN_SET'] = '1'
 os.environ.setdefault('ROS_LOG_DIR', os.path.join('/tmp', f'forcectl_ros_log_{os.getpid()}'))
 
