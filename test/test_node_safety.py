@@ -79,7 +79,12 @@ def _in_contact(driver, samples=250):
 def test_a_lying_stamp_never_freezes_the_loop(ros, lie, mode):
     # Issue 10 item 1: after one badly stamped sample every later sample was dropped, the
     # node's watchdog was fed by the dropped ones and the last command stood for ever.
-    driver = Driver(ros, {'autostart': True, 'safety.wrench_timeout': 0.05,
+    # The frozen stamp's trip is timed against 0.05 s; the others must re-anchor within
+    # safety.max_bad_samples dropped samples, which feed no watchdog: 0.25 s, so that the
+    # ten round trips of a test process held beside another xdist worker do not trip
+    # sensor_timeout (seen once: step_back-event).
+    timeout = 0.05 if lie == 'frozen' else 0.25
+    driver = Driver(ros, {'autostart': True, 'safety.wrench_timeout': timeout,
                           'control.mode': mode})
     _in_contact(driver)
     supervisor = driver.node.supervisor
@@ -110,7 +115,7 @@ def test_a_lying_stamp_never_freezes_the_loop(ros, lie, mode):
         # follows the last answer.
         ros.spin_until(lambda: driver.commands[-1].linear.x == 0.0, 5.0, 'the zero command')
         tripped = status.last_transition.time
-        assert 0.05 < tripped - supervisor.watchdog_time < 0.05 + 0.1  # + scheduling allowance
+        assert timeout < tripped - supervisor.watchdog_time < timeout + 0.1  # + scheduling
     else:
         # A consistent new timeline: re-anchored after safety.max_bad_samples samples.
         assert status.fault == '' and status.reanchors == 1
