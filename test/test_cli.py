@@ -151,6 +151,12 @@ BAD_INPUT = [
     (['simulate', '--plot', '/nonexistent-dir/x.png'], r'--plot: folder /nonexistent-dir does '
                                                        r'not exist'),
     (['tune', '--settling-time', '0'], r'--settling-time: must be > 0'),
+    # the search simulates a few settling times: 1e300 s was an array beyond numpy's
+    # dimensions, 1e-300 s an overflowing logarithm (internal errors)
+    (['tune', '--settling-time', '1e300'],
+     r'^forcectl: error: --settling-time: must be >= 0\.001 and <= 60 s \(got 1e\+300\)$'),
+    (['tune', '--settling-time', '1e-300'],
+     r'^forcectl: error: --settling-time: must be >= 0\.001 and <= 60 s \(got 1e-300\)$'),
     (['tune', '--overshoot', 'nan'], r'--overshoot: must be a finite number'),
     # every command's numbers are finite (tools/arguments.py): inf waited or ran for ever
     (['bench', '--window', 'inf'], r"^forcectl: error: argument --window: must be a finite "

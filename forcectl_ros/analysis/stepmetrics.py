@@ -167,7 +167,7 @@ def step_metrics(t, y, final=None, *, band=0.02):
                        band=band)
 
 
-MAX_FINE_STEPS = 2_000_000
+MAX_FINE_STEPS = 5_000_000
 """Most fine steps of one :func:`loop_simulation` (a few arrays of that length)."""
 
 
@@ -273,9 +273,9 @@ def loop_simulation(plant, gains, duration, *, setpoint=0.0, disturbance=None, s
     if count > MAX_FINE_STEPS:
         # The exact delay is a whole number of fine steps: a delay far below the step
         # shortens the step to it (1e-12 s would be 3e12 samples for 3 s).
-        raise ParameterError('plant.delay', (
-            f'{plant.delay:g} s needs the fine step {h:g} s for the exact delay: {count:.3g} '
-            f'samples over {duration:g} s, at most {MAX_FINE_STEPS} (a shorter run)'))
+        raise ParameterError('duration', (
+            f'{duration:g} s at the fine step {h:g} s (plant.delay {plant.delay:g} s in whole '
+            f'steps) is {count:.3g} samples, at most {MAX_FINE_STEPS} (a shorter run)'))
     t = np.arange(count) * h
     f_d = np.asarray(setpoint(t), dtype=float) if callable(setpoint) else np.full(count,
                                                                                float(setpoint))

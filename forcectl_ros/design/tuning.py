@@ -86,7 +86,8 @@ from ..analysis.model import PidGains, Plant, delay_free_polynomials
 from ..analysis.stepmetrics import StepMetrics, closed_loop_step, fine_step, step_metrics
 from ..base.errors import InfeasibleDesignError, ParameterError, ParameterTypeError
 
-__all__ = ['STRUCTURES', 'TuningResult', 'tune', 'measured_step', 'loop_filter']
+__all__ = ['STRUCTURES', 'MIN_SETTLING_TIME', 'MAX_SETTLING_TIME', 'TuningResult', 'tune',
+           'measured_step', 'loop_filter']
 
 STRUCTURES = ('P', 'PI', 'PD', 'PID')
 """Controller structures :func:`tune` accepts."""
@@ -358,6 +359,12 @@ class _Problem:
                                                    * self.settling_time))
 
 
+MIN_SETTLING_TIME = 1e-3
+"""Shortest settling-time target [s] :func:`tune` takes."""
+MAX_SETTLING_TIME = 60.0
+"""Longest settling-time target [s] :func:`tune` takes (its search simulates about three)."""
+
+
 def _check_inputs(plant, structure, settling_time, overshoot_percent, overshoot_tolerance,
                   settling_tolerance):
     if not isinstance(plant, Plant):
@@ -380,6 +387,12 @@ def _check_inputs(plant, structure, settling_time, overshoot_percent, overshoot_
             raise ParameterTypeError(key, f'must be a number (got {value!r})') from None
         if rule == 'positive' and not (number > 0.0 and math.isfinite(number)):
             raise ParameterError(key, f'must be a finite number > 0 (got {value!r})')
+        if key == 'tune.settling_time' and not (MIN_SETTLING_TIME <= number
+                                                <= MAX_SETTLING_TIME):
+            # the search simulates a few settling times at the fine step: 1e300 s asked
+            # numpy for an array beyond its dimensions, 1e-300 s overflowed a logarithm
+            raise ParameterError(key, f'must be >= {MIN_SETTLING_TIME:g} and <= '
+                                      f'{MAX_SETTLING_TIME:g} s (got {value!r})')
         if rule == 'percent' and not 0.0 <= number < 100.0:
             raise ParameterError(key, f'must be >= 0 and < 100 [%] (got {value!r})')
         if rule == 'fraction' and not 0.0 < number < 1.0:

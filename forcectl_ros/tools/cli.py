@@ -32,6 +32,7 @@ from ..design.documents import (
     simulation_summary,
     tuning_summary,
 )
+from ..design.tuning import MAX_SETTLING_TIME, MIN_SETTLING_TIME
 from .arguments import finite_number
 
 __all__ = [
@@ -423,6 +424,9 @@ def _cmd_tune(args):
     reference = TABLE1.get(structure, TABLE1['PID'])
     settling = _positive('--settling-time', args.settling_time
                          if args.settling_time is not None else reference['settling_time'])
+    if not MIN_SETTLING_TIME <= settling <= MAX_SETTLING_TIME:
+        raise ParameterError('--settling-time', f'must be >= {MIN_SETTLING_TIME:g} and <= '
+                                                f'{MAX_SETTLING_TIME:g} s (got {settling!r})')
     overshoot = args.overshoot if args.overshoot is not None else reference['overshoot']
     if not 0.0 <= overshoot < 100.0:
         raise ParameterError('--overshoot', f'must be >= 0 and < 100 (got {overshoot!r})')
