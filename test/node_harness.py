@@ -44,10 +44,12 @@ class RosHarness:
         return node
 
     def spin_until(self, condition, timeout, what='condition'):
+        # what: a text, or a callable whose text (the state at the timeout) is reported
         deadline = time.monotonic() + timeout
         while not condition():
             if time.monotonic() > deadline:
-                raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+                text = what() if callable(what) else what
+                raise AssertionError(f'timed out after {timeout} s waiting for {text}')
             self.executor.spin_once(timeout_sec=0.005)
 
     def spin_for(self, seconds):

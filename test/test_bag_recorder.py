@@ -68,8 +68,13 @@ def test_recorded_bag_holds_what_the_cell_published(tmp_path, storage, executor)
                                taps={'/sim_plant/truth': lambda msg: tapped.append(
                                    tuple(msg.data))})
         plant = ros.add(SimPlantNode(context=ros.context, parameter_overrides=overrides))
+        # (a fresh-clone run under xdist timed out here once and passed on its rerun: the
+        # text says where the loop stood)
         ros.spin_until(lambda: len(truth) >= STEPS and controller.state == 'contact', 60.0,
-                       f'{STEPS} lockstep samples')
+                       lambda: f'{STEPS} lockstep samples in contact (truth {len(truth)}, '
+                               f'plant steps {plant.steps}, controller {controller.state} '
+                               f'{controller.supervisor.fault_name!r} '
+                               f'{controller.supervisor.status().reason!r})')
         recorder.close()
         counts = dict(recorder.counts)
         steps = plant.steps
