@@ -21,7 +21,8 @@ from forcectl_ros.tools.cli import main
 
 _LOOP_KEYS = ('plant.robot_time_constant', 'plant.delay', 'plant.stiffness',
               'filter.time_constant', 'pid.kp', 'pid.kd', 'pid.ki', 'control.rate',
-              'surface.wavelength', 'pid.derivative_filter_time_constant')
+              'surface.wavelength', 'pid.derivative_filter_time_constant',
+              'sensor.noise_std', 'sensor.bias')
 
 
 def _ends(key):
@@ -72,6 +73,8 @@ def test_the_designs_that_crashed_design_now(capsys, key, value):
     (['--set', 'pid.kp=2'], 'pid.kp: must be >= 0 and <= 1 (got 2.0)'),
     (['--set', 'plant.delay=2'], 'plant.delay: must be >= 0 and <= 1 (got 2.0)'),
     (['--set', 'sensor.rate=1e6'], 'sensor.rate: must be >= 1 and <= 10000 (got 1000000.0)'),
+    (['--set', 'sensor.noise_std=1e308'],      # simulated, and a 3e306 % overshoot, exit 0
+     'sensor.noise_std: must be >= 0 and <= 100 (got 1e+308)'),
     (['--set', 'plant.robot_time_constant=0.0005', '--duration', '0.3'],
      'plant.robot_time_constant: 0.0005 s is shorter than the simulation step 0.001 s: the '
      'robot model (forward Euler) does not hold below it (a higher control.rate or '
