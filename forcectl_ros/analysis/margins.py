@@ -147,12 +147,10 @@ def _root(func, low, high, tol):
     or time constants at the ends of their ranges, e.g. ``pid.ki`` 1e-12): then that end,
     the nearer of the two to the root within the grid's resolution, is the root.
     """
-    f_low, f_high = func(low), func(high)
-    if f_low == 0.0:
-        return low
-    if f_high == 0.0 or not f_low * f_high < 0.0:
-        return low if abs(f_low) < abs(f_high) else high
-    return brentq(func, low, high, xtol=tol, rtol=tol)
+    try:
+        return brentq(func, low, high, xtol=tol, rtol=tol)
+    except (ValueError, RuntimeError):    # no sign change at the ends, or no convergence
+        return low if abs(func(low)) < abs(func(high)) else high
 
 
 def _crossings(func, grid, values):

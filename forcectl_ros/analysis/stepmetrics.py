@@ -271,8 +271,8 @@ def loop_simulation(plant, gains, duration, *, setpoint=0.0, disturbance=None, s
     h, lag = fine_step(plant.delay, step)
     count = int(math.ceil(duration / h - 1e-9)) + 1
     if count > MAX_FINE_STEPS:
-        # The exact delay is a whole number of fine steps: a delay far below the step
-        # shortens the step to it (1e-12 s would be 3e12 samples for 3 s).
+        # The exact delay is a whole number of fine steps, which a long run (a long
+        # settling target of the tuner) multiplies: refused before numpy is asked for it.
         raise ParameterError('duration', (
             f'{duration:g} s at the fine step {h:g} s (plant.delay {plant.delay:g} s in whole '
             f'steps) is {count:.3g} samples, at most {MAX_FINE_STEPS} (a shorter run)'))
